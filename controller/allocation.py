@@ -1,0 +1,57 @@
+"""Control allocation of the coaxial X8 and the normalised motor-command map.
+
+Eq. (13) is written for a quadrotor; for eight rotors at positions p_i (body
+axes, origin at the vehicle CoM) with thrust f_i along +z_B and drag torque
+s_i c f_i about +z_B (s_i = +-1, c = gamma_d / gamma_t):
+
+    [f_z, mu_x, mu_y, mu_z]^T = Gamma f,   Gamma (4, 8) columns [1, y_i, -x_i, s_i c].
+
+Rows 2-4 are the body-axis torques mu_b^b of eq. (12) (see docs/assumptions.md
+on the paper's [mu_psi mu_theta mu_phi] naming). Gamma has full row rank, so
+eq. (35) becomes the minimum-norm right inverse Gamma^+ = Gamma^T (Gamma Gamma^T)^-1.
+
+Motor commands follow PX4's HIL_ACTUATOR_CONTROLS convention for multicopter
+motors: u in [0, 1], with rotor speed omega = u omega_max (as Gazebo's motor model
+maps it), hence f = gamma_t omega^2 = f_max u^2.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class Allocation:
+    """X8 allocation matrix, its inverse and the motor-command map.
+
+    Parameters
+    ----------
+    desc : `plant.description.RobotDescription` (rotor layout and coefficients).
+    """
+
+    def __init__(self, desc) -> None:
+        c = desc.drag_to_thrust_m
+        self.gamma = np.array(
+            [[1.0, r.p_B_m[1], -r.p_B_m[0], r.yaw_sign * c] for r in desc.rotors]
+        ).T
+        self.gamma_inv = self.gamma.T @ np.linalg.inv(self.gamma @ self.gamma.T)
+        self.max_force_n = desc.max_rotor_force_n
+
+    def wrench_from_forces(self, f_n: np.ndarray) -> np.ndarray:
+        """[f_z, mu_x, mu_y, mu_z] (4,) [N, N m] of rotor forces f (8,) [N], eq. (13)."""
+        return self.gamma @ f_n
+
+    def forces_from_wrench(self, f_z_n: float, mu_B_nm: np.ndarray) -> np.ndarray:
+        """Rotor forces f (8,) [N] producing thrust f_z and body torques mu_b^b (3,), eq. (35).
+
+        Not clipped: the caller decides what saturation means (and reports it).
+        """
+        return self.gamma_inv @ np.array([f_z_n, mu_B_nm[0], mu_B_nm[1], mu_B_nm[2]])
+
+    def command_from_force(self, f_n: np.ndarray) -> np.ndarray:
+        """Normalised motor commands u = sqrt(f / f_max) in [0, 1] (forces clipped to [0, f_max])."""
+        return np.sqrt(np.clip(f_n, 0.0, self.max_force_n) / self.max_force_n)
+
+    def force_from_command(self, u: np.ndarray) -> np.ndarray:
+        """Rotor forces f = f_max u^2 [N] of normalised commands u (clipped to [0, 1])."""
+        u = np.clip(u, 0.0, 1.0)
+        return self.max_force_n * u * u

@@ -1,0 +1,291 @@
+"""Rotations and generalised coordinates in the paper's conventions.
+
+This module is the one place where attitude representations and the velocity
+conventions of MuJoCo and Pinocchio are mapped to the paper's coordinates
+
+    xi = [p_b, phi_b, q] in R^12,  phi_b = [psi, theta, phi]  (ZYX yaw-pitch-roll),
+
+with the world frame and the body frame z-up (paper Sec. 2.1). It is pure numpy,
+so the plant shell, the controller and the trajectories may all use it.
+
+Velocity conventions mapped here:
+
+* MuJoCo free joint: ``qvel = [v_WB_W, omega_B_B, dq]`` (linear velocity of the
+  body origin in world axes, angular velocity in body axes).
+* Pinocchio free flyer: ``v = [v_WB_B, omega_B_B, dq]`` (both in body axes),
+  ``q = [p_WB_W, quat_xyzw, q]``.
+
+In both, ``omega_B = R_b^T T(phi_b) dphi_b`` (eq. 9), so each is ``J_map(xi) dxi``
+with a block-diagonal ``J_map``; the time derivative of that map is all that the
+acceleration conversions need.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+Array = np.ndarray
+
+#: Index sets of xi = [p_b (0:3), psi (3), theta (4), phi (5), q (6:12)].
+P_IDX = slice(0, 3)
+PHI_IDX = slice(3, 6)
+Q_IDX = slice(6, 12)
+#: Controlled variables zeta = [p_b, psi, q] and the roll/pitch pair sigma = [theta, phi] (eq. 10).
+ZETA_IDX = np.array([0, 1, 2, 3, 6, 7, 8, 9, 10, 11])
+SIGMA_IDX = np.array([4, 5])
+
+
+def skew(v: Array) -> Array:
+    """Skew-symmetric matrix S(v) with S(v) w = v x w.  ``v`` shape (3,)."""
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def rot_x(a_rad: float) -> Array:
+    """Elementary rotation about x, shape (3, 3)."""
+    c, s = math.cos(a_rad), math.sin(a_rad)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def rot_y(a_rad: float) -> Array:
+    """Elementary rotation about y, shape (3, 3)."""
+    c, s = math.cos(a_rad), math.sin(a_rad)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def rot_z(a_rad: float) -> Array:
+    """Elementary rotation about z, shape (3, 3)."""
+    c, s = math.cos(a_rad), math.sin(a_rad)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def rotation_from_ypr(ypr_rad: Array) -> Array:
+    """Rotation matrix R_b(phi_b) = Rz(psi) Ry(theta) Rx(phi), eq. (1).
+
+    Parameters
+    ----------
+    ypr_rad : (3,) yaw psi, pitch theta, roll phi [rad].
+
+    Returns
+    -------
+    (3, 3) rotation from body to world axes.
+    """
+    cy, sy = math.cos(ypr_rad[0]), math.sin(ypr_rad[0])
+    cp, sp = math.cos(ypr_rad[1]), math.sin(ypr_rad[1])
+    cr, sr = math.cos(ypr_rad[2]), math.sin(ypr_rad[2])
+    return np.array(
+        [
+            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+            [-sp, cp * sr, cp * cr],
+        ]
+    )
+
+
+def ypr_from_rotation(R: Array) -> Array:
+    """ZYX yaw-pitch-roll angles of a rotation matrix, inverse of eq. (1).
+
+    Pitch is returned in [-pi/2, pi/2]; yaw and roll in (-pi, pi].
+    """
+    yaw = math.atan2(R[1, 0], R[0, 0])
+    pitch = math.atan2(-R[2, 0], math.hypot(R[2, 1], R[2, 2]))
+    roll = math.atan2(R[2, 1], R[2, 2])
+    return np.array([yaw, pitch, roll])
+
+
+def quat_wxyz_from_ypr(ypr_rad: Array) -> Array:
+    """Unit quaternion [w, x, y, z] of Rz(psi) Ry(theta) Rx(phi)."""
+    cy, sy = math.cos(0.5 * ypr_rad[0]), math.sin(0.5 * ypr_rad[0])
+    cp, sp = math.cos(0.5 * ypr_rad[1]), math.sin(0.5 * ypr_rad[1])
+    cr, sr = math.cos(0.5 * ypr_rad[2]), math.sin(0.5 * ypr_rad[2])
+    return np.array(
+        [
+            cr * cp * cy + sr * sp * sy,
+            sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy,
+        ]
+    )
+
+
+def rotation_from_quat_wxyz(q: Array) -> Array:
+    """Rotation matrix of a unit quaternion [w, x, y, z] (normalised here)."""
+    w, x, y, z = np.asarray(q, dtype=float) / math.sqrt(float(np.dot(q, q)))
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def quat_wxyz_from_rotation(R: Array) -> Array:
+    """Unit quaternion [w, x, y, z] with w >= 0 of a rotation matrix (Shepperd's method)."""
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    if tr > 0.0:
+        s = 2.0 * math.sqrt(1.0 + tr)
+        q = [0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s]
+    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
+        q = [(R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s]
+    elif R[1, 1] > R[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
+        q = [(R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s]
+    else:
+        s = 2.0 * math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
+        q = [(R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s]
+    qa = np.array(q)
+    return -qa if qa[0] < 0.0 else qa
+
+
+def euler_rate_matrix(ypr_rad: Array) -> Array:
+    """T(phi_b) of eq. (9): omega_W = T(phi_b) dphi_b (angular velocity in world axes).
+
+    Singular at theta = +-pi/2 (Remark 5.1).
+    """
+    cy, sy = math.cos(ypr_rad[0]), math.sin(ypr_rad[0])
+    cp, sp = math.cos(ypr_rad[1]), math.sin(ypr_rad[1])
+    return np.array([[0.0, -sy, cy * cp], [0.0, cy, sy * cp], [1.0, 0.0, -sp]])
+
+
+def euler_rate_matrix_dot(ypr_rad: Array, ypr_dot_rad_s: Array) -> Array:
+    """Time derivative dT/dt of eq. (9) along the rates ``ypr_dot_rad_s``, shape (3, 3)."""
+    cy, sy = math.cos(ypr_rad[0]), math.sin(ypr_rad[0])
+    cp, sp = math.cos(ypr_rad[1]), math.sin(ypr_rad[1])
+    dy, dp = ypr_dot_rad_s[0], ypr_dot_rad_s[1]
+    return np.array(
+        [
+            [0.0, -cy * dy, -sy * cp * dy - cy * sp * dp],
+            [0.0, -sy * dy, cy * cp * dy - sy * sp * dp],
+            [0.0, 0.0, -cp * dp],
+        ]
+    )
+
+
+def euler_rates_from_body_rate(ypr_rad: Array, omega_B_rad_s: Array) -> Array:
+    """dphi_b from the body-axes angular velocity: dphi_b = T^-1 R_b omega_B (eq. 9)."""
+    R = rotation_from_ypr(ypr_rad)
+    return np.linalg.solve(euler_rate_matrix(ypr_rad), R @ omega_B_rad_s)
+
+
+def body_rate_from_euler_rates(ypr_rad: Array, ypr_dot_rad_s: Array) -> Array:
+    """omega_B = R_b^T T(phi_b) dphi_b (eq. 9), shape (3,)."""
+    return rotation_from_ypr(ypr_rad).T @ (euler_rate_matrix(ypr_rad) @ ypr_dot_rad_s)
+
+
+# --------------------------------------------------------------------------- MuJoCo
+
+
+def xi_from_mujoco(qpos: Array) -> Array:
+    """xi = [p_b, phi_b, q] from a MuJoCo ``qpos = [p, quat_wxyz, q]`` (13,) -> (12,)."""
+    R = rotation_from_quat_wxyz(qpos[3:7])
+    return np.concatenate((qpos[0:3], ypr_from_rotation(R), qpos[7:]))
+
+
+def mujoco_qpos_from_xi(xi: Array) -> Array:
+    """MuJoCo ``qpos`` (13,) of a configuration xi (12,)."""
+    return np.concatenate((xi[0:3], quat_wxyz_from_ypr(xi[3:6]), xi[6:]))
+
+
+def xi_dot_from_mujoco(xi: Array, qvel: Array) -> Array:
+    """dxi (12,) from MuJoCo ``qvel = [v_W, omega_B, dq]`` (12,) at configuration xi."""
+    return np.concatenate((qvel[0:3], euler_rates_from_body_rate(xi[3:6], qvel[3:6]), qvel[6:]))
+
+
+def mujoco_qvel_from_xi_dot(xi: Array, xi_dot: Array) -> Array:
+    """MuJoCo ``qvel`` (12,) of the rates dxi (12,) at configuration xi."""
+    return np.concatenate(
+        (xi_dot[0:3], body_rate_from_euler_rates(xi[3:6], xi_dot[3:6]), xi_dot[6:])
+    )
+
+
+def mujoco_velocity_map(xi: Array) -> Array:
+    """J_mj (12, 12) with MuJoCo's ``qvel = J_mj dxi``: blkdiag(I_3, R_b^T T(phi_b), I_6).
+
+    Generalised forces transform as u = J_mj^T qfrc.
+    """
+    J = np.eye(12)
+    J[3:6, 3:6] = rotation_from_ypr(xi[3:6]).T @ euler_rate_matrix(xi[3:6])
+    return J
+
+
+def xi_ddot_from_mujoco(xi: Array, xi_dot: Array, qacc: Array) -> Array:
+    """ddxi (12,) from MuJoCo ``qacc`` (12,).
+
+    omega_B = R^T T dphi, so domega_B = R^T (T ddphi + dT dphi) (the S(omega_B) omega_B
+    term of d(R^T)/dt vanishes), hence ddphi = T^-1 (R domega_B - dT dphi).
+    """
+    ypr, ypr_dot = xi[3:6], xi_dot[3:6]
+    R = rotation_from_ypr(ypr)
+    rhs = R @ qacc[3:6] - euler_rate_matrix_dot(ypr, ypr_dot) @ ypr_dot
+    return np.concatenate((qacc[0:3], np.linalg.solve(euler_rate_matrix(ypr), rhs), qacc[6:]))
+
+
+# ------------------------------------------------------------------------ Pinocchio
+
+
+class PinocchioFreeFlyerMap:
+    """Map between xi coordinates and Pinocchio's free flyer, with reused buffers.
+
+    After ``update(xi, xi_dot)``:
+
+    * ``q`` (13,): Pinocchio configuration ``[p, quat_xyzw, q]``;
+    * ``J`` (12, 12): J_map with ``v = [v_B, omega_B, dq] = J_map dxi``,
+      ``J_map = blkdiag(R_b^T, R_b^T T(phi_b), I_6)``; dynamics transform as
+      M(xi) = J_map^T M_v J_map and u = J_map^T tau_v (this gives eq. 12);
+    * ``J_dot`` (12, 12): dJ_map/dt along dxi,
+      ``blkdiag(-S(omega_B) R^T, -S(omega_B) R^T T + R^T dT, 0)``;
+    * ``R`` (3, 3): R_b(phi_b).
+
+    The buffers are overwritten by the next update; copy what you keep.
+    """
+
+    def __init__(self) -> None:
+        self.q = np.zeros(13)
+        self.J = np.eye(12)
+        self.J_dot = np.zeros((12, 12))
+        self.R = np.eye(3)
+
+    def update(self, xi: Array, xi_dot: Array | None = None) -> None:
+        """Refresh the buffers at configuration xi (12,) and, if given, rates dxi (12,)."""
+        ypr = xi[3:6]
+        R = rotation_from_ypr(ypr)
+        T = euler_rate_matrix(ypr)
+        Rt = R.T
+        RtT = Rt @ T
+        w, x, y, z = quat_wxyz_from_ypr(ypr)
+        q = self.q
+        q[0:3] = xi[0:3]
+        q[3:7] = (x, y, z, w)
+        q[7:] = xi[6:]
+        self.R = R
+        self.J[0:3, 0:3] = Rt
+        self.J[3:6, 3:6] = RtT
+        if xi_dot is not None:
+            ypr_dot = xi_dot[3:6]
+            S = skew(RtT @ ypr_dot)
+            self.J_dot[0:3, 0:3] = -S @ Rt
+            self.J_dot[3:6, 3:6] = Rt @ euler_rate_matrix_dot(ypr, ypr_dot) - S @ RtT
+
+
+def pinocchio_q_from_xi(xi: Array) -> Array:
+    """Pinocchio free-flyer configuration ``[p, quat_xyzw, q]`` (13,) of xi (12,)."""
+    m = PinocchioFreeFlyerMap()
+    m.update(xi)
+    return m.q
+
+
+def pinocchio_velocity_map(xi: Array) -> Array:
+    """J_map (12, 12) with Pinocchio's ``v = J_map(xi) dxi`` (see `PinocchioFreeFlyerMap`)."""
+    m = PinocchioFreeFlyerMap()
+    m.update(xi)
+    return m.J
+
+
+def pinocchio_velocity_map_dot(xi: Array, xi_dot: Array) -> Array:
+    """dJ_map/dt (12, 12) along dxi (see `PinocchioFreeFlyerMap`)."""
+    m = PinocchioFreeFlyerMap()
+    m.update(xi, xi_dot)
+    return m.J_dot
