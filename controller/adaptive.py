@@ -1,0 +1,610 @@
+"""Adaptive RBF compensation of the inner loop (paper Sec. 4, eq. 44-47, and eq. 56).
+
+The closed loop under the model-based law (22) is ``ddxi = alpha - delta + delta_hat``
+(eq. 42), where ``delta = M^-1 (Delta_M alpha + d)`` gathers the model errors and
+disturbances (eq. 43).  It is modelled as linear in constant parameters over a
+radial-basis-function regressor,
+
+    delta = Lambda(xi, dxi) chi + varsigma                                (44)
+    delta_hat = Lambda(xi, dxi) chi_hat                                   (46)
+    dchi_hat/dt = Pr[chi_hat, (1/beta) Lambda^T B^T Q [xi_err; xi_dot_err]]  (47), (56)
+
+with ``B = [O_12  I_12]^T`` and errors ``xi_err = xi_r - xi`` (reference minus
+measured).  The compensation fed to eq. (26), (33), (36) is ``r = M(xi) delta_hat``
+(computed by the caller, which owns M).
+
+Regressor layout
+----------------
+Every component ``i`` of ``delta`` (12 of them) has its own weights over one
+shared set of ``n_b`` basis functions ``phi(z)``, so
+
+    Lambda(z) = blkdiag(phi(z)^T, ..., phi(z)^T) = kron(I_12, phi(z)^T),   (12, 12 n_b)
+
+and ``chi = [w_1; w_2; ...; w_12]`` with ``w_i`` the (n_b,) weights of component
+``i``.  Hence ``W = chi.reshape(12, n_b)`` (row-major, numpy's default) satisfies
+``Lambda(z) @ chi == W @ phi(z)`` exactly, and ``Lambda^T g == (outer(g, phi)).ravel()``:
+the hot loop never builds Lambda.
+
+Notes on the paper's gains (Table III)
+--------------------------------------
+``Q = diag(O_12, 25 I3, 8 I3, 100 I6)`` has a zero position block and no cross
+block, so ``B^T Q z = Q22 xi_dot_err``: the law adapts on *velocity* errors only.
+That ``Q`` is positive semi-definite, not definite as Theorem 1 assumes, and with
+it the law has no integral action: for a constant regressor, integrating (47)
+gives ``chi_hat = (Q22 / beta) (xi_err - xi_err(0))``, i.e. extra stiffness, and a
+constant disturbance leaves the steady error ``delta / (K_P + Q22 / beta)``
+instead of zero (tests/unit/test_adaptive.py shows both this and the
+convergence obtained with a ``Q`` solving the Lyapunov equation (52)).
+"""
+
+from __future__ import annotations
+
+import enum
+import itertools
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+Array = np.ndarray
+
+#: Dimension of xi = [p_b, psi, theta, phi, q] (Sec. 2); z = [xi, dxi] has twice that.
+N_STATE = 12
+
+#: Table III: beta = 5.
+PAPER_BETA = 5.0
+#: Table III: diagonal of Q = diag(O_12, 25 I_3, 8 I_3, 100 I_6), shape (24,).
+PAPER_Q_DIAG = np.concatenate((np.zeros(12), np.full(3, 25.0), np.full(3, 8.0), np.full(6, 100.0)))
+PAPER_Q_DIAG.flags.writeable = False
+
+#: Largest number of centres :func:`grid_centres` will build (guards against 12-D grids).
+MAX_GRID_CENTRES = 100_000
+
+
+class AdaptiveConfigError(ValueError):
+    """The regressor or the adaptive term was configured with inconsistent values."""
+
+
+class UpdateStatus(enum.IntEnum):
+    """Outcome of :meth:`AdaptiveTerm.update`."""
+
+    #: Plain Euler step of eq. (47).
+    UPDATED = 0
+    #: The projection (56) or the radial clip to rho was active this step.
+    PROJECTED = 1
+    #: ``enabled`` is False: no adaptation, delta_hat = 0.
+    DISABLED = 2
+    #: Non-finite or malformed input or dt: step skipped, last estimate returned.
+    INVALID_INPUT = 3
+
+
+def _readonly_view(a: Array) -> Array:
+    v = a.view()
+    v.flags.writeable = False
+    return v
+
+
+def _ranges_array(ranges: Sequence[Sequence[float]] | Array) -> Array:
+    r = np.array(ranges, dtype=float)
+    if r.ndim != 2 or r.shape[1] != 2 or r.shape[0] < 1:
+        raise AdaptiveConfigError(
+            f"ranges must have shape (d, 2) = (low, high) rows, got {r.shape}"
+        )
+    if not np.all(np.isfinite(r)) or np.any(r[:, 1] < r[:, 0]):
+        raise AdaptiveConfigError(f"ranges must be finite with low <= high, got {r.tolist()}")
+    return r
+
+
+# ------------------------------------------------------------------------ centres
+
+
+def grid_centres(*, ranges: Sequence[Sequence[float]] | Array, counts: Sequence[int]) -> Array:
+    """Centres on a regular grid over a box.
+
+    Parameters
+    ----------
+    ranges : (d, 2)
+        ``[low, high]`` of each input [unit of that input].
+    counts : (d,) ints >= 1
+        Points per axis, ``linspace(low, high, count)``; a count of 1 takes the midpoint.
+
+    Returns
+    -------
+    (prod(counts), d) centres, the last axis varying fastest (deterministic).
+    """
+    r = _ranges_array(ranges)
+    c = [int(k) for k in counts]
+    if len(c) != r.shape[0] or any(k < 1 or k != kk for k, kk in zip(c, counts, strict=True)):
+        raise AdaptiveConfigError(f"counts must be {r.shape[0]} integers >= 1, got {counts}")
+    total = math.prod(c)
+    if total > MAX_GRID_CENTRES:
+        raise AdaptiveConfigError(
+            f"grid of {total} centres exceeds {MAX_GRID_CENTRES}; use fewer inputs or random_centres"
+        )
+    axes = [
+        np.array([0.5 * (lo + hi)]) if k == 1 else np.linspace(lo, hi, k)
+        for (lo, hi), k in zip(r, c, strict=True)
+    ]
+    return np.array(list(itertools.product(*axes)), dtype=float).reshape(total, r.shape[0])
+
+
+def random_centres(*, ranges: Sequence[Sequence[float]] | Array, count: int, seed: int) -> Array:
+    """``count`` centres drawn uniformly in a box with ``numpy.random.default_rng(seed)``.
+
+    Returns
+    -------
+    (count, d) centres; the same seed gives the same centres.
+    """
+    r = _ranges_array(ranges)
+    if int(count) != count or count < 1:
+        raise AdaptiveConfigError(f"count must be an integer >= 1, got {count}")
+    rng = np.random.default_rng(seed)
+    return r[:, 0] + (r[:, 1] - r[:, 0]) * rng.random((int(count), r.shape[0]))
+
+
+# ---------------------------------------------------------------------- regressor
+
+
+class RbfRegressor:
+    """Gaussian RBF regressor of eq. (44)-(46), with an optional bias basis.
+
+    ``lambda_h(z) = exp(-||z_sel - c_h||^2 / (2 sigma^2))``, ``z = [xi, dxi]`` (24,),
+    ``z_sel = z[input_indices]``.  The paper writes the RBFs over all of ``z``; a
+    grid over 24 dimensions is hopeless (3 points per axis are 2.8e11 centres), so
+    the inputs are selectable.  The default is the velocity part ``dxi``
+    (indices 12..23): the uncertainties of the Sec. 6 case study are functions
+    of the velocities -- the neglected Coriolis/centrifugal term ``C(xi, dxi) dxi``
+    (quadratic in dxi), the aerodynamic drag of eq. (73) (``|v_b| v_b``) and the
+    joint friction of eq. (74) (``|dq| dq``) -- while ``xi`` contains the
+    unbounded position ``p_b`` whose value the disturbances do not depend on.
+
+    ``include_bias`` appends the constant basis function ``phi_{n_b-1} = 1``, so
+    constant uncertainties (mass or gravity mismatch, a steady wind) are
+    represented exactly rather than through overlapping Gaussians; this is
+    the standard "RBF network with bias" extension, not in the paper.
+
+    Parameters
+    ----------
+    centres : (n_c, len(input_indices))
+        RBF centres ``c_h`` [units of the selected inputs]; ``n_c = 0`` is allowed
+        with ``include_bias``.
+    width : float
+        Common width ``sigma`` > 0 [units of the inputs].  Inputs of different
+        units share it (as in the paper), so scale the centres accordingly.
+    input_indices : sequence of int, optional
+        Components of ``z`` feeding the RBFs (default ``n_state .. 2 n_state - 1``).
+    include_bias : bool
+        Append a constant basis function (default False, as in the paper).
+    n_state : int
+        Dimension of xi (default 12); z has ``2 n_state`` components.
+
+    Notes
+    -----
+    The features are computed as ``exp(c_h.z/sigma^2 - ||c_h||^2/(2 sigma^2) -
+    ||z||^2/(2 sigma^2))`` with one matrix-vector product; the rounding error of the
+    exponent is ``~1e-16 (||z||^2 + ||c||^2) / sigma^2``, negligible here.
+    """
+
+    def __init__(
+        self,
+        *,
+        centres: Array,
+        width: float,
+        input_indices: Sequence[int] | Array | None = None,
+        include_bias: bool = False,
+        n_state: int = N_STATE,
+    ) -> None:
+        if int(n_state) != n_state or n_state < 1:
+            raise AdaptiveConfigError(f"n_state must be a positive integer, got {n_state}")
+        self._n_state = int(n_state)
+        n_z = 2 * self._n_state
+        if input_indices is None:
+            input_indices = range(self._n_state, n_z)
+        idx = np.array(list(input_indices), dtype=np.intp)
+        if idx.ndim != 1 or idx.size < 1:
+            raise AdaptiveConfigError("input_indices must be a non-empty sequence of integers")
+        if np.any(idx < 0) or np.any(idx >= n_z) or np.unique(idx).size != idx.size:
+            raise AdaptiveConfigError(
+                f"input_indices must be distinct integers in [0, {n_z}), got {idx.tolist()}"
+            )
+        d = idx.size
+        C = np.array(centres, dtype=float)
+        if C.size == 0:
+            C = C.reshape(0, d)
+        if C.ndim != 2 or C.shape[1] != d:
+            raise AdaptiveConfigError(
+                f"centres must have shape (n_c, {d}) for {d} inputs, got {C.shape}"
+            )
+        if not np.all(np.isfinite(C)):
+            raise AdaptiveConfigError("centres must be finite")
+        if C.shape[0] == 0 and not include_bias:
+            raise AdaptiveConfigError("no basis functions: give centres or include_bias=True")
+        if not (math.isfinite(width) and width > 0.0):
+            raise AdaptiveConfigError(f"width must be finite and > 0, got {width}")
+        self._idx = idx
+        self._centres = C
+        self._width = float(width)
+        self._include_bias = bool(include_bias)
+        self._n_c = C.shape[0]
+        self._n_b = self._n_c + int(self._include_bias)
+        # A contiguous increasing index set is read through a slice view (no gather).
+        lo = int(idx[0])
+        contiguous = np.array_equal(idx, np.arange(lo, lo + d))
+        self._slice = slice(lo, lo + d) if contiguous else None
+        # exponent = [C/s^2 | -||c||^2/(2 s^2) | -1/(2 s^2)] @ [z_sel; 1; ||z_sel||^2]
+        inv2s2 = 1.0 / (2.0 * self._width**2)
+        self._A = np.empty((self._n_c, d + 2))
+        self._A[:, :d] = C * (2.0 * inv2s2)
+        self._A[:, d] = -inv2s2 * np.einsum("ij,ij->i", C, C)
+        self._A[:, d + 1] = -inv2s2
+        self._aug = np.zeros(d + 2)
+        self._aug[d] = 1.0
+        self._zsel = self._aug[:d]
+        self._phi = np.ones(self._n_b)
+        self._phi_rbf = self._phi[: self._n_c]
+        self._phi_out = _readonly_view(self._phi)
+        self._phi_row_out = self._phi_out.reshape(1, self._n_b)
+
+    @property
+    def n_state(self) -> int:
+        """Dimension of xi (rows of Lambda)."""
+        return self._n_state
+
+    @property
+    def n_basis(self) -> int:
+        """Number of basis functions n_b (centres, plus one with the bias)."""
+        return self._n_b
+
+    @property
+    def n_params(self) -> int:
+        """Number of parameters p = n_state * n_b."""
+        return self._n_state * self._n_b
+
+    @property
+    def input_indices(self) -> Array:
+        """Components of z feeding the RBFs."""
+        return _readonly_view(self._idx)
+
+    @property
+    def centres(self) -> Array:
+        """(n_c, d) centres."""
+        return _readonly_view(self._centres)
+
+    @property
+    def width(self) -> float:
+        """Common RBF width sigma."""
+        return self._width
+
+    @property
+    def include_bias(self) -> bool:
+        """Whether the last basis function is the constant 1."""
+        return self._include_bias
+
+    @property
+    def feature_row_view(self) -> Array:
+        """(1, n_b) read-only view of the buffer :meth:`features` fills (for outer products)."""
+        return self._phi_row_out
+
+    def features(self, z: Array) -> Array:
+        """Basis functions phi(z), eq. (44).
+
+        Parameters
+        ----------
+        z : (2 n_state,) float ndarray, ``[xi, dxi]``.
+
+        Returns
+        -------
+        (n_b,) read-only view ``[lambda_1(z), ..., lambda_{n_c}(z), (1)]``, overwritten by
+        the next call.
+        """
+        if self._n_c:
+            zs = self._zsel
+            if self._slice is not None:
+                zs[:] = z[self._slice]
+            else:
+                np.take(z, self._idx, out=zs)
+            self._aug[-1] = zs.dot(zs)
+            np.dot(self._A, self._aug, out=self._phi_rbf)
+            np.exp(self._phi_rbf, out=self._phi_rbf)
+        return self._phi_out
+
+    def matrix(self, z: Array) -> Array:
+        """Regressor Lambda(z) = kron(I, phi(z)^T), shape (n_state, n_state n_b), eq. (44).
+
+        For tests and analysis; the controller uses :meth:`features`.
+        """
+        return np.kron(np.eye(self._n_state), np.array(self.features(z))[None, :])
+
+    def weights_from_params(self, chi: Array) -> Array:
+        """W (n_state, n_b) with ``W @ phi == Lambda @ chi``: ``chi.reshape(n_state, n_b)``."""
+        return np.asarray(chi).reshape(self._n_state, self._n_b)
+
+
+# --------------------------------------------------------------------- projection
+
+
+def project(chi: Array, chi_dot: Array, rho: float) -> Array:
+    """Projection operator Pr[chi, chi_dot] of eq. (56).
+
+    ``chi_dot`` is returned unchanged if ``||chi|| < rho``, or if ``||chi|| >= rho``
+    and ``chi . chi_dot <= 0`` (pointing inwards or tangent); otherwise its
+    outward radial component is removed,
+    ``chi_dot - (chi . chi_dot / ||chi||^2) chi``.  The paper writes the second
+    case with ``||chi|| = rho``; it is read as ``>=`` because in discrete time
+    and floating point the estimate is never exactly on the sphere, and the
+    ``>`` part can only be reached by a discretisation overshoot.
+
+    Parameters
+    ----------
+    chi : (p,) current estimate.
+    chi_dot : (p,) unprojected update direction.
+    rho : float
+        Radius of the admissible ball ``||chi|| <= rho`` (> 0).
+
+    Returns
+    -------
+    (p,) projected direction (a new array).
+    """
+    chi = np.asarray(chi, dtype=float)
+    chi_dot = np.asarray(chi_dot, dtype=float)
+    chi_sq = float(chi @ chi)
+    inner = float(chi @ chi_dot)
+    if chi_sq < rho * rho or inner <= 0.0:
+        return chi_dot.copy()
+    return chi_dot - (inner / chi_sq) * chi
+
+
+# ------------------------------------------------------------------ adaptive term
+
+
+class AdaptiveTerm:
+    """Estimate delta_hat = Lambda chi_hat with the update law (47)/(56).
+
+    Discretisation: explicit Euler at the control rate,
+
+        chi_hat <- chi_hat + dt * Pr[chi_hat, (1/beta) Lambda(z)^T B^T Q [xi_err; xi_dot_err]],
+
+    followed by a radial clip ``chi_hat <- chi_hat * rho / ||chi_hat||`` when
+    ``||chi_hat|| > rho``.  The clip absorbs the Euler overshoot: a step tangent
+    to the sphere (projection active) still grows the norm by ``O(dt^2)``, and
+    a step from just inside can cross it; in continuous time (56) keeps
+    ``||chi_hat|| <= rho`` and the clip restores exactly that invariant.
+
+    ``update`` returns ``delta_hat = Lambda(z) chi_hat`` evaluated with the
+    regressor at the current ``z`` and the estimate **after** the update
+    (the freshest parameters; the difference from the pre-update value is
+    ``O(dt)``).
+
+    ``B^T Q [e; de] = Q21 e + Q22 de`` with ``Q = [[Q11, Q12], [Q21, Q22]]``
+    (12x12 blocks, ``B = [O I]^T``); ``Q11`` does not enter the law.  With the
+    paper's block-diagonal ``Q`` this is ``Q22 de``, computed as an
+    element-wise product when ``Q22`` is diagonal and ``Q21 = 0``.
+
+    Parameters
+    ----------
+    regressor : RbfRegressor
+    beta : float
+        Adaptation gain divisor beta > 0 (Table III: 5).
+    q : (2 n_state,) or (2 n_state, 2 n_state)
+        ``Q`` as its diagonal or as a full symmetric positive semi-definite matrix
+        (Table III: :data:`PAPER_Q_DIAG`).  Theorem 1 assumes it positive definite
+        and solving (52); the paper's is only semi-definite (see the module notes).
+    rho : float
+        Projection radius rho > 0 of eq. (56); ``math.inf`` disables projection
+        (plain eq. 47).
+    enabled : bool
+        If False, ``update`` returns zeros and does not adapt (the paper's
+        "model-based without adaptive compensation" of Fig. 4-5).
+
+    Notes
+    -----
+    Errors are ``xi_err = xi_r - xi`` and ``xi_dot_err = dxi_r - dxi`` (reference
+    minus measured); wrap the yaw error into (-pi, pi] before calling.
+    ``delta_hat`` has the units of ``ddxi`` (m/s^2, rad/s^2).
+    """
+
+    def __init__(
+        self,
+        *,
+        regressor: RbfRegressor,
+        beta: float,
+        q: Array,
+        rho: float,
+        enabled: bool = True,
+    ) -> None:
+        if not isinstance(regressor, RbfRegressor):
+            raise AdaptiveConfigError("regressor must be an RbfRegressor")
+        if not (math.isfinite(beta) and beta > 0.0):
+            raise AdaptiveConfigError(f"beta must be finite and > 0, got {beta}")
+        if not rho > 0.0:  # also rejects NaN; inf is allowed
+            raise AdaptiveConfigError(f"rho must be > 0 (math.inf disables projection), got {rho}")
+        n = regressor.n_state
+        Q = np.array(q, dtype=float)
+        if Q.shape == (2 * n,):
+            Q = np.diag(Q)
+        if Q.shape != (2 * n, 2 * n):
+            raise AdaptiveConfigError(
+                f"q must have shape ({2 * n},) or ({2 * n}, {2 * n}), got {Q.shape}"
+            )
+        if not np.all(np.isfinite(Q)):
+            raise AdaptiveConfigError("q must be finite")
+        scale = max(1.0, float(np.max(np.abs(Q))))
+        if not np.allclose(Q, Q.T, rtol=0.0, atol=1e-12 * scale):
+            raise AdaptiveConfigError("q must be symmetric")
+        if float(np.min(np.linalg.eigvalsh(Q))) < -1e-12 * scale:
+            raise AdaptiveConfigError("q must be positive semi-definite")
+        self._reg = regressor
+        self._n = n
+        self._nb = regressor.n_basis
+        self._beta = float(beta)
+        self._rho = float(rho)
+        self._rho_sq = self._rho * self._rho
+        self._enabled = bool(enabled)
+        self._Q = Q
+        self._Q21 = Q[n:, :n].copy()
+        self._Q22 = Q[n:, n:].copy()
+        self._diag_fast = not np.any(self._Q21) and np.array_equal(
+            self._Q22, np.diag(np.diag(self._Q22))
+        )
+        self._q22_diag = np.diag(self._Q22).copy()
+        # State and per-step buffers (no allocation in update).
+        self._W = np.zeros((n, self._nb))
+        self._chi = self._W.reshape(-1)  # a view: chi = W.ravel() (row-major)
+        self._chi_sq = 0.0
+        self._g = np.zeros(n)
+        self._g2 = np.zeros(n)
+        self._g_col = self._g.reshape(n, 1)
+        self._phi_row = regressor.feature_row_view  # refreshed by every regressor.features()
+        self._scale = np.zeros(n)
+        self._q22_dt = np.zeros(n)
+        self._cached_dt_s = math.nan
+        self._outer = np.zeros((n, self._nb))
+        self._delta = np.zeros(n)
+        self._delta_out = _readonly_view(self._delta)
+        self._zeros_out = _readonly_view(np.zeros(n))
+        self.last_status = UpdateStatus.DISABLED if not self._enabled else UpdateStatus.UPDATED
+
+    # ---------------------------------------------------------------- properties
+
+    @property
+    def regressor(self) -> RbfRegressor:
+        """The regressor Lambda."""
+        return self._reg
+
+    @property
+    def beta(self) -> float:
+        """Adaptation gain divisor beta."""
+        return self._beta
+
+    @property
+    def rho(self) -> float:
+        """Projection radius rho."""
+        return self._rho
+
+    @property
+    def q(self) -> Array:
+        """Q (2 n_state, 2 n_state), read-only."""
+        return _readonly_view(self._Q)
+
+    @property
+    def enabled(self) -> bool:
+        """Whether update adapts and returns a compensation."""
+        return self._enabled
+
+    @enabled.setter
+    def enabled(self, value: bool) -> None:
+        self._enabled = bool(value)
+
+    @property
+    def chi_hat(self) -> Array:
+        """(p,) parameter estimate, read-only view (``W.ravel()``)."""
+        return _readonly_view(self._chi)
+
+    @property
+    def weights(self) -> Array:
+        """(n_state, n_b) weights W = chi_hat.reshape(n_state, n_b), read-only view."""
+        return _readonly_view(self._W)
+
+    @property
+    def chi_norm(self) -> float:
+        """||chi_hat||."""
+        return math.sqrt(self._chi_sq)
+
+    # ------------------------------------------------------------------ stepping
+
+    def reset(self, chi0: Array | None = None) -> None:
+        """Set chi_hat to zero, or to ``chi0`` (p,) (which must satisfy ||chi0|| <= rho)."""
+        if chi0 is None:
+            self._W[:] = 0.0
+        else:
+            c = np.array(chi0, dtype=float)
+            if c.shape != self._chi.shape or not np.all(np.isfinite(c)):
+                raise AdaptiveConfigError(f"chi0 must be finite with shape {self._chi.shape}")
+            if float(c @ c) > self._rho_sq * (1.0 + 1e-12):
+                raise AdaptiveConfigError(
+                    f"||chi0|| = {math.sqrt(c @ c)} exceeds rho = {self._rho}"
+                )
+            self._chi[:] = c
+        self._chi_sq = float(self._chi @ self._chi)
+        self._delta[:] = 0.0
+
+    def delta_hat(self, z: Array) -> Array:
+        """delta_hat = Lambda(z) chi_hat (n_state,), eq. (46), without adapting (a new array).
+
+        Zero when disabled.
+        """
+        if not self._enabled:
+            return np.zeros(self._n)
+        return self._W @ self._reg.features(z)
+
+    def update(self, *, z: Array, xi_err: Array, xi_dot_err: Array, dt_s: float) -> Array:
+        """One Euler step of eq. (47)/(56); return delta_hat at the new estimate.
+
+        Parameters
+        ----------
+        z : (2 n_state,) float ndarray
+            ``[xi, dxi]`` measured [m, rad, m/s, rad/s], the regressor input.
+        xi_err : (n_state,) float ndarray
+            ``xi_r - xi`` [m, rad].
+        xi_dot_err : (n_state,) float ndarray
+            ``dxi_r - dxi`` [m/s, rad/s].
+        dt_s : float
+            Control period [s], > 0.
+
+        Returns
+        -------
+        (n_state,) read-only view of ``delta_hat = Lambda(z) chi_hat`` [m/s^2, rad/s^2],
+        overwritten by the next call; zeros when disabled.  :attr:`last_status`
+        tells what happened.  Never raises: on invalid input the step is
+        skipped and the last estimate returned.
+        """
+        if not self._enabled:
+            self.last_status = UpdateStatus.DISABLED
+            return self._zeros_out
+        try:
+            if not (dt_s > 0.0 and math.isfinite(dt_s)):
+                self.last_status = UpdateStatus.INVALID_INPUT
+                return self._delta_out
+            # One finiteness test for all inputs (x.x overflows only for garbage > 1e154).
+            if not math.isfinite(z.dot(z) + xi_err.dot(xi_err) + xi_dot_err.dot(xi_dot_err)):
+                self.last_status = UpdateStatus.INVALID_INPUT
+                return self._delta_out
+            phi = self._reg.features(z)
+            if dt_s != self._cached_dt_s:
+                k = dt_s / self._beta
+                self._scale.fill(k)
+                np.multiply(self._q22_diag, k, out=self._q22_dt)
+                self._cached_dt_s = dt_s
+            # gs = (dt / beta) B^T Q [e; de] = (dt / beta) (Q21 e + Q22 de)
+            gs = self._g
+            if self._diag_fast:
+                np.multiply(self._q22_dt, xi_dot_err, out=gs)
+            else:
+                np.dot(self._Q21, xi_err, out=gs)
+                np.dot(self._Q22, xi_dot_err, out=self._g2)
+                np.add(gs, self._g2, out=gs)
+                np.multiply(gs, self._scale, out=gs)
+            # The unprojected step dt * y, y = (1/beta) Lambda^T g, is vec(outer(gs, phi)),
+            # and dt * chi . y = gs . (W phi): the projection test needs no p-vector.
+            status = UpdateStatus.UPDATED
+            W = self._W
+            if self._chi_sq >= self._rho_sq:
+                np.dot(W, phi, out=self._delta)
+                inner_dt = gs.dot(self._delta)
+                if inner_dt > 0.0:
+                    # chi += dt (y - (chi . y / ||chi||^2) chi)
+                    W *= 1.0 - inner_dt / self._chi_sq
+                    status = UpdateStatus.PROJECTED
+            np.dot(self._g_col, self._phi_row, out=self._outer)
+            np.add(W, self._outer, out=W)
+            chi_sq = self._chi.dot(self._chi)
+            if chi_sq > self._rho_sq:
+                W *= self._rho / math.sqrt(chi_sq)
+                chi_sq = self._chi.dot(self._chi)
+                status = UpdateStatus.PROJECTED
+            self._chi_sq = float(chi_sq)
+            np.dot(W, phi, out=self._delta)
+            self.last_status = status
+        except (ValueError, TypeError, IndexError, AttributeError):
+            self.last_status = UpdateStatus.INVALID_INPUT
+        return self._delta_out

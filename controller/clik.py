@@ -1,0 +1,150 @@
+"""Top layer: second-order closed-loop inverse kinematics (paper Sec. 3.1, eq. 16-19).
+
+The CLIK closes the loop on the *measured* end-effector pose (the error e and
+v_e come from the measured xi, dxi): this outer loop is what keeps the
+end-effector accurate even when the inner loop is not (paper Sec. 6 and eq. 70).
+It outputs the reference acceleration of the controlled variables
+zeta = [p_b, psi, q] and integrates it into zeta_r, dzeta_r for the bottom layer.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from controller.coordinates import SIGMA_IDX, ZETA_IDX, quat_wxyz_from_rotation
+
+
+@dataclass(frozen=True)
+class ClikGains:
+    """Gains of eq. (16)-(19) (Table III for the model-based law, Table IV for the PID).
+
+    Attributes
+    ----------
+    K_p : (6,) diagonal of K_p = diag(K_p,P, K_p,O) [1/s^2].
+    K_v : (6,) diagonal of K_v = diag(K_v,P, k_v,O I3) [1/s].
+    k_N : null-space damping of eq. (19) [1/s].
+    damping : lambda of the optional damped least-squares inverse
+        J^T (J J^T + lambda^2 I)^-1; 0 (default) is the paper's right pseudo-inverse.
+    """
+
+    K_p: np.ndarray
+    K_v: np.ndarray
+    k_N: float
+    damping: float = 0.0
+
+
+def orientation_error(R_e: np.ndarray, R_d: np.ndarray) -> np.ndarray:
+    """e_O of eq. (18): vector part of the unit quaternion of R_d R_e^T, scalar part >= 0.
+
+    The paper writes R_e R_d^T; that orientation error has the opposite sign
+    and with +K_p,O e_O in eq. (16) would push away from the target. R_d R_e^T
+    is the definition of its ref. [33] (Siciliano et al.), used here.
+    """
+    q = quat_wxyz_from_rotation(R_d @ R_e.T)  # w >= 0 by construction
+    return q[1:4]
+
+
+def pose_error(p_e: np.ndarray, R_e: np.ndarray, p_d: np.ndarray, R_d: np.ndarray) -> np.ndarray:
+    """e = [p_e,d - p_e, e_O] (6,) of eq. (18) [m, -]."""
+    return np.concatenate((p_d - p_e, orientation_error(R_e, R_d)))
+
+
+def right_pseudo_inverse(J: np.ndarray, damping: float = 0.0) -> np.ndarray:
+    """J^dagger = J^T (J J^T + damping^2 I)^-1 (eq. 16; damping 0 gives the exact right inverse)."""
+    A = J @ J.T
+    if damping > 0.0:
+        A = A + damping * damping * np.eye(A.shape[0])
+    return np.linalg.solve(A, J).T
+
+
+def null_space_projector(J: np.ndarray, J_pinv: np.ndarray) -> np.ndarray:
+    """N(J) = I - J^dagger J (eq. 19)."""
+    return np.eye(J.shape[1]) - J_pinv @ J
+
+
+def null_space_projector_dot(*, J: np.ndarray, J_dot: np.ndarray, J_pinv: np.ndarray) -> np.ndarray:
+    """dN/dt = -(dJ^dagger J + J^dagger dJ) for J^dagger = J^T (J J^T)^-1 (eq. 19, App. A).
+
+    d(J^dagger)/dt = dJ^T A^-1 - J^T A^-1 (dJ J^T + J dJ^T) A^-1 with A = J J^T.
+    """
+    A_inv = np.linalg.inv(J @ J.T)
+    J_pinv_dot = J_dot.T @ A_inv - J_pinv @ (J_dot @ J.T + J @ J_dot.T) @ A_inv
+    return -(J_pinv_dot @ J + J_pinv @ J_dot)
+
+
+class Clik:
+    """Second-order CLIK with null-space damping, eq. (19), and its reference integrator.
+
+    Use: ``reset(zeta0)``, then at each control step ``update(...)`` which returns
+    zeta_r, dzeta_r, ddzeta_r (10,) each. The references are integrated with the
+    exact double-integrator step of the zero-order-held acceleration.
+    """
+
+    def __init__(self, gains: ClikGains) -> None:
+        self.gains = gains
+        self.zeta_r = np.zeros(10)
+        self.zeta_r_dot = np.zeros(10)
+        self.zeta_r_ddot = np.zeros(10)
+        self.e = np.zeros(6)
+
+    def reset(self, zeta0: np.ndarray) -> None:
+        """Start the reference at the measured zeta0 (10,) at rest."""
+        self.zeta_r = np.array(zeta0, dtype=float)
+        self.zeta_r_dot = np.zeros(10)
+        self.zeta_r_ddot = np.zeros(10)
+
+    def acceleration(
+        self,
+        *,
+        terms,
+        xi_dot: np.ndarray,
+        sigma_ddot: np.ndarray,
+        ref,
+    ) -> np.ndarray:
+        """ddzeta_r (10,) of eq. (19) at the measured state.
+
+        Parameters
+        ----------
+        terms : `controller.model.ModelTerms` at the measured (xi, dxi).
+        xi_dot : (12,) measured rates.
+        sigma_ddot : (2,) roll/pitch acceleration used for J_sigma ddsigma_b (the
+            attitude loop's reference acceleration: the measured one would need
+            a second numerical derivative of noisy angles).
+        ref : end-effector reference (``p_W_m, R_WE, v_W_m_s, omega_W_rad_s,
+            a_W_m_s2, alpha_W_rad_s2``).
+        """
+        g = self.gains
+        J = terms.J
+        J_z, J_s = J[:, ZETA_IDX], J[:, SIGMA_IDX]
+        Jd = terms.J_dot
+        zeta_dot = xi_dot[ZETA_IDX]
+        self.e = pose_error(terms.p_e, terms.R_e, ref.p_W_m, ref.R_WE)
+        v_d = np.concatenate((ref.v_W_m_s, ref.omega_W_rad_s))
+        a_d = np.concatenate((ref.a_W_m_s2, ref.alpha_W_rad_s2))
+        J_pinv = right_pseudo_inverse(J_z, g.damping)
+        task = a_d + g.K_v * (v_d - terms.v_e) + g.K_p * self.e
+        drift = Jd @ xi_dot + J_s @ sigma_ddot  # dJ_zeta dzeta + dJ_sigma dsigma + J_sigma ddsigma
+        N = null_space_projector(J_z, J_pinv)
+        N_dot = null_space_projector_dot(J=J_z, J_dot=Jd[:, ZETA_IDX], J_pinv=J_pinv)
+        return J_pinv @ (task - drift) - N @ (g.k_N * zeta_dot + N_dot @ zeta_dot)
+
+    def update(self, *, terms, xi_dot, sigma_ddot, ref, dt_s: float):
+        """Compute ddzeta_r, integrate the references over ``dt_s``; returns (zeta_r, dzeta_r, ddzeta_r).
+
+        The returned zeta_r, dzeta_r are those at the start of the step (they
+        pair with the measured state); the integration prepares the next step.
+        """
+        a = self.acceleration(terms=terms, xi_dot=xi_dot, sigma_ddot=sigma_ddot, ref=ref)
+        zeta_r, zeta_r_dot = self.zeta_r, self.zeta_r_dot
+        self.zeta_r_ddot = a
+        self.zeta_r = zeta_r + dt_s * zeta_r_dot + 0.5 * dt_s * dt_s * a
+        self.zeta_r_dot = zeta_r_dot + dt_s * a
+        return zeta_r, zeta_r_dot, a
+
+
+def wrap_angle(a: float) -> float:
+    """Wrap an angle difference into (-pi, pi]."""
+    return a - 2.0 * math.pi * math.floor((a + math.pi) / (2.0 * math.pi))

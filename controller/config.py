@@ -1,0 +1,178 @@
+"""Typed controller configuration loaded from ``controller/gains.toml`` (Tables III-IV)."""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from controller.clik import ClikGains
+
+DEFAULT_PATH = Path(__file__).with_name("gains.toml")
+
+
+class GainsError(ValueError):
+    """A gains file is missing a value or holds an invalid one."""
+
+
+def _diag(raw: dict, key: str, n: int, *, allow_zero: bool = False) -> np.ndarray:
+    a = np.asarray(raw[key], dtype=float)
+    if (
+        a.shape != (n,)
+        or not np.all(np.isfinite(a))
+        or np.any(a < 0)
+        or (not allow_zero and np.any(a == 0))
+    ):
+        raise GainsError(
+            f"{key} must be {n} finite {'non-negative' if allow_zero else 'positive'} numbers, got {raw[key]!r}"
+        )
+    return a
+
+
+def _scalar(raw: dict, key: str, *, allow_zero: bool = False) -> float:
+    v = float(raw[key])
+    if not np.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
+        raise GainsError(
+            f"{key} must be a {'non-negative' if allow_zero else 'positive'} number, got {raw[key]!r}"
+        )
+    return v
+
+
+def _clik(raw: dict) -> ClikGains:
+    return ClikGains(
+        K_p=_diag(raw, "K_p", 6),
+        K_v=_diag(raw, "K_v", 6),
+        k_N=_scalar(raw, "k_N"),
+        damping=_scalar(raw, "damping", allow_zero=True),
+    )
+
+
+@dataclass(frozen=True)
+class ModelBasedGains:
+    """Table III inner/outer-loop gains (eq. 23-25, 31-32) and the Remark 3.2 guards."""
+
+    K_pP: np.ndarray
+    K_pV: np.ndarray
+    K_qP: np.ndarray
+    K_qV: np.ndarray
+    K_phiP: np.ndarray  # [k_psi,P, k_theta,P, k_phi,P]
+    K_phiV: np.ndarray
+    compensate_coriolis: bool
+    min_thrust_fraction: float
+    max_tilt_rad: float
+    differentiator_window: int
+    differentiator_order: int
+    clik: ClikGains
+
+
+@dataclass(frozen=True)
+class AdaptiveGains:
+    """Eq. (47)/(56) and the RBF network of eq. (44)."""
+
+    beta: float
+    Q_velocity: np.ndarray  # (12,) diagonal of the velocity block of Q
+    input_indices: np.ndarray
+    grid_min: np.ndarray
+    grid_max: np.ndarray
+    grid_count: np.ndarray
+    width: float
+    include_bias: bool
+    rho: float
+
+
+@dataclass(frozen=True)
+class PidGains:
+    """Table IV: eq. (37)-(40) and the PID's CLIK."""
+
+    K_pP: np.ndarray
+    K_pD: np.ndarray
+    K_pI: np.ndarray
+    K_phiP_PI: np.ndarray
+    K_phiI_PI: np.ndarray
+    K_phiP_PID: np.ndarray
+    K_phiD_PID: np.ndarray
+    K_phiI_PID: np.ndarray
+    K_qP: np.ndarray
+    K_qD: np.ndarray
+    K_qI: np.ndarray
+    clik: ClikGains
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Everything a law needs besides the robot model."""
+
+    velocity_filter_tau_s: float
+    control_rate_hz: float
+    model_based: ModelBasedGains
+    adaptive: AdaptiveGains
+    pid: PidGains
+
+    @property
+    def dt_s(self) -> float:
+        """Control period [s]."""
+        return 1.0 / self.control_rate_hz
+
+    @classmethod
+    def load(cls, path: str | Path = DEFAULT_PATH) -> ControllerConfig:
+        """Read and validate a gains TOML file (see ``controller/gains.toml``)."""
+        try:
+            with open(path, "rb") as f:
+                raw = tomllib.load(f)
+            mb, ad, pid = raw["model_based"], raw["adaptive"], raw["pid"]
+            meas = raw["measurement"]
+            model_based = ModelBasedGains(
+                K_pP=_diag(mb, "K_pP", 3),
+                K_pV=_diag(mb, "K_pV", 3),
+                K_qP=_diag(mb, "K_qP", 6),
+                K_qV=_diag(mb, "K_qV", 6),
+                K_phiP=np.array([_scalar(mb, k) for k in ("k_psiP", "k_thetaP", "k_phiP")]),
+                K_phiV=np.array([_scalar(mb, k) for k in ("k_psiV", "k_thetaV", "k_phiV")]),
+                compensate_coriolis=bool(mb["compensate_coriolis"]),
+                min_thrust_fraction=_scalar(mb, "min_thrust_fraction"),
+                max_tilt_rad=_scalar(mb, "max_tilt_rad"),
+                differentiator_window=int(mb["reference_differentiator_window"]),
+                differentiator_order=int(mb["reference_differentiator_order"]),
+                clik=_clik(mb["clik"]),
+            )
+            if not model_based.max_tilt_rad < np.pi / 2:
+                raise GainsError("max_tilt_rad must be below pi/2 (Remark 3.2)")
+            adaptive = AdaptiveGains(
+                beta=_scalar(ad, "beta"),
+                Q_velocity=_diag(ad, "Q_velocity", 12, allow_zero=True),
+                input_indices=np.asarray(ad["input_indices"], dtype=int),
+                grid_min=np.asarray(ad["grid_min"], dtype=float),
+                grid_max=np.asarray(ad["grid_max"], dtype=float),
+                grid_count=np.asarray(ad["grid_count"], dtype=int),
+                width=_scalar(ad, "width"),
+                include_bias=bool(ad["include_bias"]),
+                rho=_scalar(ad, "rho"),
+            )
+            pid_gains = PidGains(
+                **{
+                    k: _diag(pid, k, 3)
+                    for k in (
+                        "K_pP",
+                        "K_pD",
+                        "K_pI",
+                        "K_phiP_PI",
+                        "K_phiI_PI",
+                        "K_phiP_PID",
+                        "K_phiD_PID",
+                        "K_phiI_PID",
+                    )
+                },
+                **{k: _diag(pid, k, 6) for k in ("K_qP", "K_qD", "K_qI")},
+                clik=_clik(pid["clik"]),
+            )
+            return cls(
+                velocity_filter_tau_s=_scalar(meas, "velocity_filter_tau_s"),
+                control_rate_hz=_scalar(meas, "control_rate_hz"),
+                model_based=model_based,
+                adaptive=adaptive,
+                pid=pid_gains,
+            )
+        except (KeyError, TypeError) as exc:
+            raise GainsError(f"{path}: missing or malformed value: {exc}") from exc

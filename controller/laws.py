@@ -1,0 +1,358 @@
+"""The paper's control laws: CLIK on top, model-based (adaptive) or PID at the bottom.
+
+Pure code (no sockets, clocks or files). Each law follows PX4's
+PositionControl pattern: configure once, then every control step
+``set_state`` -> ``set_reference`` -> ``update(dt_s)`` (returns a `Status`,
+never raises) -> read ``output``.
+
+* `ModelBasedLaw` — eq. (22)-(36) with the adaptive term r = M(xi) delta_hat
+  (eq. 43-47, 56), or without it (``adaptive=False``: the paper's
+  "model-based without compensation").
+* `PidLaw` — eq. (37)-(40) with the same CLIK (Table IV gains).
+
+Both turn the bottom layer's thrust f_z and body torques mu_b into rotor forces
+by eq. (35) and clip them to [0, f_max] (the plant cannot do otherwise); the
+output says when that happened.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from controller.adaptive import AdaptiveTerm, RbfRegressor, grid_centres
+from controller.allocation import Allocation
+from controller.clik import Clik, wrap_angle
+from controller.config import ControllerConfig
+from controller.coordinates import euler_rate_matrix, rotation_from_ypr
+from controller.filters import TaylorDifferentiator
+from controller.model import RobotModel
+
+
+class Status(enum.IntEnum):
+    """Outcome of one control step (0 is success)."""
+
+    OK = 0
+    NONFINITE_INPUT = 1  # state or reference not finite: outputs held from the last good step
+    THRUST_TOO_LOW = 2  # Remark 3.2: ||u_f|| (or u_f,z) below the guard; thrust floored
+    TILT_LIMITED = 3  # Remark 3.2: roll/pitch reference clamped inside (-pi/2, pi/2)
+    NO_STATE = 4  # update() before set_state()/set_reference()
+
+
+@dataclass
+class LawOutput:
+    """What a law produces each step (and what is logged)."""
+
+    rotor_forces_n: np.ndarray = field(default_factory=lambda: np.zeros(8))
+    joint_torques_nm: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    thrust_n: float = 0.0
+    mu_B_nm: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    xi_r: np.ndarray = field(default_factory=lambda: np.zeros(12))  # [zeta_r with sigma_r inserted]
+    xi_r_dot: np.ndarray = field(default_factory=lambda: np.zeros(12))
+    alpha: np.ndarray = field(default_factory=lambda: np.zeros(12))  # eq. (22) auxiliary input
+    u_f_W_n: np.ndarray = field(
+        default_factory=lambda: np.zeros(3)
+    )  # commanded force, eq. (26)/(37)
+    ee_error: np.ndarray = field(default_factory=lambda: np.zeros(6))  # e of eq. (18)
+    delta_hat_norm: float = 0.0
+    chi_hat_norm: float = 0.0
+    saturated: bool = False  # some rotor force was clipped to [0, f_max]
+    status: Status = Status.NO_STATE
+
+
+def thrust_and_attitude_reference(u_f: np.ndarray, psi_r: float) -> tuple[float, float, float]:
+    """f_z, theta_r, phi_r from the desired force u_f (3,) and yaw reference, eq. (28)-(30).
+
+    Inverts eq. (27) exactly when u_f,z > 0.
+    """
+    norm = math.sqrt(float(u_f @ u_f))
+    c, s = math.cos(psi_r), math.sin(psi_r)
+    theta = math.atan((u_f[0] * c + u_f[1] * s) / u_f[2])
+    phi = math.asin(max(-1.0, min(1.0, (u_f[0] * s - u_f[1] * c) / norm)))
+    return norm, theta, phi
+
+
+def force_from_thrust_and_attitude(f_z: float, psi: float, theta: float, phi: float) -> np.ndarray:
+    """u_f = R_b(phi_b) [0, 0, f_z], eq. (27)."""
+    return rotation_from_ypr(np.array([psi, theta, phi]))[:, 2] * f_z
+
+
+def body_torque_from_u_mu(ypr: np.ndarray, u_mu: np.ndarray) -> np.ndarray:
+    """mu_b^b = R_b^T T^-T u_mu, eq. (34)."""
+    return rotation_from_ypr(ypr).T @ np.linalg.solve(euler_rate_matrix(ypr).T, u_mu)
+
+
+class _HierarchicalLaw:
+    """Shared shell of both laws: state, reference, CLIK, guards, allocation, output."""
+
+    def __init__(
+        self, *, robot: RobotModel, config: ControllerConfig, clik_gains, with_coriolis: bool
+    ) -> None:
+        self.robot = robot
+        self.config = config
+        self.allocation = Allocation(robot.desc)
+        self.clik = Clik(clik_gains)
+        self.with_coriolis = with_coriolis
+        self.weight_n = robot.total_mass_kg * 9.81
+        self.output = LawOutput()
+        self._xi: np.ndarray | None = None
+        self._xi_dot: np.ndarray | None = None
+        self._ref = None
+        self._sigma_r_ddot = np.zeros(2)
+        self._started = False
+
+    # ------------------------------------------------------------------ inputs
+    def set_state(self, xi: np.ndarray, xi_dot: np.ndarray) -> None:
+        """Measured configuration xi (12,) and its filtered rates (12,)."""
+        self._xi, self._xi_dot = xi, xi_dot
+
+    def set_reference(self, ref) -> None:
+        """End-effector reference (a `mission.trajectory.EndEffectorReference`)."""
+        self._ref = ref
+
+    def reset(self, xi0: np.ndarray) -> None:
+        """Start at rest in xi0: references at the measured pose, integrators settled at hover."""
+        self.clik.reset(xi0[[0, 1, 2, 3, 6, 7, 8, 9, 10, 11]])
+        self._sigma_r_ddot = np.zeros(2)
+        self._reset_bottom(xi0)
+        self._started = True
+
+    def _reset_bottom(self, xi0: np.ndarray) -> None:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def _bottom(self, terms, zeta_r, zeta_r_dot, zeta_r_ddot, dt_s):  # pragma: no cover
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------ step
+    def update(self, dt_s: float) -> Status:
+        """One control step; the result is in ``self.output``."""
+        xi, xi_dot, ref = self._xi, self._xi_dot, self._ref
+        if xi is None or ref is None:
+            self.output.status = Status.NO_STATE
+            return Status.NO_STATE
+        if not (
+            np.isfinite(xi @ xi)
+            and np.isfinite(xi_dot @ xi_dot)
+            and np.isfinite(ref.p_W_m @ ref.p_W_m)
+        ):
+            self.output.status = Status.NONFINITE_INPUT
+            return Status.NONFINITE_INPUT
+        if not self._started:
+            self.reset(xi)
+        terms = self.robot.terms(xi, xi_dot, with_coriolis=self.with_coriolis)
+        zeta_r, zeta_r_dot, zeta_r_ddot = self.clik.update(
+            terms=terms, xi_dot=xi_dot, sigma_ddot=np.zeros(2), ref=ref, dt_s=dt_s
+        )
+        out = self.output
+        out.ee_error = self.clik.e
+        status, f_z, mu_B, tau = self._bottom(terms, zeta_r, zeta_r_dot, zeta_r_ddot, dt_s)
+        f = self.allocation.forces_from_wrench(f_z, mu_B)
+        f_clipped = np.clip(f, 0.0, self.allocation.max_force_n)
+        out.saturated = bool(np.any(f_clipped != f))
+        out.rotor_forces_n = f_clipped
+        out.joint_torques_nm = tau
+        out.thrust_n = f_z
+        out.mu_B_nm = mu_B
+        out.status = status
+        return status
+
+    # ------------------------------------------------------------------ shared pieces
+    def _attitude_reference(
+        self, u_f: np.ndarray, psi_r: float
+    ) -> tuple[Status, float, float, float]:
+        """Eq. (28)-(30) with the guards of Remark 3.2 (thrust floor, tilt clamp)."""
+        g = self.config.model_based
+        status = Status.OK
+        f_min = g.min_thrust_fraction * self.weight_n
+        if u_f[2] < f_min:  # thrust would vanish or point down: floor it, keep the direction sane
+            u_f = np.array([u_f[0], u_f[1], f_min])
+            status = Status.THRUST_TOO_LOW
+        f_z, theta_r, phi_r = thrust_and_attitude_reference(u_f, psi_r)
+        lim = g.max_tilt_rad
+        if abs(theta_r) > lim or abs(phi_r) > lim:
+            theta_r, phi_r = max(-lim, min(lim, theta_r)), max(-lim, min(lim, phi_r))
+            status = Status.TILT_LIMITED
+        return status, f_z, theta_r, phi_r
+
+
+class ModelBasedLaw(_HierarchicalLaw):
+    """Model-based inner/outer loop (eq. 22-36), optionally with the adaptive term.
+
+    Parameters
+    ----------
+    robot : the Pinocchio model in xi coordinates.
+    config : Tables III-IV and the open choices.
+    adaptive : add r = M(xi) delta_hat (eq. 43-47, 56). The estimate used at step
+        k is the one updated at step k-1 (the update needs this step's roll/pitch
+        references, which need r).
+    """
+
+    def __init__(
+        self, *, robot: RobotModel, config: ControllerConfig, adaptive: bool = True
+    ) -> None:
+        g = config.model_based
+        super().__init__(
+            robot=robot, config=config, clik_gains=g.clik, with_coriolis=g.compensate_coriolis
+        )
+        self.K_P = np.concatenate((g.K_pP, g.K_phiP, g.K_qP))  # blkdiag(K_p,P, K_phi,P, K_q,P)
+        self.K_V = np.concatenate((g.K_pV, g.K_phiV, g.K_qV))
+        self.sigma_r_filter = TaylorDifferentiator(
+            n=2, dt_s=config.dt_s, order=g.differentiator_order, window=g.differentiator_window
+        )
+        a = config.adaptive
+        regressor = RbfRegressor(
+            centres=grid_centres(
+                ranges=np.column_stack((a.grid_min, a.grid_max)), counts=a.grid_count
+            ),
+            width=a.width,
+            input_indices=a.input_indices,
+            include_bias=a.include_bias,
+        )
+        self.adaptive = AdaptiveTerm(
+            regressor=regressor,
+            beta=a.beta,
+            q=np.concatenate((np.zeros(12), a.Q_velocity)),
+            rho=a.rho,
+            enabled=adaptive,
+        )
+        self._delta_hat = np.zeros(12)
+        self._z = np.zeros(24)
+
+    def _reset_bottom(self, xi0: np.ndarray) -> None:
+        self.sigma_r_filter.reset(xi0[4:6])
+        self.adaptive.reset()
+        self._delta_hat = np.zeros(12)
+
+    def _bottom(self, terms, zeta_r, zeta_r_dot, zeta_r_ddot, dt_s):
+        xi, xi_dot = self._xi, self._xi_dot
+        M = terms.M
+        out = self.output
+        # Auxiliary inputs eq. (23)-(25): p, psi, q (indices of zeta in xi).
+        xi_r = np.empty(12)
+        xi_r_dot = np.empty(12)
+        xi_r[[0, 1, 2, 3, 6, 7, 8, 9, 10, 11]] = zeta_r
+        xi_r_dot[[0, 1, 2, 3, 6, 7, 8, 9, 10, 11]] = zeta_r_dot
+        err = xi_r - xi
+        err[3] = wrap_angle(err[3])
+        alpha = np.empty(12)
+        alpha[[0, 1, 2, 3, 6, 7, 8, 9, 10, 11]] = zeta_r_ddot
+        r = M @ self._delta_hat if self.adaptive.enabled else np.zeros(12)
+        # Position controller eq. (26) with M_bar: only the psi column of M_pphi.
+        idx_zeta = [0, 1, 2, 3, 6, 7, 8, 9, 10, 11]
+        alpha[idx_zeta] += (
+            self.K_V[idx_zeta] * (xi_r_dot[idx_zeta] - xi_dot[idx_zeta])
+            + self.K_P[idx_zeta] * err[idx_zeta]
+        )
+        u_f = (
+            M[0:3, 0:4] @ alpha[0:4]
+            + M[0:3, 6:12] @ alpha[6:12]
+            + terms.c[0:3]
+            + terms.g[0:3]
+            + r[0:3]
+        )
+        status, f_z, theta_r, phi_r = self._attitude_reference(u_f, float(zeta_r[3]))
+        # Attitude controller eq. (31)-(32) with Taylor-differentiated references [36].
+        est = self.sigma_r_filter.update(np.array([theta_r, phi_r]))
+        sigma_r_dot, sigma_r_ddot = est[1].copy(), est[2].copy()
+        self._sigma_r_ddot = sigma_r_ddot
+        xi_r[4:6] = (theta_r, phi_r)
+        xi_r_dot[4:6] = sigma_r_dot
+        err[4:6] = xi_r[4:6] - xi[4:6]
+        alpha[4:6] = (
+            sigma_r_ddot + self.K_V[4:6] * (sigma_r_dot - xi_dot[4:6]) + self.K_P[4:6] * err[4:6]
+        )
+        # eq. (33) and (36): the lower rows of M alpha + C dxi + g + r (full M there).
+        u_rest = M[3:12] @ alpha + terms.c[3:12] + terms.g[3:12] + r[3:12]
+        mu_B = body_torque_from_u_mu(xi[3:6], u_rest[0:3])  # eq. (34)
+        tau = u_rest[3:9]
+        # Adaptive update eq. (47)/(56) with this step's errors; used next step.
+        if self.adaptive.enabled:
+            z = self._z
+            z[:12], z[12:] = xi, xi_dot
+            self._delta_hat = np.array(
+                self.adaptive.update(z=z, xi_err=err, xi_dot_err=xi_r_dot - xi_dot, dt_s=dt_s)
+            )
+            out.chi_hat_norm = self.adaptive.chi_norm
+        out.delta_hat_norm = float(np.linalg.norm(self._delta_hat))
+        out.xi_r, out.xi_r_dot, out.alpha, out.u_f_W_n = xi_r, xi_r_dot, alpha, u_f
+        return status, f_z, mu_B, tau
+
+
+class PidLaw(_HierarchicalLaw):
+    """PID baseline, eq. (37)-(40), under the CLIK with Table IV gains.
+
+    The integrators start settled at the initial hover (bumpless start: the
+    z-position integral holds the weight, the attitude-rate integral the arm's
+    gravity moment, the joint integrals its gravity torques), as if the vehicle
+    had been hovering before t = 0 — the model-based laws get the same from g(xi).
+    The Euler-angle acceleration of the D term of eq. (39) is the first-order
+    filtered derivative of the measured Euler rates.
+    """
+
+    def __init__(self, *, robot: RobotModel, config: ControllerConfig) -> None:
+        super().__init__(
+            robot=robot, config=config, clik_gains=config.pid.clik, with_coriolis=False
+        )
+        from controller.filters import FirstOrderDifferentiator
+
+        self.gains = config.pid
+        self.rate_derivative = FirstOrderDifferentiator(n=3, tau_s=config.velocity_filter_tau_s)
+        self._int_p = np.zeros(3)
+        self._int_phi = np.zeros(3)
+        self._int_rate = np.zeros(3)
+        self._int_q = np.zeros(6)
+
+    def _reset_bottom(self, xi0: np.ndarray) -> None:
+        g = self.gains
+        gravity = self.robot.gravity(xi0)
+        self._int_p = gravity[0:3] / g.K_pI
+        self._int_phi = np.zeros(3)
+        self._int_rate = gravity[3:6] / g.K_phiI_PID
+        self._int_q = gravity[6:12] / g.K_qI
+        self.rate_derivative.reset(np.zeros(3))
+
+    def _bottom(self, terms, zeta_r, zeta_r_dot, zeta_r_ddot, dt_s):
+        g = self.gains
+        xi, xi_dot = self._xi, self._xi_dot
+        e_p = zeta_r[0:3] - xi[0:3]
+        self._int_p += dt_s * e_p
+        u_f = (
+            g.K_pP * e_p + g.K_pD * (zeta_r_dot[0:3] - xi_dot[0:3]) + g.K_pI * self._int_p
+        )  # eq. (37)
+        status, f_z, theta_r, phi_r = self._attitude_reference(u_f, float(zeta_r[3]))
+        phi_r_vec = np.array([zeta_r[3], theta_r, phi_r])
+        e_phi = phi_r_vec - xi[3:6]
+        e_phi[0] = wrap_angle(e_phi[0])
+        self._int_phi += dt_s * e_phi
+        rate_r = g.K_phiP_PI * e_phi + g.K_phiI_PI * self._int_phi  # eq. (38)
+        e_rate = rate_r - xi_dot[3:6]
+        self._int_rate += dt_s * e_rate
+        phi_ddot = self.rate_derivative.update(xi_dot[3:6], dt_s)
+        u_mu = (
+            g.K_phiP_PID * e_rate - g.K_phiD_PID * phi_ddot + g.K_phiI_PID * self._int_rate
+        )  # eq. (39)
+        mu_B = body_torque_from_u_mu(xi[3:6], u_mu)
+        e_q = zeta_r[4:10] - xi[6:12]
+        self._int_q += dt_s * e_q
+        tau = (
+            g.K_qP * e_q + g.K_qD * (zeta_r_dot[4:10] - xi_dot[6:12]) + g.K_qI * self._int_q
+        )  # eq. (40)
+        out = self.output
+        out.xi_r = np.concatenate((zeta_r[0:4], [theta_r, phi_r], zeta_r[4:10]))
+        out.xi_r_dot = np.concatenate((zeta_r_dot[0:4], [0.0, 0.0], zeta_r_dot[4:10]))
+        out.u_f_W_n = u_f
+        return status, f_z, mu_B, tau
+
+
+def make_law(name: str, *, robot: RobotModel, config: ControllerConfig):
+    """``adaptive`` | ``model_based`` | ``pid`` -> a configured law."""
+    if name == "adaptive":
+        return ModelBasedLaw(robot=robot, config=config, adaptive=True)
+    if name == "model_based":
+        return ModelBasedLaw(robot=robot, config=config, adaptive=False)
+    if name == "pid":
+        return PidLaw(robot=robot, config=config)
+    raise ValueError(f"unknown law {name!r}: choose adaptive, model_based or pid")

@@ -1,0 +1,126 @@
+"""The plant core: MuJoCo stepping at 1 kHz with the paper's disturbances and noise.
+
+Pure simulation (no sockets, clocks or files): the in-process runner and the
+plant process shell both drive this class. Controls are held (zero-order hold)
+between `set_controls` calls; every `step` applies the aerodynamic wrench -d of
+eq. (73) at the vehicle CoM and the joint friction of eq. (74), both evaluated
+from the state at the start of the step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from controller.coordinates import (
+    rotation_from_quat_wxyz,
+    xi_dot_from_mujoco,
+    xi_from_mujoco,
+)
+from plant.description import RobotDescription
+from plant.disturbances import DisturbanceConfig
+from plant.mjcf import generate_mjcf
+
+
+@dataclass(frozen=True)
+class MeasurementNoise:
+    """Zero-mean Gaussian noise of the pose feed (paper Sec. 6), standard deviations."""
+
+    vehicle_position_m: float = 1e-3
+    vehicle_orientation_rad: float = 5e-3
+    joint_rad: float = 5e-4
+
+    def std_vector(self) -> np.ndarray:
+        """(12,) per-component std of xi = [p_b, phi_b, q]."""
+        return np.repeat(
+            [self.vehicle_position_m, self.vehicle_orientation_rad, self.joint_rad], [3, 3, 6]
+        )
+
+
+class Plant:
+    """The aerial manipulator in MuJoCo.
+
+    Parameters
+    ----------
+    desc : robot description.
+    disturbances : eq. (73)-(74) settings (paper defaults).
+    timestep_s : physics step (1 ms).
+    """
+
+    def __init__(
+        self,
+        desc: RobotDescription,
+        *,
+        disturbances: DisturbanceConfig | None = None,
+        timestep_s: float = 0.001,
+    ) -> None:
+        self.desc = desc
+        self.model = mujoco.MjModel.from_xml_string(generate_mjcf(desc, timestep_s=timestep_s))
+        # Sensors are read only by the HIL shell (it asks for them explicitly).
+        self.data = mujoco.MjData(self.model)
+        self.disturbances = disturbances or DisturbanceConfig()
+        self._vehicle = self.model.body("vehicle").id
+        self._ee = self.model.site("ee").id
+        self.disturbance_W = np.zeros(6)  # d of eq. (73) applied (as -d) in the last step
+        self.reset()
+
+    @property
+    def timestep_s(self) -> float:
+        """Physics step [s]."""
+        return float(self.model.opt.timestep)
+
+    @property
+    def t_s(self) -> float:
+        """Simulated time [s]."""
+        return float(self.data.time)
+
+    def reset(self) -> None:
+        """Back to the ``hover`` keyframe at t = 0."""
+        mujoco.mj_resetDataKeyframe(self.model, self.data, self.model.key("hover").id)
+        mujoco.mj_forward(self.model, self.data)
+        self.disturbance_W = np.zeros(6)
+
+    def set_controls(self, rotor_forces_n: np.ndarray, joint_torques_nm: np.ndarray) -> None:
+        """Rotor thrusts (8,) [N] and joint torques (6,) [N m], held until the next call.
+
+        MuJoCo clips them to the actuator ranges ([0, f_max], +-max torque).
+        """
+        self.data.ctrl[:8] = rotor_forces_n
+        self.data.ctrl[8:] = joint_torques_nm
+
+    def step(self, n: int = 1) -> None:
+        """Advance ``n`` physics steps."""
+        data, dist = self.data, self.disturbances
+        for _ in range(n):
+            qvel = data.qvel
+            if dist.aerodynamic_enabled:
+                R = rotation_from_quat_wxyz(data.qpos[3:7])
+                d = dist.aerodynamic_wrench(data.time, qvel[0:3], R @ qvel[3:6])
+                data.xfrc_applied[self._vehicle] = -d  # world force and torque at the CoM
+                self.disturbance_W = d
+            if dist.joint_friction_enabled:
+                data.qfrc_applied[6:] = dist.joint_friction_torque(qvel[6:])
+            mujoco.mj_step(self.model, data)
+
+    # ------------------------------------------------------------------ state
+    def xi(self) -> np.ndarray:
+        """True configuration xi (12,)."""
+        return xi_from_mujoco(self.data.qpos)
+
+    def xi_dot(self) -> np.ndarray:
+        """True rates dxi (12,)."""
+        return xi_dot_from_mujoco(self.xi(), self.data.qvel)
+
+    def end_effector_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """True end-effector position (3,) [m] and orientation (3, 3) at the current qpos."""
+        mujoco.mj_kinematics(self.model, self.data)  # mj_step leaves poses of the step's start
+        return self.data.site_xpos[self._ee].copy(), self.data.site_xmat[self._ee].reshape(
+            3, 3
+        ).copy()
+
+    def applied_controls(self) -> np.ndarray:
+        """The controls (14,) after MuJoCo's clipping to the actuator ranges."""
+        lo, hi = self.model.actuator_ctrlrange.T
+        return np.clip(self.data.ctrl, lo, hi)
