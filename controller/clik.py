@@ -34,6 +34,7 @@ class ClikGains:
     K_v: np.ndarray
     k_N: float
     damping: float = 0.0
+    attitude_feedthrough: bool = True
 
 
 def orientation_error(R_e: np.ndarray, R_d: np.ndarray) -> np.ndarray:
@@ -125,8 +126,15 @@ class Clik:
         v_d = np.concatenate((ref.v_W_m_s, ref.omega_W_rad_s))
         a_d = np.concatenate((ref.a_W_m_s2, ref.alpha_W_rad_s2))
         J_pinv = right_pseudo_inverse(J_z, g.damping)
-        task = a_d + g.K_v * (v_d - terms.v_e) + g.K_p * self.e
-        drift = Jd @ xi_dot + J_s @ sigma_ddot  # dJ_zeta dzeta + dJ_sigma dsigma + J_sigma ddsigma
+        if g.attitude_feedthrough:  # eq. (16) as written
+            v_e = terms.v_e
+            drift = (
+                Jd @ xi_dot + J_s @ sigma_ddot
+            )  # dJ_zeta dzeta + dJ_sigma dsigma + J_sigma ddsigma
+        else:  # roll/pitch motion left to the pose-error feedback (see docs/assumptions.md)
+            v_e = J_z @ zeta_dot
+            drift = Jd[:, ZETA_IDX] @ zeta_dot
+        task = a_d + g.K_v * (v_d - v_e) + g.K_p * self.e
         N = null_space_projector(J_z, J_pinv)
         N_dot = null_space_projector_dot(J=J_z, J_dot=Jd[:, ZETA_IDX], J_pinv=J_pinv)
         return J_pinv @ (task - drift) - N @ (g.k_N * zeta_dot + N_dot @ zeta_dot)

@@ -46,6 +46,7 @@ def _clik(raw: dict) -> ClikGains:
         K_v=_diag(raw, "K_v", 6),
         k_N=_scalar(raw, "k_N"),
         damping=_scalar(raw, "damping", allow_zero=True),
+        attitude_feedthrough=bool(raw["attitude_feedthrough"]),
     )
 
 

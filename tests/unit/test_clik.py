@@ -1,0 +1,91 @@
+"""Top layer, eq. (16)-(19), against hand-derived values and the error dynamics of eq. (59)."""
+
+from __future__ import annotations
+
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from controller import coordinates as co
+from controller.clik import (
+    Clik,
+    ClikGains,
+    null_space_projector,
+    null_space_projector_dot,
+    orientation_error,
+    right_pseudo_inverse,
+)
+from tests.conftest import random_state
+
+
+def test_orientation_error_is_the_half_angle_towards_the_target():
+    R_e = co.rotation_from_ypr([0.3, -0.2, 0.1])
+    angle = 0.2
+    R_d = co.rot_z(angle) @ R_e  # the target is a further +0.2 rad about world z
+    np.testing.assert_allclose(orientation_error(R_e, R_d), [0, 0, math.sin(angle / 2)], atol=1e-15)
+    # Scalar part >= 0: a rotation by more than pi the short way round flips the sign.
+    R_far = co.rot_z(math.pi + 0.5) @ R_e
+    assert orientation_error(R_e, R_far)[2] < 0
+
+
+def test_pseudo_inverse_and_null_space_projector(robot):
+    xi, xi_dot = random_state(np.random.default_rng(5))
+    t = robot.terms(xi, xi_dot)
+    J = t.J_zeta
+    J_pinv = right_pseudo_inverse(J)
+    np.testing.assert_allclose(J @ J_pinv, np.eye(6), atol=1e-12)
+    N = null_space_projector(J, J_pinv)
+    np.testing.assert_allclose(J @ N, 0.0, atol=1e-12)
+    np.testing.assert_allclose(N @ N, N, atol=1e-12)
+    np.testing.assert_allclose(N, N.T, atol=1e-12)
+    # dN/dt against a central difference along xi(t) = xi + t dxi.
+    h = 1e-6
+
+    def N_at(s):
+        J_s = robot.terms(xi + s * xi_dot, xi_dot).J_zeta
+        return null_space_projector(J_s, right_pseudo_inverse(J_s))
+
+    N_dot = null_space_projector_dot(J=J, J_dot=t.J_dot[:, co.ZETA_IDX], J_pinv=J_pinv)
+    np.testing.assert_allclose(N_dot, (N_at(h) - N_at(-h)) / (2 * h), atol=1e-7)
+    # Damped least squares tends to the right inverse as the damping vanishes.
+    np.testing.assert_allclose(right_pseudo_inverse(J, 1e-8), J_pinv, atol=1e-10)
+
+
+@pytest.mark.parametrize("feedthrough", [True, False])
+def test_perfect_tracking_gives_the_error_dynamics_of_eq59(robot, desc, feedthrough):
+    """zeta'' = zeta_r'' on the kinematic model: each position-error axis obeys e'' + k_v e' + k_p e = 0."""
+    gains = ClikGains(
+        K_p=np.array([9, 9, 9, 8, 8, 8.0]),
+        K_v=np.array([8, 8, 8, 7, 7, 7.0]),
+        k_N=0.6,
+        attitude_feedthrough=feedthrough,
+    )
+    clik = Clik(gains)
+    xi = desc.initial_xi().copy()
+    xi_dot = np.zeros(12)
+    p_d, R_d = robot.end_effector_pose(xi)
+    e0 = np.array([0.02, -0.01, 0.015])
+    ref = SimpleNamespace(
+        p_W_m=p_d + e0,
+        R_WE=R_d,
+        v_W_m_s=np.zeros(3),
+        omega_W_rad_s=np.zeros(3),
+        a_W_m_s2=np.zeros(3),
+        alpha_W_rad_s2=np.zeros(3),
+    )
+    dt, T = 1e-3, 2.0
+    z = co.ZETA_IDX
+    for _ in range(round(T / dt)):
+        a = clik.acceleration(
+            terms=robot.terms(xi, xi_dot), xi_dot=xi_dot, sigma_ddot=np.zeros(2), ref=ref
+        )
+        xi[z] += dt * xi_dot[z] + 0.5 * dt * dt * a
+        xi_dot[z] += dt * a
+    # Analytic solution of e'' + 8 e' + 9 e = 0 from (e0, 0).
+    l1, l2 = -4 + math.sqrt(7), -4 - math.sqrt(7)
+    expected = e0 * (l2 * math.exp(l1 * T) - l1 * math.exp(l2 * T)) / (l2 - l1)
+    p_e, R_e = robot.end_effector_pose(xi)
+    np.testing.assert_allclose(ref.p_W_m - p_e, expected, rtol=2e-3, atol=2e-6)
+    np.testing.assert_allclose(orientation_error(R_e, R_d), 0.0, atol=2e-5)
