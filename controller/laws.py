@@ -27,7 +27,7 @@ from controller.adaptive import AdaptiveTerm, RbfRegressor, grid_centres
 from controller.allocation import Allocation
 from controller.clik import Clik, wrap_angle
 from controller.config import ControllerConfig
-from controller.coordinates import euler_rate_matrix, rotation_from_ypr
+from controller.coordinates import ZETA_IDX, euler_rate_matrix, rotation_from_ypr
 from controller.filters import TaylorDifferentiator
 from controller.model import RobotModel
 
@@ -115,7 +115,7 @@ class _HierarchicalLaw:
 
     def reset(self, xi0: np.ndarray) -> None:
         """Start at rest in xi0: references at the measured pose, integrators settled at hover."""
-        self.clik.reset(xi0[[0, 1, 2, 3, 6, 7, 8, 9, 10, 11]])
+        self.clik.reset(xi0[ZETA_IDX])
         self._sigma_r_ddot = np.zeros(2)
         self._reset_bottom(xi0)
         self._started = True
@@ -233,18 +233,17 @@ class ModelBasedLaw(_HierarchicalLaw):
         # Auxiliary inputs eq. (23)-(25): p, psi, q (indices of zeta in xi).
         xi_r = np.empty(12)
         xi_r_dot = np.empty(12)
-        xi_r[[0, 1, 2, 3, 6, 7, 8, 9, 10, 11]] = zeta_r
-        xi_r_dot[[0, 1, 2, 3, 6, 7, 8, 9, 10, 11]] = zeta_r_dot
+        xi_r[ZETA_IDX] = zeta_r
+        xi_r_dot[ZETA_IDX] = zeta_r_dot
         err = xi_r - xi
         err[3] = wrap_angle(err[3])
         alpha = np.empty(12)
-        alpha[[0, 1, 2, 3, 6, 7, 8, 9, 10, 11]] = zeta_r_ddot
+        alpha[ZETA_IDX] = zeta_r_ddot
         r = M @ self._delta_hat if self.adaptive.enabled else np.zeros(12)
         # Position controller eq. (26) with M_bar: only the psi column of M_pphi.
-        idx_zeta = [0, 1, 2, 3, 6, 7, 8, 9, 10, 11]
-        alpha[idx_zeta] += (
-            self.K_V[idx_zeta] * (xi_r_dot[idx_zeta] - xi_dot[idx_zeta])
-            + self.K_P[idx_zeta] * err[idx_zeta]
+        alpha[ZETA_IDX] += (
+            self.K_V[ZETA_IDX] * (xi_r_dot[ZETA_IDX] - xi_dot[ZETA_IDX])
+            + self.K_P[ZETA_IDX] * err[ZETA_IDX]
         )
         u_f = (
             M[0:3, 0:4] @ alpha[0:4]
