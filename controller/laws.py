@@ -28,7 +28,7 @@ from controller.allocation import Allocation
 from controller.clik import Clik, wrap_angle
 from controller.config import ControllerConfig
 from controller.coordinates import ZETA_IDX, euler_rate_matrix, rotation_from_ypr
-from controller.filters import TaylorDifferentiator
+from controller.filters import FirstOrderDifferentiator, TaylorDifferentiator
 from controller.model import RobotModel
 
 
@@ -295,8 +295,6 @@ class PidLaw(_HierarchicalLaw):
         super().__init__(
             robot=robot, config=config, clik_gains=config.pid.clik, with_coriolis=False
         )
-        from controller.filters import FirstOrderDifferentiator
-
         self.gains = config.pid
         self.rate_derivative = FirstOrderDifferentiator(n=3, tau_s=config.velocity_filter_tau_s)
         self._int_p = np.zeros(3)

@@ -27,6 +27,7 @@ force that the disturbance exerts on the system is therefore ``-d``:
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -153,7 +154,7 @@ class DisturbanceConfig:
         if self.T_w_s <= 0.0:
             raise DisturbanceConfigError(f"T_w_s must be > 0 s, got {self.T_w_s!r}")
 
-    @property
+    @functools.cached_property
     def K_w(self) -> Array:
         """(6, 6) gain matrix of eq. (73)."""
         return aerodynamic_gain_matrix(force_gain=self.force_gain, torque_gain=self.torque_gain)

@@ -86,7 +86,6 @@ def test_free_motion_conserves_kinetic_energy(mj_model, seed):
     rng = np.random.default_rng(seed)
     data.qvel[:] = rng.normal(scale=[0.5] * 3 + [1.0] * 3 + [2.0] * 6)
     mujoco.mj_forward(model, data)
-    e0 = data.energy[1] if model.opt.enableflags & mujoco.mjtEnableBit.mjENBL_ENERGY else None
     M = np.zeros((model.nv, model.nv))
 
     def kinetic():
