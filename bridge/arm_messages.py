@@ -1,0 +1,386 @@
+"""Arm messages over Zenoh: key names, a versioned binary layout, sequence tracking.
+
+Two messages link the plant and the controller for the 6-DOF arm (there is no
+standard MAVLink message for joint torques, see ARCHITECTURE.md):
+
+- ``joint_state`` (plant -> controller) on ``am/<N>/arm/joint_state``: the
+  joint positions [rad] and, optionally, velocities [rad/s] at a simulator frame.
+- ``torque_cmd`` (controller -> plant) on ``am/<N>/arm/torque_cmd``: the six
+  joint torques [N m] answering a frame.
+
+The layout is defined once, here, with :mod:`struct` (little-endian, no
+padding) so that a C, C++ or Rust client can speak it from the table below::
+
+    offset size type      field       value / meaning
+    0      2    u8[2]     magic       0x41 0x4D ("AM")
+    2      1    u8        version     1
+    3      1    u8        kind        1 = joint_state, 2 = torque_cmd
+    4      4    u32       seq         sequence number of the stream, +1 per message, wraps
+    8      8    u64       time_usec   simulator frame time [us] the message belongs to / answers
+    16     48   f64[6]    q / tau     joint_state: positions [rad]; torque_cmd: torques [N m]
+    64     48   f64[6]    dq          joint_state only: velocities [rad/s]; all six NaN = not provided
+
+joint_state is 112 bytes and torque_cmd 64 bytes. Joints are ordered
+``joint1..joint6`` (the MuJoCo actuator order). A receiver checks, in this
+order, and rejects the whole message on the first failure: at least 4 bytes,
+magic, version, kind, exact size for that kind, then values (every q and tau
+finite; dq either all finite or all NaN). The version is checked before the
+size so that a longer future version is reported as a version mismatch, not
+as garbage.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import operator
+import struct
+from dataclasses import dataclass
+
+import numpy as np
+
+N_JOINTS = 6
+MAGIC = b"AM"
+VERSION = 1
+SEQ_MODULO = 1 << 32  # seq is a u32 on the wire
+_U64_MAX = (1 << 64) - 1
+
+# Header: magic, version, kind, seq, time_usec -> 16 bytes, so the float64
+# fields that follow sit on 8-byte boundaries for clients that map a struct.
+_HEADER = struct.Struct("<2sBBIQ")
+_JOINT_STATE = struct.Struct(f"<2sBBIQ{N_JOINTS}d{N_JOINTS}d")
+_TORQUE_CMD = struct.Struct(f"<2sBBIQ{N_JOINTS}d")
+HEADER_SIZE = _HEADER.size
+JOINT_STATE_SIZE = _JOINT_STATE.size
+TORQUE_CMD_SIZE = _TORQUE_CMD.size
+
+
+class MessageKind(enum.IntEnum):
+    """The ``kind`` byte of the header."""
+
+    JOINT_STATE = 1
+    TORQUE_CMD = 2
+
+
+_SIZE_OF_KIND = {MessageKind.JOINT_STATE: JOINT_STATE_SIZE, MessageKind.TORQUE_CMD: TORQUE_CMD_SIZE}
+
+
+class PayloadReason(enum.StrEnum):
+    """Why a payload was refused (decoding) or could not be built (encoding)."""
+
+    WRONG_SIZE = "wrong_size"
+    BAD_MAGIC = "bad_magic"
+    BAD_VERSION = "bad_version"
+    WRONG_KIND = "wrong_kind"
+    NON_FINITE = "non_finite"
+    WRONG_SHAPE = "wrong_shape"  # encoding only: an array that is not (6,)
+    OUT_OF_RANGE = "out_of_range"  # encoding only: seq or time_usec outside u32 / u64
+
+
+class PayloadError(ValueError):
+    """A payload that is not a valid arm message; ``reason`` says which check failed."""
+
+    def __init__(self, reason: PayloadReason, detail: str) -> None:
+        super().__init__(f"{reason.value}: {detail}")
+        self.reason = reason
+
+
+# ---------------------------------------------------------------------- keys
+
+
+def _check_instance(instance: int) -> int:
+    if isinstance(instance, bool) or not isinstance(instance, int) or instance < 0:
+        raise ValueError(f"instance must be a non-negative int, got {instance!r}")
+    return instance
+
+
+def joint_state_key(instance: int) -> str:
+    """Zenoh key of the joint state published by plant instance ``instance``."""
+    return f"am/{_check_instance(instance)}/arm/joint_state"
+
+
+def torque_cmd_key(instance: int) -> str:
+    """Zenoh key of the torque command the controller sends to plant ``instance``."""
+    return f"am/{_check_instance(instance)}/arm/torque_cmd"
+
+
+def next_seq(seq: int) -> int:
+    """The sequence number after ``seq`` (u32, wraps to 0)."""
+    return (seq + 1) % SEQ_MODULO
+
+
+# ------------------------------------------------------------------ messages
+
+
+def _joint_vector(values: object, name: str) -> np.ndarray:
+    a = np.array(values, dtype=np.float64)  # a copy: the message owns its data
+    if a.shape != (N_JOINTS,):
+        raise PayloadError(PayloadReason.WRONG_SHAPE, f"{name} has shape {a.shape}, expected (6,)")
+    a.setflags(write=False)
+    return a
+
+
+def _check_header_fields(msg: JointState | TorqueCmd) -> None:
+    # operator.index: integers (numpy ones too) pass, 1.5 raises TypeError
+    seq, t_us = operator.index(msg.seq), operator.index(msg.t_us)
+    object.__setattr__(msg, "seq", seq)
+    object.__setattr__(msg, "t_us", t_us)
+    if not 0 <= seq < SEQ_MODULO:
+        raise PayloadError(PayloadReason.OUT_OF_RANGE, f"seq {seq} outside u32")
+    if not 0 <= t_us <= _U64_MAX:
+        raise PayloadError(PayloadReason.OUT_OF_RANGE, f"time_usec {t_us} outside u64")
+
+
+@dataclass(frozen=True, eq=False)
+class JointState:
+    """Arm joint state at one simulator frame (plant -> controller).
+
+    Parameters
+    ----------
+    seq : int
+        Sequence number of the joint_state stream, u32.
+    t_us : int
+        Simulator frame time [us], u64.
+    q_rad : array_like, shape (6,)
+        Joint positions [rad], joint1..joint6; must be finite.
+    dq_rad_s : array_like, shape (6,), optional
+        Joint velocities [rad/s]. ``None`` or all six NaN means "not
+        provided" (stored as six NaN, the house rule "missing means NaN");
+        otherwise all six must be finite.
+
+    Raises
+    ------
+    PayloadError
+        On a wrong shape, a non-finite position, partly-NaN or infinite
+        velocities, or seq / t_us out of range. Validation lives here so the
+        encoder and the decoder share it.
+    """
+
+    seq: int
+    t_us: int
+    q_rad: np.ndarray
+    dq_rad_s: np.ndarray = None  # type: ignore[assignment]  # None -> six NaN
+
+    def __post_init__(self) -> None:
+        _check_header_fields(self)
+        q = _joint_vector(self.q_rad, "q_rad")
+        if not np.all(np.isfinite(q)):
+            raise PayloadError(PayloadReason.NON_FINITE, f"q_rad not finite: {q}")
+        dq = _joint_vector(
+            np.full(N_JOINTS, np.nan) if self.dq_rad_s is None else self.dq_rad_s, "dq_rad_s"
+        )
+        finite = np.isfinite(dq)
+        if not (np.all(finite) or np.all(np.isnan(dq))):
+            raise PayloadError(
+                PayloadReason.NON_FINITE, f"dq_rad_s must be all finite or all NaN: {dq}"
+            )
+        object.__setattr__(self, "q_rad", q)
+        object.__setattr__(self, "dq_rad_s", dq)
+
+    @property
+    def has_velocity(self) -> bool:
+        """True when the plant sent joint velocities (they are then all finite)."""
+        return not math.isnan(self.dq_rad_s[0])
+
+
+@dataclass(frozen=True, eq=False)
+class TorqueCmd:
+    """Arm joint torques answering one simulator frame (controller -> plant).
+
+    Parameters
+    ----------
+    seq : int
+        Sequence number of the torque_cmd stream, u32.
+    t_us : int
+        Time [us] of the joint_state frame this command answers, u64.
+    tau_arm_nm : array_like, shape (6,)
+        Joint torques [N m], joint1..joint6; must be finite.
+
+    Raises
+    ------
+    PayloadError
+        On a wrong shape, a non-finite torque, or seq / t_us out of range.
+    """
+
+    seq: int
+    t_us: int
+    tau_arm_nm: np.ndarray
+
+    def __post_init__(self) -> None:
+        _check_header_fields(self)
+        tau = _joint_vector(self.tau_arm_nm, "tau_arm_nm")
+        if not np.all(np.isfinite(tau)):
+            raise PayloadError(PayloadReason.NON_FINITE, f"tau_arm_nm not finite: {tau}")
+        object.__setattr__(self, "tau_arm_nm", tau)
+
+
+ArmMessage = JointState | TorqueCmd
+
+
+# ------------------------------------------------------------------ encoding
+
+
+def encode_joint_state(msg: JointState) -> bytes:
+    """The 112-byte wire form of ``msg`` (already validated by its constructor)."""
+    return _JOINT_STATE.pack(
+        MAGIC, VERSION, MessageKind.JOINT_STATE, msg.seq, msg.t_us, *msg.q_rad, *msg.dq_rad_s
+    )
+
+
+def encode_torque_cmd(msg: TorqueCmd) -> bytes:
+    """The 64-byte wire form of ``msg`` (already validated by its constructor)."""
+    return _TORQUE_CMD.pack(
+        MAGIC, VERSION, MessageKind.TORQUE_CMD, msg.seq, msg.t_us, *msg.tau_arm_nm
+    )
+
+
+def encode(msg: ArmMessage) -> bytes:
+    """The wire form of either message."""
+    if isinstance(msg, JointState):
+        return encode_joint_state(msg)
+    if isinstance(msg, TorqueCmd):
+        return encode_torque_cmd(msg)
+    raise TypeError(f"not an arm message: {type(msg).__name__}")
+
+
+# ------------------------------------------------------------------ decoding
+
+
+def _check_header(payload: bytes, expected: MessageKind) -> tuple[int, int]:
+    """Validate magic, version, kind and size; return (seq, time_usec)."""
+    n = len(payload)
+    if n < 4:
+        raise PayloadError(PayloadReason.WRONG_SIZE, f"{n} bytes, shorter than the 4-byte preamble")
+    if payload[0:2] != MAGIC:
+        raise PayloadError(
+            PayloadReason.BAD_MAGIC, f"magic {bytes(payload[0:2])!r}, expected {MAGIC!r}"
+        )
+    if payload[2] != VERSION:
+        raise PayloadError(PayloadReason.BAD_VERSION, f"version {payload[2]}, expected {VERSION}")
+    if payload[3] != expected:
+        raise PayloadError(
+            PayloadReason.WRONG_KIND,
+            f"kind {payload[3]}, expected {int(expected)} ({expected.name})",
+        )
+    size = _SIZE_OF_KIND[expected]
+    if n != size:
+        raise PayloadError(PayloadReason.WRONG_SIZE, f"{n} bytes, {expected.name} is {size}")
+    _, _, _, seq, t_us = _HEADER.unpack_from(payload, 0)
+    return seq, t_us
+
+
+def decode_joint_state(payload: bytes | bytearray | memoryview) -> JointState:
+    """Decode and validate a joint_state payload.
+
+    Raises
+    ------
+    PayloadError
+        With the first failed check (see the module docstring for the order);
+        never returns a partly valid message.
+    """
+    seq, t_us = _check_header(payload, MessageKind.JOINT_STATE)
+    values = np.frombuffer(payload, dtype="<f8", count=2 * N_JOINTS, offset=HEADER_SIZE)
+    return JointState(seq=seq, t_us=t_us, q_rad=values[:N_JOINTS], dq_rad_s=values[N_JOINTS:])
+
+
+def decode_torque_cmd(payload: bytes | bytearray | memoryview) -> TorqueCmd:
+    """Decode and validate a torque_cmd payload.
+
+    Raises
+    ------
+    PayloadError
+        With the first failed check; never returns a partly valid message.
+    """
+    seq, t_us = _check_header(payload, MessageKind.TORQUE_CMD)
+    values = np.frombuffer(payload, dtype="<f8", count=N_JOINTS, offset=HEADER_SIZE)
+    return TorqueCmd(seq=seq, t_us=t_us, tau_arm_nm=values)
+
+
+DECODERS = {MessageKind.JOINT_STATE: decode_joint_state, MessageKind.TORQUE_CMD: decode_torque_cmd}
+
+
+# ---------------------------------------------------------- sequence tracking
+
+
+class SeqVerdict(enum.StrEnum):
+    """Classification of an incoming sequence number by :class:`SequenceTracker`."""
+
+    FIRST = "first"  # the first message seen: accepted
+    IN_ORDER = "in_order"  # last + 1: accepted
+    GAP = "gap"  # ahead by more than 1: accepted, the skipped ones counted as lost
+    DUPLICATE = "duplicate"  # equal to the last accepted: rejected
+    OUT_OF_ORDER = "out_of_order"  # older than the last accepted: rejected
+    RESYNC = "resync"  # older, but after too many rejects in a row: the sender restarted
+
+    @property
+    def accepted(self) -> bool:
+        """True when the message should be used."""
+        return self not in (SeqVerdict.DUPLICATE, SeqVerdict.OUT_OF_ORDER)
+
+
+class SequenceTracker:
+    """Classify the sequence numbers of one stream (pure: no clock, no I/O).
+
+    Numbers are compared modulo 2**32 (serial-number arithmetic, RFC 1982), so
+    the u32 wrap is an in-order step: ``d = (seq - last) mod 2**32`` is 0 for a
+    duplicate, in [1, 2**31) for a message ahead (``d - 1`` lost) and in
+    [2**31, 2**32) for an older one.
+
+    Parameters
+    ----------
+    resync_after : int
+        A restarted sender begins again at a low number, which would read as
+        "older" forever. After this many rejected messages in a row the next
+        older one is accepted as a restart (:attr:`SeqVerdict.RESYNC`). At
+        1 kHz the default loses 10 ms after a restart.
+    """
+
+    def __init__(self, *, resync_after: int = 10) -> None:
+        if resync_after < 1:
+            raise ValueError(f"resync_after must be >= 1, got {resync_after}")
+        self.resync_after = resync_after
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the stream: the next number is FIRST and all counters are 0."""
+        self.last: int | None = None
+        self.accepted = 0
+        self.duplicates = 0
+        self.out_of_order = 0
+        self.gaps = 0  # GAP events
+        self.lost = 0  # messages skipped over by the GAP events
+        self.resyncs = 0
+        self._rejects_in_row = 0
+
+    def classify(self, seq: int) -> SeqVerdict:
+        """Classify ``seq`` (u32), update the counters, and return the verdict."""
+        if not 0 <= seq < SEQ_MODULO:
+            raise ValueError(f"seq {seq} outside u32")
+        if self.last is None:
+            verdict = SeqVerdict.FIRST
+        else:
+            d = (seq - self.last) % SEQ_MODULO
+            if d == 1:
+                verdict = SeqVerdict.IN_ORDER
+            elif 1 < d < SEQ_MODULO // 2:
+                verdict = SeqVerdict.GAP
+                self.gaps += 1
+                self.lost += d - 1
+            elif self._rejects_in_row >= self.resync_after:
+                verdict = SeqVerdict.RESYNC
+                self.resyncs += 1
+            elif d == 0:
+                verdict = SeqVerdict.DUPLICATE
+            else:
+                verdict = SeqVerdict.OUT_OF_ORDER
+        if verdict.accepted:
+            self.last = seq
+            self.accepted += 1
+            self._rejects_in_row = 0
+        else:
+            self._rejects_in_row += 1
+            if verdict is SeqVerdict.DUPLICATE:
+                self.duplicates += 1
+            else:
+                self.out_of_order += 1
+        return verdict
