@@ -107,6 +107,8 @@ class ControllerConfig:
 
     velocity_filter_tau_s: float
     control_rate_hz: float
+    estimator: str  # "first_order" (the paper's filter) | "observer" (controller/observer.py)
+    observer_bandwidth_rad_s: float
     model_based: ModelBasedGains
     adaptive: AdaptiveGains
     pid: PidGains
@@ -168,9 +170,14 @@ class ControllerConfig:
                 **{k: _diag(pid, k, 6) for k in ("K_qP", "K_qD", "K_qI")},
                 clik=_clik(pid["clik"]),
             )
+            estimator = str(meas["estimator"])
+            if estimator not in ("first_order", "observer"):
+                raise GainsError(f"estimator must be first_order or observer, got {estimator!r}")
             return cls(
                 velocity_filter_tau_s=_scalar(meas, "velocity_filter_tau_s"),
                 control_rate_hz=_scalar(meas, "control_rate_hz"),
+                estimator=estimator,
+                observer_bandwidth_rad_s=_scalar(meas, "observer_bandwidth_rad_s"),
                 model_based=model_based,
                 adaptive=adaptive,
                 pid=pid_gains,

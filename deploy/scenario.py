@@ -1,7 +1,8 @@
 """The paper's case study (Sec. 6) as a typed scenario, and its in-process run.
 
 Plant at 1 kHz, controller at 200 Hz with zero-order hold, measurement noise on
-the pose feed, velocities from the first-order filter, the helix reference.
+the pose feed, rates from the configured estimator (controller/observer.py), the
+helix reference.
 Everything runs in one process, deterministically for a seed.
 """
 
@@ -12,11 +13,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from controller.allocation import Allocation
 from controller.clik import orientation_error
 from controller.config import ControllerConfig
-from controller.filters import FirstOrderDifferentiator
 from controller.laws import Status, make_law
 from controller.model import RobotModel
+from controller.observer import generalized_input, make_estimator
 from mission.trajectory import HelixTrajectory
 from plant.description import RobotDescription
 from plant.disturbances import DisturbanceConfig
@@ -86,11 +88,15 @@ def run_in_process(
     duration = traj.total_duration_s if scenario.duration_s is None else scenario.duration_s
     rng = np.random.default_rng(scenario.seed)
     std = scenario.noise.std_vector() if scenario.noise else None
-    vel = FirstOrderDifferentiator(
-        n=12, tau_s=config.velocity_filter_tau_s, wrap_mask=[False] * 3 + [True] * 3 + [False] * 6
-    )
+    estimator = make_estimator(config, robot)
+    allocation = Allocation(desc)
+
+    def applied_input(xi: np.ndarray, rotor_forces_n: np.ndarray, tau_nm: np.ndarray):
+        return generalized_input(xi, allocation.wrench_from_forces(rotor_forces_n), tau_nm)
+
     xi_meas0 = xi0 + (rng.normal(size=12) * std if std is not None else 0.0)
-    vel.reset(xi_meas0)
+    hold = plant.applied_controls()
+    estimator.reset(xi_meas0, applied_input(xi_meas0, hold[:8], hold[8:]))
     law.reset(xi_meas0)
     log = RunLog()
     n_control = math.floor(duration / dt_c + 1e-9)
@@ -98,14 +104,17 @@ def run_in_process(
         t = k * dt_c
         xi_true = plant.xi()
         xi_meas = xi_true + rng.normal(size=12) * std if std is not None else xi_true
-        xi_dot = plant.xi_dot() if scenario.true_velocities else np.array(vel.update(xi_meas, dt_c))
+        xi_hat, xi_dot = estimator.update(xi_meas)
+        if scenario.true_velocities:
+            xi_hat, xi_dot = xi_meas, plant.xi_dot()
         ref = traj.at(t)
-        law.set_state(xi_meas, xi_dot)
+        law.set_state(np.array(xi_hat), np.array(xi_dot))
         law.set_reference(ref)
         status = law.update(dt_c)
         out = law.output
         if status != Status.NONFINITE_INPUT:
             plant.set_controls(out.rotor_forces_n, out.joint_torques_nm)
+            estimator.set_input(applied_input(xi_hat, out.rotor_forces_n, out.joint_torques_nm))
         # Log the true errors at this instant.
         p_e, R_e = robot.end_effector_pose(xi_true)
         log.t_s.append(t)

@@ -1,0 +1,159 @@
+"""Model-based velocity observer: xi and dxi from the pose feed and the applied inputs.
+
+The paper (Sec. 6) differentiates the measured configuration with a first-order
+filter (tau = 0.03 s, `controller.filters.FirstOrderDifferentiator`). With the
+paper's measurement noise that gives 3.2 cm/s of velocity noise per axis, and
+its lag destabilises the two-loop scheme (docs/assumptions.md, "Velocity
+estimate"). This observer replaces it: per coordinate a three-state
+predictor-corrector (value, rate, unmodelled acceleration) whose prediction
+integrates the model's acceleration
+
+    ddxi_model = M(xi)^-1 (u - g(xi))                      (eq. 11 with C, d left out)
+
+from the generalised input u of eq. (12) that the law applied over the last
+period. The unmodelled acceleration state absorbs what the model lacks (the
+aerodynamic disturbance of eq. 73, joint friction, Coriolis terms), so the
+estimate does not lag behind known accelerations and the correction gains can
+be low (noise-robust). The measurement is still the paper's: pose only.
+
+Error dynamics per coordinate are linear and independent of the model's
+quality: the discrete poles are placed at exp(-omega dt) (triple).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from controller.coordinates import euler_rate_matrix, rotation_from_ypr
+from controller.filters import FirstOrderDifferentiator
+from controller.model import RobotModel
+
+_WRAPPED = (3, 4, 5)  # Euler angles: innovations wrapped into (-pi, pi]
+
+
+def observer_gains(omega_rad_s: float, dt_s: float) -> np.ndarray:
+    """Correction gains L (3,) placing the error poles of (I - L C) A at exp(-omega dt).
+
+    A is the constant-acceleration transition over dt_s, C = [1, 0, 0]. The
+    characteristic polynomial of (I - L C) A is affine in L, so L solves a
+    3x3 linear system.
+    """
+    dt = dt_s
+    A = np.array([[1.0, dt, 0.5 * dt * dt], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
+    C = np.array([[1.0, 0.0, 0.0]])
+    z = math.exp(-omega_rad_s * dt)
+    target = np.poly([z, z, z])[1:]  # monic: drop the leading 1
+
+    def coeffs(L):
+        return np.poly((np.eye(3) - np.outer(L, C)) @ A)[1:]
+
+    base = coeffs(np.zeros(3))
+    basis = np.column_stack([coeffs(e) - base for e in np.eye(3)])
+    return np.linalg.solve(basis, target - base)
+
+
+def generalized_input(xi: np.ndarray, wrench: np.ndarray, tau_nm: np.ndarray) -> np.ndarray:
+    """u (12,) of eq. (12) from thrust/body torques [f_z, mu_b^b] (4,) and joint torques (6,).
+
+    u = [R_b e_z f_z, T^T R_b mu_b^b, tau]: the inverse of eq. (34).
+    """
+    R = rotation_from_ypr(xi[3:6])
+    u = np.empty(12)
+    u[0:3] = R[:, 2] * wrench[0]
+    u[3:6] = euler_rate_matrix(xi[3:6]).T @ (R @ wrench[1:4])
+    u[6:12] = tau_nm
+    return u
+
+
+class ModelObserver:
+    """Estimate xi (12,) and dxi (12,) from noisy pose samples and the applied inputs.
+
+    Parameters
+    ----------
+    robot : the model (M and g at the estimated configuration).
+    dt_s : sampling period [s] (the control period).
+    bandwidth_rad_s : pole magnitude omega of the error dynamics [rad/s].
+    """
+
+    def __init__(self, robot: RobotModel, *, dt_s: float, bandwidth_rad_s: float) -> None:
+        if not (dt_s > 0 and bandwidth_rad_s > 0):
+            raise ValueError("dt_s and bandwidth_rad_s must be positive")
+        self.robot = robot
+        self.dt_s = float(dt_s)
+        self.gains = observer_gains(bandwidth_rad_s, dt_s)
+        self.xi = np.zeros(12)
+        self.xi_dot = np.zeros(12)
+        self.unmodelled = np.zeros(12)  # acceleration the model does not explain [m/s^2, rad/s^2]
+        self._u = np.zeros(12)
+        self._started = False
+
+    def reset(self, xi0: np.ndarray, u0: np.ndarray) -> None:
+        """Start at rest at xi0 with input u0 (12,) applied (e.g. the hover input)."""
+        self.xi = np.array(xi0, dtype=float)
+        self.xi_dot = np.zeros(12)
+        self.unmodelled = np.zeros(12)
+        self._u = np.array(u0, dtype=float)
+        self._started = True
+
+    def set_input(self, u: np.ndarray) -> None:
+        """The generalised input (12,) applied from now until the next sample."""
+        self._u = np.array(u, dtype=float)
+
+    def update(self, xi_meas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Predict over one period with the held input, correct with xi_meas (12,).
+
+        Returns read-only views of (xi_hat, dxi_hat). A non-finite sample is
+        skipped (prediction only).
+        """
+        if not self._started:
+            self.reset(xi_meas, self._u)
+        dt = self.dt_s
+        t = self.robot.terms(self.xi, self.xi_dot, with_coriolis=False)
+        acc = np.linalg.solve(t.M, self._u - t.g) + self.unmodelled
+        xi = self.xi + dt * self.xi_dot + 0.5 * dt * dt * acc
+        xi_dot = self.xi_dot + dt * acc
+        if np.all(np.isfinite(xi_meas)):
+            r = xi_meas - xi
+            for i in _WRAPPED:
+                r[i] = math.remainder(r[i], 2.0 * math.pi)
+            L = self.gains
+            xi += L[0] * r
+            xi_dot += L[1] * r
+            self.unmodelled = self.unmodelled + L[2] * r
+        self.xi, self.xi_dot = xi, xi_dot
+        return self.xi, self.xi_dot
+
+
+class FilteredDifferentiatorEstimator:
+    """The paper's estimate (Sec. 6): measured xi as is, dxi from the first-order filter.
+
+    Same interface as `ModelObserver` (the input is ignored).
+    """
+
+    def __init__(self, *, tau_s: float, dt_s: float) -> None:
+        self.dt_s = float(dt_s)
+        self._filter = FirstOrderDifferentiator(
+            n=12, tau_s=tau_s, wrap_mask=[False] * 3 + [True] * 3 + [False] * 6
+        )
+
+    def reset(self, xi0: np.ndarray, u0: np.ndarray) -> None:
+        """Start at rest at xi0 (u0 unused)."""
+        self._filter.reset(xi0)
+
+    def set_input(self, u: np.ndarray) -> None:
+        """Unused: the filter knows no model."""
+
+    def update(self, xi_meas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(xi_meas, filtered dxi) (12,) each."""
+        return xi_meas, self._filter.update(xi_meas, self.dt_s)
+
+
+def make_estimator(config, robot: RobotModel):
+    """The state estimator named by ``config.estimator`` (``first_order`` | ``observer``)."""
+    if config.estimator == "observer":
+        return ModelObserver(
+            robot, dt_s=config.dt_s, bandwidth_rad_s=config.observer_bandwidth_rad_s
+        )
+    return FilteredDifferentiatorEstimator(tau_s=config.velocity_filter_tau_s, dt_s=config.dt_s)
