@@ -23,6 +23,82 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_plant(args: argparse.Namespace) -> int:
+    from bridge.lockstep import LockstepConfig, LockstepConfigError
+    from plant.node import PlantConfigError, PlantNodeConfig, run_plant
+
+    speed = args.speed_factor
+    if speed is None and args.lockstep == "px4":
+        speed = 1.0
+    if speed is not None and speed <= 0.0:
+        speed = None  # 0: as fast as possible
+    try:
+        config = PlantNodeConfig(
+            instance=args.instance,
+            host=args.host,
+            port=args.port,
+            zenoh_listen=args.zenoh_listen,
+            lockstep=LockstepConfig(
+                mode=args.lockstep,
+                frame_period_us=round(args.frame_period_ms * 1000),
+                speed_factor=speed,
+                timeout_s=args.timeout,
+                max_unanswered=args.max_unanswered,
+                require_torques=not args.no_arm_lockstep,
+                on_timeout=args.on_timeout,
+            ),
+            duration_s=args.duration,
+            seed=args.seed,
+            stale_after_us=round(args.stale_after_ms * 1000),
+            stale_action=args.stale_action,
+            connect_timeout_s=args.connect_timeout or None,
+            health_period_s=args.health_period,
+        )
+    except (LockstepConfigError, PlantConfigError) as exc:
+        print(f"amsitl plant: error: {exc}", file=sys.stderr)
+        return 2
+    return run_plant(config)
+
+
+def _add_plant_parser(sub) -> None:
+    p = sub.add_parser(
+        "plant", help="the MuJoCo plant process (PX4 simulator protocol on TCP 4560+N, Zenoh arm)"
+    )
+    p.add_argument("--instance", type=int, default=0, help="vehicle instance N (default 0)")
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on")
+    p.add_argument("--port", type=int, default=None, help="TCP port (default 4560 + N)")
+    p.add_argument(
+        "--zenoh-listen", default=None, help="Zenoh endpoint (default tcp/<host>:7447+N)"
+    )
+    p.add_argument("--lockstep", choices=["strict", "px4"], default="strict")
+    p.add_argument(
+        "--speed-factor",
+        type=float,
+        default=None,
+        help="sim/wall pace; default: unpaced in strict, 1 in px4; 0 = as fast as possible",
+    )
+    p.add_argument("--frame-period-ms", type=float, default=5.0, help="frame period [ms]")
+    p.add_argument("--duration", type=float, default=None, help="stop after S s of sim time")
+    p.add_argument("--timeout", type=float, default=1.0, help="lockstep wall timeout [s]")
+    p.add_argument(
+        "--on-timeout", choices=["exit", "failsafe"], default="exit", help="strict mode stall"
+    )
+    p.add_argument(
+        "--max-unanswered", type=int, default=10, help="px4 mode: frames before the brake"
+    )
+    p.add_argument(
+        "--no-arm-lockstep", action="store_true", help="strict mode: do not wait for arm torques"
+    )
+    p.add_argument("--seed", type=int, default=0, help="noise seed")
+    p.add_argument("--stale-after-ms", type=float, default=20.0, help="arm command max age")
+    p.add_argument("--stale-action", choices=["hold", "limp"], default="hold")
+    p.add_argument(
+        "--connect-timeout", type=float, default=30.0, help="wait for an autopilot [s]; 0 = forever"
+    )
+    p.add_argument("--health-period", type=float, default=2.0, help="health line period [s]")
+    p.set_defaults(func=_cmd_plant)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="amsitl", description="Software-in-the-loop for aerial manipulators."
@@ -36,6 +112,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("what", choices=["model"])
     bench.add_argument("--calls", type=int, default=5000, help="timed calls per row")
     bench.set_defaults(func=_cmd_bench)
+
+    _add_plant_parser(sub)
     return parser
 
 
