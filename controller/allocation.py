@@ -55,3 +55,32 @@ class Allocation:
         """Rotor forces f = f_max u^2 [N] of normalised commands u (clipped to [0, 1])."""
         u = np.clip(u, 0.0, 1.0)
         return self.max_force_n * u * u
+
+    def forces_yaw_last(self, f_z_n: float, mu_B_nm: np.ndarray) -> np.ndarray:
+        """Rotor forces in [0, f_max]: thrust first, then roll/pitch torque, yaw torque last.
+
+        f = f_T + r f_rp + s f_yaw with the largest r, then s, in [0, 1] that keep every
+        rotor in range. The yaw authority (drag arm c ~ 0.016 m against 0.247 m for
+        roll/pitch) is the first given up, as in PX4's mixer. Thrust alone is clipped
+        to [0, n f_max].
+        """
+        f_max = self.max_force_n
+        n = self.gamma.shape[1]
+        f_t = self.forces_from_wrench(min(max(f_z_n, 0.0), n * f_max), np.zeros(3))
+        f_rp = self.forces_from_wrench(0.0, np.array([mu_B_nm[0], mu_B_nm[1], 0.0]))
+        f_y = self.forces_from_wrench(0.0, np.array([0.0, 0.0, mu_B_nm[2]]))
+        r = _max_scale(f_t, f_rp, f_max)
+        base = f_t + r * f_rp
+        s = _max_scale(base, f_y, f_max) if r >= 1.0 else 0.0
+        return base + s * f_y
+
+
+def _max_scale(base: np.ndarray, d: np.ndarray, f_max: float) -> float:
+    """Largest s in [0, 1] with 0 <= base + s d <= f_max elementwise (base in range)."""
+    s = 1.0
+    for b, di in zip(base, d, strict=True):
+        if di > 1e-12:
+            s = min(s, (f_max - b) / di)
+        elif di < -1e-12:
+            s = min(s, -b / di)
+    return max(0.0, s)

@@ -35,6 +35,7 @@ class ClikGains:
     k_N: float
     damping: float = 0.0
     attitude_feedthrough: bool = True
+    rates_from_reference: bool = False  # v_e, dJ dzeta, null-space terms on dzeta_r (see acceleration)
 
 
 def orientation_error(R_e: np.ndarray, R_d: np.ndarray) -> np.ndarray:
@@ -121,7 +122,10 @@ class Clik:
         J = terms.J
         J_z, J_s = J[:, ZETA_IDX], J[:, SIGMA_IDX]
         Jd = terms.J_dot
-        zeta_dot = xi_dot[ZETA_IDX]
+        # rates_from_reference: v_e, the drift dJ_zeta dzeta and the null-space terms use the
+        # CLIK's own dzeta_r, so no measured rate enters ddzeta_r; the pose error e stays
+        # closed on the measured pose. The caller evaluates J_dot along the same rates.
+        zeta_dot = self.zeta_r_dot if g.rates_from_reference else xi_dot[ZETA_IDX]
         self.e = pose_error(terms.p_e, terms.R_e, ref.p_W_m, ref.R_WE)
         v_d = np.concatenate((ref.v_W_m_s, ref.omega_W_rad_s))
         a_d = np.concatenate((ref.a_W_m_s2, ref.alpha_W_rad_s2))

@@ -47,6 +47,7 @@ def _clik(raw: dict) -> ClikGains:
         k_N=_scalar(raw, "k_N"),
         damping=_scalar(raw, "damping", allow_zero=True),
         attitude_feedthrough=bool(raw["attitude_feedthrough"]),
+        rates_from_reference=bool(raw.get("rates_from_reference", False)),
     )
 
 
@@ -66,6 +67,9 @@ class ModelBasedGains:
     differentiator_window: int
     differentiator_order: int
     clik: ClikGains
+    reference_filter: str = "taylor"  # "taylor" (ref. [36]) | "command" (2nd-order command filter)
+    command_filter_omega_rad_s: float = 30.0
+    allocation: str = "clip"  # "clip" | "yaw_last" (keep thrust, then roll/pitch, then yaw)
 
 
 @dataclass(frozen=True)
@@ -139,7 +143,14 @@ class ControllerConfig:
                 differentiator_window=int(mb["reference_differentiator_window"]),
                 differentiator_order=int(mb["reference_differentiator_order"]),
                 clik=_clik(mb["clik"]),
+                reference_filter=str(mb.get("reference_filter", "taylor")),
+                command_filter_omega_rad_s=float(mb.get("command_filter_omega_rad_s", 30.0)),
+                allocation=str(mb.get("allocation", "clip")),
             )
+            if model_based.reference_filter not in ("taylor", "command"):
+                raise GainsError("reference_filter must be 'taylor' or 'command'")
+            if model_based.allocation not in ("clip", "yaw_last"):
+                raise GainsError("allocation must be 'clip' or 'yaw_last'")
             if not model_based.max_tilt_rad < np.pi / 2:
                 raise GainsError("max_tilt_rad must be below pi/2 (Remark 3.2)")
             adaptive = AdaptiveGains(

@@ -550,3 +550,39 @@ class TaylorDifferentiator:
         if self._count == 0:
             return None
         return np.where(ok, xa, self._predict @ self._est)
+
+
+class CommandFilter:
+    """Second-order critically damped command filter x'' = w^2 (u - x) - 2 w x'.
+
+    Its states are an exact (value, rate, acceleration) triple of a smooth signal
+    that follows the input ``u`` with bandwidth ``omega_rad_s``: no numerical
+    differentiation, so input noise reaches the acceleration through
+    w^2 / (s + w)^2 (about w^2 = 900 s^-2 at most for w = 30) and not through the
+    1246 s^-2 white-noise gain of the 15-sample Taylor fit. ``update`` integrates
+    the zero-order-held input over one period in ``substeps`` steps.
+    """
+
+    def __init__(self, *, n: int, dt_s: float, omega_rad_s: float, substeps: int = 10) -> None:
+        if not (dt_s > 0 and omega_rad_s > 0 and substeps >= 1):
+            raise FilterConfigError("dt_s and omega_rad_s must be > 0, substeps >= 1")
+        self._n, self._dt_s = int(n), float(dt_s)
+        self._w, self._sub = float(omega_rad_s), int(substeps)
+        self._est = np.zeros((3, self._n))
+
+    def reset(self, x0: Array) -> None:
+        """At rest at x0 (n,)."""
+        self._est = np.zeros((3, self._n))
+        self._est[0] = np.asarray(x0, dtype=float)
+
+    def update(self, u: Array) -> Array:
+        """One period with input u (n,); returns (3, n): value, rate, acceleration."""
+        u = np.asarray(u, dtype=float)
+        w, h = self._w, self._dt_s / self._sub
+        x, v = self._est[0].copy(), self._est[1].copy()
+        for _ in range(self._sub):
+            a = w * w * (u - x) - 2.0 * w * v
+            x = x + h * v + 0.5 * h * h * a
+            v = v + h * a
+        self._est = np.stack((x, v, w * w * (u - x) - 2.0 * w * v))
+        return self._est.copy()

@@ -28,7 +28,7 @@ from controller.allocation import Allocation
 from controller.clik import Clik, wrap_angle
 from controller.config import ControllerConfig
 from controller.coordinates import ZETA_IDX, euler_rate_matrix, rotation_from_ypr
-from controller.filters import FirstOrderDifferentiator, TaylorDifferentiator
+from controller.filters import CommandFilter, FirstOrderDifferentiator, TaylorDifferentiator
 from controller.model import RobotModel
 
 
@@ -103,6 +103,7 @@ class _HierarchicalLaw:
         self._ref = None
         self._sigma_r_ddot = np.zeros(2)
         self._started = False
+        self._allocation_mode = config.model_based.allocation
 
     # ------------------------------------------------------------------ inputs
     def set_state(self, xi: np.ndarray, xi_dot: np.ndarray) -> None:
@@ -143,15 +144,26 @@ class _HierarchicalLaw:
         if not self._started:
             self.reset(xi)
         terms = self.robot.terms(xi, xi_dot, with_coriolis=self.with_coriolis)
+        clik_terms, clik_rates = terms, xi_dot
+        if self.clik.gains.rates_from_reference:
+            # J_dot along [dzeta_r, dsigma]: no measured zeta rate in the CLIK's rate terms.
+            clik_rates = xi_dot.copy()
+            clik_rates[ZETA_IDX] = self.clik.zeta_r_dot
+            clik_terms = self.robot.terms(xi, clik_rates, with_coriolis=False)
         zeta_r, zeta_r_dot, zeta_r_ddot = self.clik.update(
-            terms=terms, xi_dot=xi_dot, sigma_ddot=np.zeros(2), ref=ref, dt_s=dt_s
+            terms=clik_terms, xi_dot=clik_rates, sigma_ddot=np.zeros(2), ref=ref, dt_s=dt_s
         )
         out = self.output
         out.ee_error = self.clik.e
         status, f_z, mu_B, tau = self._bottom(terms, zeta_r, zeta_r_dot, zeta_r_ddot, dt_s)
         f = self.allocation.forces_from_wrench(f_z, mu_B)
-        f_clipped = np.clip(f, 0.0, self.allocation.max_force_n)
-        out.saturated = bool(np.any(f_clipped != f))
+        if self._allocation_mode == "yaw_last":
+            f_prio = self.allocation.forces_yaw_last(f_z, mu_B)
+            out.saturated = bool(np.any(np.abs(f_prio - f) > 1e-9))  # wrench not fully realised
+            f_clipped = np.clip(f_prio, 0.0, self.allocation.max_force_n)
+        else:
+            f_clipped = np.clip(f, 0.0, self.allocation.max_force_n)
+            out.saturated = bool(np.any(f_clipped != f))
         out.rotor_forces_n = f_clipped
         out.joint_torques_nm = tau
         out.thrust_n = f_z
@@ -199,9 +211,15 @@ class ModelBasedLaw(_HierarchicalLaw):
         )
         self.K_P = np.concatenate((g.K_pP, g.K_phiP, g.K_qP))  # blkdiag(K_p,P, K_phi,P, K_q,P)
         self.K_V = np.concatenate((g.K_pV, g.K_phiV, g.K_qV))
-        self.sigma_r_filter = TaylorDifferentiator(
-            n=2, dt_s=config.dt_s, order=g.differentiator_order, window=g.differentiator_window
-        )
+        self._command_filter = g.reference_filter == "command"
+        if self._command_filter:
+            self.sigma_r_filter = CommandFilter(
+                n=2, dt_s=config.dt_s, omega_rad_s=g.command_filter_omega_rad_s
+            )
+        else:
+            self.sigma_r_filter = TaylorDifferentiator(
+                n=2, dt_s=config.dt_s, order=g.differentiator_order, window=g.differentiator_window
+            )
         a = config.adaptive
         regressor = RbfRegressor(
             centres=grid_centres(
@@ -257,6 +275,8 @@ class ModelBasedLaw(_HierarchicalLaw):
         est = self.sigma_r_filter.update(np.array([theta_r, phi_r]))
         sigma_r_dot, sigma_r_ddot = est[1].copy(), est[2].copy()
         self._sigma_r_ddot = sigma_r_ddot
+        if self._command_filter:  # the filter state is the (smooth) roll/pitch reference
+            theta_r, phi_r = float(est[0][0]), float(est[0][1])
         xi_r[4:6] = (theta_r, phi_r)
         xi_r_dot[4:6] = sigma_r_dot
         err[4:6] = xi_r[4:6] - xi[4:6]

@@ -114,7 +114,8 @@ def run_in_process(
         out = law.output
         if status != Status.NONFINITE_INPUT:
             plant.set_controls(out.rotor_forces_n, out.joint_torques_nm)
-            estimator.set_input(applied_input(xi_hat, out.rotor_forces_n, out.joint_torques_nm))
+            tau_applied = np.clip(out.joint_torques_nm, -desc.max_torque_nm, desc.max_torque_nm)
+            estimator.set_input(applied_input(xi_hat, out.rotor_forces_n, tau_applied))
         # Log the true errors at this instant.
         p_e, R_e = robot.end_effector_pose(xi_true)
         log.t_s.append(t)

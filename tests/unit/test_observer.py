@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -131,9 +132,8 @@ def test_non_finite_sample_is_skipped(robot):
 
 def test_make_estimator_follows_the_config(robot):
     config = ControllerConfig.load()
-    assert isinstance(make_estimator(config, robot), FilteredDifferentiatorEstimator)
-    import dataclasses
-
+    paper = dataclasses.replace(config, estimator="first_order")
+    assert isinstance(make_estimator(paper, robot), FilteredDifferentiatorEstimator)
     obs = make_estimator(dataclasses.replace(config, estimator="observer"), robot)
     assert isinstance(obs, ModelObserver)
     with pytest.raises(ValueError):
