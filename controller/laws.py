@@ -40,6 +40,8 @@ class Status(enum.IntEnum):
     THRUST_TOO_LOW = 2  # Remark 3.2: ||u_f|| (or u_f,z) below the guard; thrust floored
     TILT_LIMITED = 3  # Remark 3.2: roll/pitch reference clamped inside (-pi/2, pi/2)
     NO_STATE = 4  # update() before set_state()/set_reference()
+    NONFINITE_REFERENCE = 5  # the CLIK's references diverged: restarted at the measured pose
+    NUMERICAL_FAILURE = 6  # singular matrix or non-finite output: law restarted, outputs held
 
 
 @dataclass
@@ -83,6 +85,12 @@ def force_from_thrust_and_attitude(f_z: float, psi: float, theta: float, phi: fl
 def body_torque_from_u_mu(ypr: np.ndarray, u_mu: np.ndarray) -> np.ndarray:
     """mu_b^b = R_b^T T^-T u_mu, eq. (34)."""
     return rotation_from_ypr(ypr).T @ np.linalg.solve(euler_rate_matrix(ypr).T, u_mu)
+
+
+def _finite_reference(ref) -> bool:
+    """Every field of an end-effector reference is finite."""
+    fields = (ref.p_W_m, ref.R_WE, ref.v_W_m_s, ref.omega_W_rad_s, ref.a_W_m_s2, ref.alpha_W_rad_s2)
+    return all(np.isfinite(np.sum(f)) for f in fields)
 
 
 class _HierarchicalLaw:
@@ -134,15 +142,19 @@ class _HierarchicalLaw:
         if xi is None or ref is None:
             self.output.status = Status.NO_STATE
             return Status.NO_STATE
-        if not (
-            np.isfinite(xi @ xi)
-            and np.isfinite(xi_dot @ xi_dot)
-            and np.isfinite(ref.p_W_m @ ref.p_W_m)
-        ):
+        if not (np.isfinite(xi @ xi) and np.isfinite(xi_dot @ xi_dot) and _finite_reference(ref)):
             self.output.status = Status.NONFINITE_INPUT
             return Status.NONFINITE_INPUT
         if not self._started:
             self.reset(xi)
+        try:
+            return self._step(xi, xi_dot, ref, dt_s)
+        except np.linalg.LinAlgError:  # e.g. J_zeta singular with the exact pseudo-inverse
+            self.reset(xi)
+            self.output.status = Status.NUMERICAL_FAILURE
+            return Status.NUMERICAL_FAILURE
+
+    def _step(self, xi, xi_dot, ref, dt_s: float) -> Status:
         terms = self.robot.terms(xi, xi_dot, with_coriolis=self.with_coriolis)
         clik_terms, clik_rates = terms, xi_dot
         if self.clik.gains.rates_from_reference:
@@ -153,9 +165,18 @@ class _HierarchicalLaw:
         zeta_r, zeta_r_dot, zeta_r_ddot = self.clik.update(
             terms=clik_terms, xi_dot=clik_rates, sigma_ddot=np.zeros(2), ref=ref, dt_s=dt_s
         )
+        if not np.isfinite(zeta_r @ zeta_r + zeta_r_dot @ zeta_r_dot + zeta_r_ddot @ zeta_r_ddot):
+            # Checked before the bottom layer so that no NaN reaches its integrators or chi_hat.
+            self.clik.reset(xi[ZETA_IDX])
+            self.output.status = Status.NONFINITE_REFERENCE
+            return Status.NONFINITE_REFERENCE
         out = self.output
         out.ee_error = self.clik.e
         status, f_z, mu_B, tau = self._bottom(terms, zeta_r, zeta_r_dot, zeta_r_ddot, dt_s)
+        if not np.isfinite(f_z + mu_B @ mu_B + tau @ tau):
+            self.reset(xi)
+            out.status = Status.NUMERICAL_FAILURE
+            return Status.NUMERICAL_FAILURE
         f = self.allocation.forces_from_wrench(f_z, mu_B)
         if self._allocation_mode == "yaw_last":
             f_prio = self.allocation.forces_yaw_last(f_z, mu_B)

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from plant.description import GRAVITY_M_S2
 
@@ -46,3 +49,54 @@ def test_motor_command_roundtrip(allocation):
     assert allocation.force_from_command(np.array([1.0]))[0] == allocation.max_force_n
     assert np.isclose(allocation.force_from_command(np.array([0.5]))[0], allocation.max_force_n / 4)
     assert np.isclose(allocation.max_force_n, 8.54858e-6 * 1200.0**2)
+
+
+def _in_range(f, allocation):
+    return bool(np.all(f >= -1e-12) and np.all(f <= allocation.max_force_n + 1e-12))
+
+
+def test_yaw_last_equals_the_exact_inverse_when_nothing_saturates(allocation, desc):
+    f_z = desc.total_mass_kg * 9.81
+    mu = np.array([0.3, -0.2, 0.1])
+    np.testing.assert_allclose(
+        allocation.forces_yaw_last(f_z, mu), allocation.forces_from_wrench(f_z, mu), atol=1e-12
+    )
+
+
+def test_yaw_last_gives_up_yaw_first_and_keeps_thrust_and_tilt_torque(allocation, desc):
+    f_z = desc.total_mass_kg * 9.81
+    mu = np.array([0.5, -0.4, 5.0])  # 5 N m of yaw is far beyond the drag authority
+    assert not _in_range(allocation.forces_from_wrench(f_z, mu), allocation)
+    f = allocation.forces_yaw_last(f_z, mu)
+    assert _in_range(f, allocation)
+    w = allocation.wrench_from_forces(f)
+    np.testing.assert_allclose(w[:3], [f_z, 0.5, -0.4], atol=1e-9)  # thrust, roll, pitch kept
+    assert 0.0 < w[3] < 5.0  # as much yaw as fits, same sign
+    # It is the most yaw that fits: a hair more puts a rotor out of range.
+    f_y = allocation.forces_from_wrench(0.0, np.array([0.0, 0.0, 1.0]))
+    assert not _in_range(f + 1e-6 * f_y, allocation) or not _in_range(f - 1e-6 * f_y, allocation)
+
+
+def test_yaw_last_scales_an_excessive_tilt_torque_keeping_its_direction(allocation, desc):
+    f_z = desc.total_mass_kg * 9.81
+    mu = np.array([20.0, 10.0, 0.2])
+    f = allocation.forces_yaw_last(f_z, mu)
+    assert _in_range(f, allocation)
+    w = allocation.wrench_from_forces(f)
+    assert w[0] == pytest.approx(f_z, abs=1e-9)
+    r = w[1] / 20.0
+    assert 0.0 < r < 1.0
+    assert w[2] == pytest.approx(10.0 * r, abs=1e-9)  # direction of the tilt torque kept
+    assert w[3] == pytest.approx(0.0, abs=1e-12)  # no room left: yaw given up entirely
+
+
+@given(
+    f_z=st.floats(-50.0, 200.0),
+    mu=st.tuples(*[st.floats(-30.0, 30.0)] * 3),
+)
+@settings(max_examples=300, deadline=None)
+def test_yaw_last_always_stays_in_range_and_keeps_feasible_thrust(allocation, f_z, mu):
+    f = allocation.forces_yaw_last(f_z, np.array(mu))
+    assert _in_range(f, allocation)
+    n = allocation.gamma.shape[1]
+    assert f.sum() == pytest.approx(min(max(f_z, 0.0), n * allocation.max_force_n), abs=1e-9)

@@ -89,3 +89,98 @@ def test_perfect_tracking_gives_the_error_dynamics_of_eq59(robot, desc, feedthro
     p_e, R_e = robot.end_effector_pose(xi)
     np.testing.assert_allclose(ref.p_W_m - p_e, expected, rtol=2e-3, atol=2e-6)
     np.testing.assert_allclose(orientation_error(R_e, R_d), 0.0, atol=2e-5)
+
+
+def _hover_reference(robot, xi, e0):
+    p_d, R_d = robot.end_effector_pose(xi)
+    return SimpleNamespace(
+        p_W_m=p_d + e0,
+        R_WE=R_d,
+        v_W_m_s=np.zeros(3),
+        omega_W_rad_s=np.zeros(3),
+        a_W_m_s2=np.zeros(3),
+        alpha_W_rad_s2=np.zeros(3),
+    )
+
+
+def test_rates_from_reference_gives_eq59_when_the_plant_follows_the_reference(robot, desc):
+    """With zeta = zeta_r exactly, the reference-rate variant is eq. (19) itself: eq. (59) decay."""
+    gains = ClikGains(
+        K_p=np.array([9, 9, 9, 8, 8, 8.0]),
+        K_v=np.array([8, 8, 8, 7, 7, 7.0]),
+        k_N=0.6,
+        attitude_feedthrough=False,
+        rates_from_reference=True,
+    )
+    clik = Clik(gains)
+    xi = desc.initial_xi().copy()
+    e0 = np.array([0.02, -0.01, 0.015])
+    ref = _hover_reference(robot, xi, e0)
+    z = co.ZETA_IDX
+    clik.reset(xi[z])
+    dt, T = 1e-3, 2.0
+    for _ in range(round(T / dt)):
+        xi_dot = np.zeros(12)
+        xi[z], xi_dot[z] = clik.zeta_r, clik.zeta_r_dot  # the plant is the reference
+        clik.update(
+            terms=robot.terms(xi, xi_dot), xi_dot=xi_dot, sigma_ddot=np.zeros(2), ref=ref, dt_s=dt
+        )
+    xi[z] = clik.zeta_r
+    l1, l2 = -4 + math.sqrt(7), -4 - math.sqrt(7)
+    expected = e0 * (l2 * math.exp(l1 * T) - l1 * math.exp(l2 * T)) / (l2 - l1)
+    p_e, _ = robot.end_effector_pose(xi)
+    np.testing.assert_allclose(ref.p_W_m - p_e, expected, rtol=2e-3, atol=2e-6)
+
+
+def test_rates_from_reference_ignores_the_measured_zeta_rates(robot, desc):
+    """No measured zeta rate reaches ddzeta_r; the measured pose still does."""
+    rng = np.random.default_rng(3)
+    z = co.ZETA_IDX
+    xi = desc.initial_xi().copy()
+    ref = _hover_reference(robot, xi, np.array([0.01, 0.02, -0.01]))
+    out = {}
+    for variant in (True, False):
+        clik = Clik(
+            ClikGains(
+                K_p=np.full(6, 9.0),
+                K_v=np.full(6, 8.0),
+                k_N=0.6,
+                attitude_feedthrough=False,
+                rates_from_reference=variant,
+            )
+        )
+        clik.reset(xi[z])
+        clik.zeta_r_dot = rng.normal(scale=0.3, size=10)
+        rates = np.zeros(12)
+        rates[z] = clik.zeta_r_dot
+        terms = robot.terms(xi, rates)  # J_dot along [dzeta_r, dsigma], as the law evaluates it
+        noisy = rates.copy()
+        noisy[z] += rng.normal(scale=0.5, size=10)
+        a_exact = clik.acceleration(terms=terms, xi_dot=rates, sigma_ddot=np.zeros(2), ref=ref)
+        a_noisy = clik.acceleration(terms=terms, xi_dot=noisy, sigma_ddot=np.zeros(2), ref=ref)
+        out[variant] = np.abs(a_noisy - a_exact).max()
+    assert out[True] == 0.0
+    assert out[False] > 0.1  # the measured-rate variant feels the perturbation
+    # The pose error is still closed on the measured pose.
+    clik = Clik(
+        ClikGains(
+            K_p=np.full(6, 9.0),
+            K_v=np.full(6, 8.0),
+            k_N=0.6,
+            attitude_feedthrough=False,
+            rates_from_reference=True,
+        )
+    )
+    clik.reset(xi[z])
+    a0 = clik.acceleration(
+        terms=robot.terms(xi, np.zeros(12)), xi_dot=np.zeros(12), sigma_ddot=np.zeros(2), ref=ref
+    )
+    xi_moved = xi.copy()
+    xi_moved[0] += 0.01
+    a1 = clik.acceleration(
+        terms=robot.terms(xi_moved, np.zeros(12)),
+        xi_dot=np.zeros(12),
+        sigma_ddot=np.zeros(2),
+        ref=ref,
+    )
+    assert np.abs(a1 - a0).max() > 0.01

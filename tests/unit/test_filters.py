@@ -9,6 +9,7 @@ import pytest
 
 from controller.filters import (
     PAPER_VELOCITY_TAU_S,
+    CommandFilter,
     FilterConfigError,
     FirstOrderDifferentiator,
     TaylorDifferentiator,
@@ -357,3 +358,29 @@ def test_taylor_grow_rejects_initial_derivatives() -> None:
     f = TaylorDifferentiator(n=1, dt_s=DT_S, warmup="grow")
     with pytest.raises(FilterConfigError, match="hold"):
         f.reset([0.0], dx0=[1.0])
+
+
+# ------------------------------------------------------------------ command filter
+
+
+def test_command_filter_white_noise_gain_is_below_the_taylor_differentiator() -> None:
+    """Acceleration noise per unit input noise: w^2 / (s + w)^2 vs the 15-sample Taylor fit."""
+    rng = np.random.default_rng(0)
+    noise = rng.normal(size=20000)
+    f = CommandFilter(n=1, dt_s=DT_S, omega_rad_s=30.0)
+    f.reset([0.0])
+    acc = np.array([f.update([n])[2, 0] for n in noise])[200:]
+    gain = float(np.std(acc))
+    taylor = TaylorDifferentiator(n=1, dt_s=DT_S, window=15, order=2)
+    acc_t = np.array([taylor.update(np.array([n]))[2, 0] for n in noise])[200:]
+    assert gain < 0.7 * float(np.std(acc_t))
+    assert gain < 30.0**2  # bounded by the peak of w^2 / (s + w)^2 (attained at high frequency)
+
+
+def test_command_filter_config_errors() -> None:
+    with pytest.raises(FilterConfigError):
+        CommandFilter(n=1, dt_s=0.0, omega_rad_s=30.0)
+    with pytest.raises(FilterConfigError):
+        CommandFilter(n=1, dt_s=DT_S, omega_rad_s=-1.0)
+    with pytest.raises(FilterConfigError):
+        CommandFilter(n=1, dt_s=DT_S, omega_rad_s=30.0, substeps=0)

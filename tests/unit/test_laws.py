@@ -141,3 +141,50 @@ def test_law_and_model_agree_eq41(robot, desc, config):
         worst = max(worst, float(np.max(np.abs(xi_ddot - predicted))))
         plant.step(5)
     assert worst < 1e-9
+
+
+def _running_law(robot, desc, config, name="adaptive"):
+    law = make_law(name, robot=robot, config=config)
+    xi0 = desc.initial_xi()
+    law.reset(xi0)
+    law.set_state(xi0, np.zeros(12))
+    law.set_reference(make_trajectory(robot, xi0).at(0.0))
+    assert law.update(0.005) == Status.OK
+    return law, xi0
+
+
+def test_diverged_clik_reference_is_restarted_and_never_reaches_the_bottom_layer(
+    robot, desc, config
+):
+    law, xi0 = _running_law(robot, desc, config)
+    before = law.output.rotor_forces_n.copy()
+    chi_before = law.output.chi_hat_norm
+    law.clik.zeta_r_dot[3] = math.inf  # an internal divergence (finite inputs)
+    with np.errstate(invalid="ignore"):
+        assert law.update(0.005) == Status.NONFINITE_REFERENCE
+    np.testing.assert_array_equal(law.output.rotor_forces_n, before)
+    assert law.output.chi_hat_norm == chi_before
+    np.testing.assert_array_equal(law.clik.zeta_r, xi0[[0, 1, 2, 3, 6, 7, 8, 9, 10, 11]])
+    assert law.update(0.005) == Status.OK  # recovers at the next step
+    assert np.all(np.isfinite(law.output.rotor_forces_n))
+
+
+def test_non_finite_reference_fields_are_rejected(robot, desc, config):
+    law, xi0 = _running_law(robot, desc, config, "pid")
+    ref = make_trajectory(robot, xi0).at(0.0)
+    for name in ("v_W_m_s", "omega_W_rad_s", "a_W_m_s2", "alpha_W_rad_s2", "R_WE"):
+        bad = dataclasses.replace(ref, **{name: getattr(ref, name) * math.nan})
+        law.set_reference(bad)
+        assert law.update(0.005) == Status.NONFINITE_INPUT, name
+
+
+def test_singular_jacobian_is_a_status_not_an_exception(robot, desc, config, monkeypatch):
+    law, _ = _running_law(robot, desc, config, "model_based")
+    before = law.output.rotor_forces_n.copy()
+
+    def singular(*args, **kwargs):
+        raise np.linalg.LinAlgError("Singular matrix")
+
+    monkeypatch.setattr("controller.clik.right_pseudo_inverse", singular)
+    assert law.update(0.005) == Status.NUMERICAL_FAILURE
+    np.testing.assert_array_equal(law.output.rotor_forces_n, before)
