@@ -35,7 +35,8 @@ class ClikGains:
     k_N: float
     damping: float = 0.0
     attitude_feedthrough: bool = True
-    rates_from_reference: bool = False  # v_e, dJ dzeta, null-space terms on dzeta_r (see acceleration)
+    # v_e, dJ dzeta and the null-space terms on dzeta_r (see `Clik.acceleration`).
+    rates_from_reference: bool = False
 
 
 def orientation_error(R_e: np.ndarray, R_d: np.ndarray) -> np.ndarray:

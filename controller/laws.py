@@ -17,6 +17,7 @@ output says when that happened.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import math
 from dataclasses import dataclass, field
@@ -88,9 +89,10 @@ def body_torque_from_u_mu(ypr: np.ndarray, u_mu: np.ndarray) -> np.ndarray:
 
 
 def _finite_reference(ref) -> bool:
-    """Every field of an end-effector reference is finite."""
-    fields = (ref.p_W_m, ref.R_WE, ref.v_W_m_s, ref.omega_W_rad_s, ref.a_W_m_s2, ref.alpha_W_rad_s2)
-    return all(np.isfinite(np.sum(f)) for f in fields)
+    """Every field of an end-effector reference is finite (sums of squares: NaN and inf propagate)."""
+    vectors = (ref.p_W_m, ref.v_W_m_s, ref.omega_W_rad_s, ref.a_W_m_s2, ref.alpha_W_rad_s2)
+    total = sum(float(x @ x) for x in vectors) + float(np.einsum("ij,ij->", ref.R_WE, ref.R_WE))
+    return math.isfinite(total)
 
 
 class _HierarchicalLaw:
@@ -161,7 +163,10 @@ class _HierarchicalLaw:
             # J_dot along [dzeta_r, dsigma]: no measured zeta rate in the CLIK's rate terms.
             clik_rates = xi_dot.copy()
             clik_rates[ZETA_IDX] = self.clik.zeta_r_dot
-            clik_terms = self.robot.terms(xi, clik_rates, with_coriolis=False)
+            J_dot = self.robot.jacobian_dot(xi, clik_rates)
+            clik_terms = dataclasses.replace(
+                terms, J_dot=J_dot, v_e=terms.J @ clik_rates, J_dot_xi_dot=J_dot @ clik_rates
+            )
         zeta_r, zeta_r_dot, zeta_r_ddot = self.clik.update(
             terms=clik_terms, xi_dot=clik_rates, sigma_ddot=np.zeros(2), ref=ref, dt_s=dt_s
         )

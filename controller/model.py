@@ -200,6 +200,20 @@ class RobotModel:
             J_dot_xi_dot=J_dot @ xi_dot,
         )
 
+    def jacobian_dot(self, xi: np.ndarray, xi_dot: np.ndarray) -> np.ndarray:
+        """dJ_xi/dt (6, 12) along dxi alone: the `terms` J_dot without the dynamics (eq. 15).
+
+        The CLIK evaluates it along its own reference rates (``rates_from_reference``),
+        where the rest of `terms` would be computed twice.
+        """
+        model, data = self.model, self.data
+        ff = self._map
+        ff.update(xi, xi_dot)
+        pin.computeJointJacobiansTimeVariation(model, data, ff.q, ff.J @ xi_dot)
+        J_pin = pin.getFrameJacobian(model, data, self.ee_frame_id, LWA)
+        Jd_pin = pin.getFrameJacobianTimeVariation(model, data, self.ee_frame_id, LWA)
+        return Jd_pin @ ff.J + J_pin @ ff.J_dot
+
     def forward_dynamics(self, xi: np.ndarray, xi_dot: np.ndarray, u: np.ndarray) -> np.ndarray:
         """ddxi = M^-1 (u - C dxi - g), eq. (11) with d = 0; u (12,) in xi coordinates."""
         t = self.terms(xi, xi_dot)

@@ -55,3 +55,64 @@ def bench_model(*, calls: int = 5000) -> list[tuple[str, np.ndarray]]:
     ]
     print_table(rows)
     return rows
+
+
+def bench_controller(*, steps: int = 2000) -> list[tuple[str, np.ndarray]]:
+    """Time one control step (set_state, set_reference, update) of each law along the helix.
+
+    The states are the hover pose with measurement-sized noise and the references
+    the helix's, so every branch of the step (CLIK, bottom layer, allocation,
+    adaptation) runs as in flight.
+    """
+    from controller.config import ControllerConfig
+    from controller.laws import make_law
+    from controller.model import RobotModel
+    from deploy.scenario import LAWS, make_trajectory
+    from plant.description import RobotDescription
+
+    robot = RobotModel(RobotDescription.load())
+    config = ControllerConfig.load()
+    xi0 = robot.desc.initial_xi()
+    traj = make_trajectory(robot, xi0)
+    rng = np.random.default_rng(0)
+    dt = config.dt_s
+    rows = []
+    for name in LAWS:
+        law = make_law(name, robot=robot, config=config)
+        law.reset(xi0)
+        k = 0
+
+        def step(law=law):
+            nonlocal k
+            law.set_state(xi0 + rng.normal(scale=1e-3, size=12), rng.normal(scale=1e-2, size=12))
+            law.set_reference(traj.at(k * dt))
+            law.update(dt)
+            k += 1
+
+        rows.append((f"{name} control step", time_call(step, calls=steps)))
+    print_table(rows)
+    return rows
+
+
+def bench_scenario(*, duration_s: float = 60.0) -> dict[str, float]:
+    """Real-time factor of the in-process case study per law, with MuJoCo alone as the floor."""
+    from deploy.scenario import LAWS, Scenario, run_in_process
+    from plant.description import RobotDescription
+    from plant.physics import Plant
+
+    plant = Plant(RobotDescription.load())
+    n = round(duration_s * 1000)
+    t0 = time.perf_counter()
+    for _ in range(n // 5):
+        plant.step(5)
+    floor = time.perf_counter() - t0
+    print(f"{'run':<24}  {'wall_s':>7}  {'sim/wall':>8}")
+    print(f"{'MuJoCo plant alone':<24}  {floor:7.2f}  {duration_s / floor:8.1f}")
+    rtf = {}
+    for name in LAWS:
+        t0 = time.perf_counter()
+        run_in_process(name, Scenario(seed=0, duration_s=duration_s))
+        wall = time.perf_counter() - t0
+        rtf[name] = duration_s / wall
+        print(f"{name + ' (in-process)':<24}  {wall:7.2f}  {rtf[name]:8.1f}")
+    return rtf

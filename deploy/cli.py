@@ -20,7 +20,20 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
     if args.what == "model":
         bench.bench_model(calls=args.calls)
+    elif args.what == "controller":
+        bench.bench_controller(steps=args.calls)
+    elif args.what == "scenario":
+        bench.bench_scenario(duration_s=args.duration)
     return 0
+
+
+def _cmd_reproduce(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from deploy.reproduce import default_jobs, reproduce
+
+    jobs = args.jobs or default_jobs()
+    return reproduce(Path(args.out), seed=args.seed, duration_s=args.duration, jobs=jobs)
 
 
 def _cmd_plant(args: argparse.Namespace) -> int:
@@ -109,9 +122,23 @@ def build_parser() -> argparse.ArgumentParser:
     check.set_defaults(func=_cmd_check)
 
     bench = sub.add_parser("bench", help="benchmarks that print figures")
-    bench.add_argument("what", choices=["model"])
+    bench.add_argument("what", choices=["model", "controller", "scenario"])
     bench.add_argument("--calls", type=int, default=5000, help="timed calls per row")
+    bench.add_argument(
+        "--duration", type=float, default=60.0, help="scenario: simulated seconds per law"
+    )
     bench.set_defaults(func=_cmd_bench)
+
+    rep = sub.add_parser(
+        "reproduce", help="the paper's case study for the three laws: Figs. 3-8 and results"
+    )
+    rep.add_argument("--out", required=True, help="output directory")
+    rep.add_argument("--seed", type=int, default=0, help="noise seed")
+    rep.add_argument(
+        "--duration", type=float, default=None, help="simulated seconds (default: the helix, 60)"
+    )
+    rep.add_argument("--jobs", type=int, default=0, help="parallel runs (default: one per core)")
+    rep.set_defaults(func=_cmd_reproduce)
 
     _add_plant_parser(sub)
     return parser

@@ -191,3 +191,10 @@ def test_single_purpose_queries_equal_the_fused_terms(robot, xi, xi_dot):
     np.testing.assert_allclose(robot.coriolis(xi, xi_dot), t.c, atol=1e-12)
     np.testing.assert_allclose(robot.gravity(xi), t.g, atol=1e-12)
     np.testing.assert_allclose(robot.terms(xi, xi_dot, with_coriolis=False).c, 0.0)
+
+
+def test_jacobian_dot_alone_equals_the_terms_one(robot):
+    rng = np.random.default_rng(11)
+    for _ in range(5):
+        xi, xi_dot = random_state(rng)
+        np.testing.assert_array_equal(robot.jacobian_dot(xi, xi_dot), robot.terms(xi, xi_dot).J_dot)
