@@ -1,0 +1,97 @@
+"""`amsitl reproduce`: its files, its checks and its determinism (in-process, shortened)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from deploy.cli import main
+from deploy.reproduce import assess
+from deploy.scenario import Scenario, run_in_process
+
+FIELDS = {
+    "ee_pos_err_peak_after_20s_m",
+    "ee_pos_err_rms_m",
+    "ee_ori_err_peak_after_20s_rad",
+    "lowlevel_rms",
+    "thrust_min_n",
+    "thrust_max_n",
+    "torque_max_nm",
+    "disturbance_peak_n",
+}
+
+
+@pytest.fixture(scope="module")
+def short_reproduction(tmp_path_factory):
+    """22 s of the case study (the disturbance starts at 20 s) for the three laws."""
+    out = tmp_path_factory.mktemp("reproduce")
+    code = main(["reproduce", "--out", str(out), "--duration", "22", "--jobs", "2"])
+    return out, code
+
+
+def test_writes_the_figures_and_the_results(short_reproduction):
+    out, code = short_reproduction
+    assert code in (0, 1)  # 1: a check failed, which results.md says
+    doc = json.loads((out / "results.json").read_text())
+    for law in ("adaptive", "model_based", "pid"):
+        assert FIELDS <= set(doc[law]), law
+        assert set(doc[law]["lowlevel_rms"]) == {
+            "vehicle_position_m",
+            "vehicle_attitude_rad",
+            "joints_rad",
+        }
+    assert doc["paper"]["disturbance_peak_n"] == {"x": 5.8, "y": 5.8, "z": 1.6}
+    assert code == (0 if all(c["passed"] for c in doc["checks"]) else 1)
+    md = (out / "results.md").read_text()
+    assert "| figure | adaptive | model_based | pid | paper |" in md
+    from matplotlib.image import imread
+
+    for n in range(3, 9):
+        (png,) = out.glob(f"fig{n}_*.png")
+        image = imread(png)
+        assert image.shape[0] > 200 and image.shape[1] > 400
+        assert float(np.std(image[..., :3])) > 0.02, f"{png.name} looks blank"
+
+
+def test_the_same_seed_gives_the_same_numbers_bit_for_bit():
+    a = run_in_process("adaptive", Scenario(seed=3, duration_s=1.5)).arrays()
+    b = run_in_process("adaptive", Scenario(seed=3, duration_s=1.5)).arrays()
+    c = run_in_process("adaptive", Scenario(seed=4, duration_s=1.5)).arrays()
+    for key in ("ee_pos_err_m", "rotor_forces_n", "joint_torques_nm"):
+        np.testing.assert_array_equal(a[key], b[key])
+    assert not np.array_equal(a["ee_pos_err_m"], c["ee_pos_err_m"])
+
+
+def _result(peak, rms_p, rms_q, *, f_min=1.0, f_max=10.0, sat=0):
+    return {
+        "ee_pos_err_peak_after_20s_m": peak,
+        "ee_pos_err_max_m": peak,
+        "lowlevel_rms": {"vehicle_position_m": rms_p, "joints_rad": rms_q},
+        "thrust_min_n": f_min,
+        "thrust_max_n": f_max,
+        "saturated_steps": sat,
+    }
+
+
+def test_checks_pass_on_the_papers_figures_and_fail_on_each_violation():
+    paper_like = {
+        "adaptive": _result(0.01, 0.01, 0.01),
+        "model_based": _result(0.012, 0.02, 0.02),
+        "pid": _result(0.04, 0.05, 0.05),
+    }
+    assert all(c.passed for c in assess(paper_like, max_force_n=12.31))
+    cases = {
+        "adaptive peak": {"adaptive": _result(0.02, 0.01, 0.01)},
+        "PID peak": {"pid": _result(0.015, 0.05, 0.05)},
+        "RMS vehicle_position_m": {"model_based": _result(0.012, 0.06, 0.02)},
+        "RMS joints_rad": {"adaptive": _result(0.01, 0.01, 0.03)},
+        "pid: rotor forces": {"pid": _result(0.04, 0.05, 0.05, f_max=13.0)},
+        "pid flies": {"pid": _result(0.9, 0.05, 0.05)},
+    }
+    for name, change in cases.items():
+        failed = [
+            c.name for c in assess({**paper_like, **change}, max_force_n=12.31) if not c.passed
+        ]
+        assert any(name in f for f in failed), (name, failed)
