@@ -1,0 +1,432 @@
+"""Rerun logging (bridge/rerun_*.py): sink specs, kinematics, and .rrd files read back."""
+
+from __future__ import annotations
+
+import base64
+import io
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import textwrap
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rerun.chunk import RrdReader
+
+from bridge import rerun_scene as scene
+from bridge.rerun_log import RunRecorder, new_recording_id
+from bridge.rerun_sink import (
+    DEFAULT_CONNECT_URL,
+    RerunSinkError,
+    SinkSpec,
+    parse_sink,
+    web_viewer_address,
+)
+from controller.coordinates import quat_wxyz_from_rotation, rotation_from_ypr
+
+N_STEPS = 400
+DT_S = 0.005
+
+
+# ----------------------------------------------------------------------- helpers
+def rows_per_entity(path: Path) -> dict[str, int]:
+    """Temporal rows per entity path of a .rrd file, read with Rerun's own reader."""
+    counts: dict[str, int] = {}
+    for chunk in RrdReader(path).stream():
+        if not chunk.is_static:
+            counts[chunk.entity_path] = counts.get(chunk.entity_path, 0) + chunk.num_rows
+    return counts
+
+
+def synthetic_step(k: int, xi0: np.ndarray) -> dict:
+    """A plausible control step at t = k * DT_S: a slow drift plus every series."""
+    t = k * DT_S
+    xi = xi0 + 0.1 * np.sin(t + np.arange(12))
+    return dict(
+        t_s=t,
+        xi=xi,
+        p_e_d=np.array([np.cos(t), np.sin(t), 1.5]),
+        rotor_forces_n=np.full(8, 6.4) + 0.1 * np.sin(t + np.arange(8)),
+        joint_torques_nm=0.2 * np.cos(t + np.arange(6)),
+        disturbance_n=np.array([5.8 * np.sin(t), 5.8 * np.cos(t), 1.6, 0.1, 0.1, 0.1]),
+        ee_pos_err_m=0.01 * t,
+        ee_ori_err_rad=0.02,
+        vehicle_pos_err_m=0.03,
+        vehicle_att_err_rad=0.04,
+        joint_err_rad=0.05,
+        delta_hat_norm=float(k),
+        status=0,
+        saturated=k % 2 == 0,
+    )
+
+
+@pytest.fixture(scope="module")
+def synthetic_rrd(tmp_path_factory, desc) -> Path:
+    """Given a 400-step synthetic run logged with the defaults, the saved file."""
+    path = tmp_path_factory.mktemp("rerun") / "run.rrd"
+    xi0 = desc.initial_xi()
+    with RunRecorder(sink=f"save={path}", recording_id="test-run", desc=desc, strict=True) as rec:
+        rec.log_desired_path(
+            np.column_stack(
+                (np.cos(np.r_[0:6:0.1]), np.sin(np.r_[0:6:0.1]), 0 * np.r_[0:6:0.1] + 1.5)
+            )
+        )
+        for k in range(N_STEPS):
+            rec.log_step(**synthetic_step(k, xi0))
+    return path
+
+
+# ----------------------------------------------------------------------- sink specs
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [
+        ("save=out/run.rrd", SinkSpec("save", path=Path("out/run.rrd"))),
+        (" save = run.rrd ", SinkSpec("save", path=Path("run.rrd"))),
+        ("spawn", SinkSpec("spawn")),
+        ("connect", SinkSpec("connect", url=DEFAULT_CONNECT_URL)),
+        (
+            "connect=rerun+http://10.0.0.2:9877/proxy",
+            SinkSpec("connect", url="rerun+http://10.0.0.2:9877/proxy"),
+        ),
+        ("web", SinkSpec("web")),
+        ("web=8080", SinkSpec("web", web_port=8080)),
+        ("web=8080:9999", SinkSpec("web", web_port=8080, grpc_port=9999)),
+    ],
+)
+def test_parse_sink_accepts_every_documented_form(text: str, expected: SinkSpec) -> None:
+    assert parse_sink(text) == expected
+    assert parse_sink(str(expected)) == expected  # str() round-trips
+
+
+@pytest.mark.parametrize(
+    ("text", "match"),
+    [
+        ("", "unknown sink"),
+        ("rrd=run.rrd", "unknown sink 'rrd'"),
+        ("save", "save needs a file"),
+        ("save=", "save needs a file"),
+        ("save=run.txt", r"must end in \.rrd"),
+        ("save=.rrd", r"must end in \.rrd"),
+        ("spawn=1", "spawn takes no value"),
+        ("connect=", "needs a URL"),
+        ("connect=http://127.0.0.1:9876/proxy", "must start with one of"),
+        ("connect=rerun+http://", "name a host"),
+        ("web=", "needs WEB_PORT"),
+        ("web=abc", "web port must be a number"),
+        ("web=0", r"1\.\.65535"),
+        ("web=8080:70000", r"1\.\.65535"),
+        ("web=9000:9000", "must differ"),
+    ],
+)
+def test_parse_sink_rejects_bad_specs_with_a_clear_message(text: str, match: str) -> None:
+    with pytest.raises(RerunSinkError, match=match):
+        parse_sink(text)
+    assert issubclass(RerunSinkError, ValueError)
+
+
+def test_each_process_gets_a_sink_it_can_open_alongside_the_others() -> None:
+    assert parse_sink("save=out/run.rrd").for_process("plant").path == Path("out/run.plant.rrd")
+    assert parse_sink("web=8080:9999").for_process("plant") == SinkSpec(
+        "connect", url="rerun+http://127.0.0.1:9999/proxy"
+    )
+    assert parse_sink("spawn").for_process("controller").kind == "connect"
+    connect = parse_sink("connect")
+    assert connect.for_process("plant") == connect
+    with pytest.raises(RerunSinkError, match="plain word"):
+        connect.for_process("../x")
+    assert web_viewer_address(parse_sink("web")) == (
+        "http://127.0.0.1:9090/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A9876%2Fproxy"
+    )
+
+
+def test_spawn_without_a_display_fails_at_open_time(monkeypatch) -> None:
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    with pytest.raises(RerunSinkError, match="needs a display"):
+        RunRecorder(sink="spawn", recording_id="x")
+
+
+# ----------------------------------------------------------------------- geometry
+def test_quaternions_match_the_scalar_reference_including_half_turns() -> None:
+    rng = np.random.default_rng(1)
+    ypr = rng.uniform(-np.pi, np.pi, (200, 3))
+    ypr[:4] = [[np.pi, 0, 0], [0, 0, np.pi], [np.pi / 2, 0, np.pi], [0, 0, 0]]  # every branch
+    R = np.stack([rotation_from_ypr(a) for a in ypr])
+    assert np.allclose(scene.rotations_from_ypr(ypr), R, atol=1e-12)
+    q = scene.quat_xyzw_from_rotations(R)
+    ref = np.stack([quat_wxyz_from_rotation(r) for r in R])[:, [1, 2, 3, 0]]
+    sign = np.sign(np.sum(q * ref, axis=1, keepdims=True))  # q and -q are one rotation
+    assert np.allclose(q, sign * ref, atol=1e-9)
+
+
+def test_arm_kinematics_agrees_with_pinocchio(desc, robot) -> None:
+    rng = np.random.default_rng(2)
+    xi = np.tile(desc.initial_xi(), (20, 1)) + rng.uniform(-1.0, 1.0, (20, 12))
+    X_WB, X_WJ, X_WE = scene.ArmKinematics.from_description(desc).frames(xi)
+    for k in range(len(xi)):
+        p_e, R_e = robot.end_effector_pose(xi[k])
+        assert np.allclose(X_WE[k, :3, 3], p_e, atol=1e-12)
+        assert np.allclose(X_WE[k, :3, :3], R_e, atol=1e-12)
+        assert np.allclose(X_WB[k, :3, :3], rotation_from_ypr(xi[k, 3:6]), atol=1e-12)
+    assert X_WJ.shape == (20, 6, 4, 4)
+
+
+def test_link_capsules_point_along_the_dh_segments(desc) -> None:
+    kin = scene.ArmKinematics.from_description(desc)
+    for i in range(6):
+        segment = desc.dh_link_transform(i)[:3, 3]
+        assert np.isclose(kin.link_lengths_m[i], np.linalg.norm(segment))
+        if kin.link_lengths_m[i] > 0:
+            assert np.allclose(kin.R_JC[i][:, 2] * kin.link_lengths_m[i], segment)
+
+
+# ----------------------------------------------------------------------- recordings
+def test_saved_run_has_every_entity_and_one_sample_per_step(synthetic_rrd: Path) -> None:
+    store = RrdReader(synthetic_rrd).store()
+    entities = set(store.schema().entity_paths())
+    expected = {f"/{e}" for e, _ in scene.SCALAR_SERIES.values()} | {
+        f"/{e}"
+        for e in (
+            scene.VEHICLE, scene.THRUST, scene.ARM, scene.EE, scene.EE_TRAIL, scene.EE_DESIRED,
+            scene.EE_DESIRED_PATH, scene.DISTURBANCE, "world/vehicle/hub", "world/vehicle/rotors",
+        )
+    }  # fmt: skip
+    assert expected <= entities
+    rows = rows_per_entity(synthetic_rrd)
+    for entity, _ in scene.SCALAR_SERIES.values():
+        assert rows[f"/{entity}"] == N_STEPS, entity  # scalars at full rate
+    n_3d = N_STEPS // 4  # default decimation_3d = 4
+    for entity in (scene.VEHICLE, scene.ARM, scene.EE, scene.EE_TRAIL, scene.THRUST):
+        assert rows[f"/{entity}"] == n_3d, entity
+
+
+def test_saved_run_carries_the_recording_id_and_the_blueprint(synthetic_rrd: Path) -> None:
+    reader = RrdReader(synthetic_rrd)
+    assert [s.recording_id for s in reader.recordings()] == ["test-run"]
+    assert reader.recordings()[0].application_id == "amsitl"
+    assert len(reader.blueprints()) == 1
+
+
+@pytest.mark.parametrize(("flush_every", "decimation_3d"), [(50, 4), (7, 3), (1, 1)])
+def test_counts_do_not_depend_on_the_flush_blocks(
+    tmp_path: Path, desc, flush_every: int, decimation_3d: int
+) -> None:
+    path = tmp_path / "blocks.rrd"
+    xi0 = desc.initial_xi()
+    with RunRecorder(
+        sink=f"save={path}",
+        recording_id="b",
+        desc=desc,
+        flush_every=flush_every,
+        decimation_3d=decimation_3d,
+        strict=True,
+    ) as rec:
+        for k in range(100):
+            rec.log_step(**synthetic_step(k, xi0))
+    rows = rows_per_entity(path)
+    assert rows["/plots/thrust_n"] == 100
+    assert rows["/world/arm"] == len(range(0, 100, decimation_3d))
+
+
+def test_every_scalar_series_has_a_column_and_an_entity() -> None:
+    from bridge.rerun_columns import SCALAR_WIDTHS
+
+    assert set(SCALAR_WIDTHS) == set(scene.SCALAR_SERIES)
+    for name, (_, names) in scene.SCALAR_SERIES.items():
+        assert SCALAR_WIDTHS[name] == (1 if names is None else len(names))
+
+
+def test_logging_neither_changes_nor_keeps_its_inputs(tmp_path: Path, desc) -> None:
+    step = synthetic_step(3, desc.initial_xi())
+    before = {k: np.array(v, copy=True) for k, v in step.items()}
+    with RunRecorder(sink=f"save={tmp_path / 'a.rrd'}", recording_id="a", strict=True) as rec:
+        rec.log_step(**step)
+        for v in step.values():  # the caller reuses its buffers
+            if isinstance(v, np.ndarray):
+                v += 100.0
+        buffered = rec._scalars.v[0, :8].copy()
+    assert np.allclose(buffered, before["rotor_forces_n"])
+    for k, v in step.items():
+        expected = before[k] + 100.0 if isinstance(v, np.ndarray) else before[k]
+        assert np.array_equal(np.asarray(v), expected), k
+
+
+def test_missing_series_are_not_logged_at_all(tmp_path: Path) -> None:
+    path = tmp_path / "partial.rrd"
+    with RunRecorder(sink=f"save={path}", recording_id="p", strict=True) as rec:
+        for k in range(10):
+            rec.log_step(
+                t_s=k * DT_S, rotor_forces_n=np.ones(8), ee_pos_err_m=None if k % 2 else 0.1
+            )
+    rows = rows_per_entity(path)
+    assert rows["/plots/thrust_n"] == 10
+    assert rows["/plots/ee_error/position_m"] == 5
+    assert "/plots/adaptive/delta_hat_norm" not in rows
+    assert "/world/vehicle" not in rows
+
+
+def test_a_failing_sink_is_counted_and_never_raised(tmp_path: Path, monkeypatch) -> None:
+    rec = RunRecorder(sink=f"save={tmp_path / 'f.rrd'}", recording_id="f", flush_every=5)
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("viewer gone")
+
+    monkeypatch.setattr(rec.rec, "send_columns", broken)
+    with pytest.warns(RuntimeWarning, match="viewer gone"):
+        for k in range(10):
+            rec.log_step(t_s=k * DT_S, ee_pos_err_m=0.1)
+    assert rec.send_errors == 2
+    monkeypatch.undo()
+    with pytest.warns(RuntimeWarning, match="2 send errors"):
+        rec.close()
+
+
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")
+def test_a_killed_process_leaves_what_it_flushed(tmp_path: Path) -> None:
+    path = tmp_path / "killed.rrd"
+    script = textwrap.dedent(
+        f"""
+        import os, signal, time
+        from bridge.rerun_log import RunRecorder
+        rec = RunRecorder(sink="save={path}", recording_id="k", flush_every=50)
+        for k in range(120):
+            rec.log_step(t_s=k * 0.005, ee_pos_err_m=0.1)
+        time.sleep(0.3)  # Rerun's writer thread: its batches are due within ~10 ms
+        os.kill(os.getpid(), signal.SIGKILL)
+        """
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", script], cwd=Path(__file__).parents[2], timeout=60, check=False
+    )
+    assert proc.returncode == -signal.SIGKILL
+    assert rows_per_entity(path)["/plots/ee_error/position_m"] == 100  # two flushes of 50
+
+
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")
+def test_an_exit_without_close_still_writes_the_last_block(tmp_path: Path) -> None:
+    path = tmp_path / "exit.rrd"
+    script = textwrap.dedent(
+        f"""
+        from bridge.rerun_log import RunRecorder
+        rec = RunRecorder(sink="save={path}", recording_id="e")
+        for k in range(120):
+            rec.log_step(t_s=k * 0.005, ee_pos_err_m=0.1)
+        """
+    )
+    subprocess.run(
+        [sys.executable, "-c", script], cwd=Path(__file__).parents[2], timeout=60, check=True
+    )
+    assert rows_per_entity(path)["/plots/ee_error/position_m"] == 120
+
+
+def test_log_run_writes_a_real_in_process_run(tmp_path: Path, desc) -> None:
+    from deploy.scenario import Scenario, run_in_process
+
+    log = run_in_process("adaptive", Scenario(seed=0, duration_s=1.0), desc=desc)
+    before = log.arrays()
+    path = tmp_path / "real.rrd"
+    with RunRecorder(
+        sink=f"save={path}", recording_id=new_recording_id(), desc=desc, strict=True
+    ) as rec:
+        rec.log_run(log)
+    rows = rows_per_entity(path)
+    assert rows["/plots/ee_error/position_m"] == len(log.t_s) == 200
+    assert rows["/plots/thrust_n"] == len(log.t_s)
+    assert rows["/world/ee_trail"] == len(log.t_s) // 4
+    assert "/world/vehicle" not in rows  # a RunLog has no xi: no vehicle pose
+    after = log.arrays()
+    assert all(np.array_equal(before[k], after[k]) for k in before)
+
+
+def test_recorder_arguments_are_checked() -> None:
+    with pytest.raises(ValueError, match="decimation_3d"):
+        RunRecorder(sink="save=x.rrd", recording_id="x", decimation_3d=0)
+    with pytest.raises(RerunSinkError):
+        RunRecorder(sink="bogus", recording_id="x")
+    assert not Path("x.rrd").exists()  # checked before anything is opened
+
+
+# ----------------------------------------------------------------------- web viewer
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _colourful_fraction(png: bytes) -> float:
+    """Share of clearly coloured pixels: the viewer's chrome and its loading screen are grey."""
+    from PIL import Image
+
+    rgb = np.asarray(Image.open(io.BytesIO(png)).convert("RGB"), dtype=float)
+    return float(np.mean(rgb.max(axis=2) - rgb.min(axis=2) > 60))
+
+
+def _screenshot_when_drawn(url: str, *, profile: Path, timeout_s: float) -> tuple[bytes, float]:
+    """Open ``url`` in headless Chromium and poll screenshots (CDP) until it is drawn."""
+    websockets = pytest.importorskip("websockets.sync.client")
+    port = _free_port()
+    browser = subprocess.Popen(
+        ["chromium", "--headless=new", "--no-sandbox", f"--remote-debugging-port={port}",
+         f"--user-data-dir={profile}", "--window-size=1280,800", "--enable-unsafe-swiftshader",
+         "--use-angle=swiftshader", "about:blank"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                targets = json.load(urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list"))
+                page = next(t for t in targets if t["type"] == "page")
+                break
+            except (OSError, StopIteration):
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.1)
+        with websockets.connect(page["webSocketDebuggerUrl"], max_size=None) as ws:
+            ids = iter(range(1, 1_000_000))
+
+            def call(method: str, **params) -> dict:
+                my_id = next(ids)
+                ws.send(json.dumps({"id": my_id, "method": method, "params": params}))
+                while (msg := json.loads(ws.recv()))["id" if "id" in msg else "method"] != my_id:
+                    pass
+                return msg["result"]
+
+            call("Page.navigate", url=url)
+            png, frac = b"", 0.0
+            while time.monotonic() < deadline and frac < 0.02:
+                time.sleep(1.0)
+                png = base64.b64decode(call("Page.captureScreenshot", format="png")["data"])
+                frac = _colourful_fraction(png)
+            return png, frac
+    finally:
+        browser.terminate()
+        browser.wait(10)
+
+
+@pytest.mark.skipif(shutil.which("chromium") is None, reason="no headless Chromium here")
+@pytest.mark.skipif(
+    not os.environ.get("AMSITL_BROWSER_TESTS"),
+    reason="~10 s of software rendering; set AMSITL_BROWSER_TESTS=1",
+)
+def test_the_web_viewer_draws_the_scene(tmp_path: Path, desc) -> None:
+    web_port, grpc_port = _free_port(), _free_port()
+    rec = RunRecorder(sink=f"web={web_port}:{grpc_port}", recording_id="web", desc=desc)
+    try:
+        xi0 = desc.initial_xi()
+        for k in range(N_STEPS):
+            rec.log_step(**synthetic_step(k, xi0))
+        rec.flush()
+        assert rec.address is not None
+        png, frac = _screenshot_when_drawn(rec.address, profile=tmp_path, timeout_s=60)
+        (tmp_path / "viewer.png").write_bytes(png)
+        assert frac > 0.02, f"viewer looks blank ({frac:.1%} coloured), see {tmp_path}/viewer.png"
+    finally:
+        rec.close()
