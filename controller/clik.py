@@ -37,6 +37,9 @@ class ClikGains:
     attitude_feedthrough: bool = True
     # v_e, dJ dzeta and the null-space terms on dzeta_r (see `Clik.acceleration`).
     rates_from_reference: bool = False
+    # > 0: the arm's references absorb the end-effector motion of the measured roll/pitch
+    # (`tilt_compensation`), with this damping of the least-squares inverse of J_q; 0: off.
+    tilt_compensation_damping: float = 0.0
 
 
 def orientation_error(R_e: np.ndarray, R_d: np.ndarray) -> np.ndarray:
@@ -156,6 +159,17 @@ class Clik:
         self.zeta_r = zeta_r + dt_s * zeta_r_dot + 0.5 * dt_s * dt_s * a
         self.zeta_r_dot = zeta_r_dot + dt_s * a
         return zeta_r, zeta_r_dot, a
+
+
+def tilt_compensation(J: np.ndarray, damping: float) -> np.ndarray:
+    """A (6, 2) with dq = A dsigma cancelling the end-effector motion of a roll/pitch change.
+
+    Minimises |J_q dq + J_sigma dsigma|^2 + damping^2 |dq|^2, i.e.
+    A = -J_q^T (J_q J_q^T + damping^2 I)^-1 J_sigma (damped because J_q is singular at
+    the stretched-elbow start pose). J is J_xi (6, 12) of eq. (7)-(10).
+    """
+    J_q, J_s = J[:, 6:12], J[:, SIGMA_IDX]
+    return -J_q.T @ np.linalg.solve(J_q @ J_q.T + damping * damping * np.eye(6), J_s)
 
 
 def wrap_angle(a: float) -> float:

@@ -48,6 +48,7 @@ def _clik(raw: dict) -> ClikGains:
         damping=_scalar(raw, "damping", allow_zero=True),
         attitude_feedthrough=bool(raw["attitude_feedthrough"]),
         rates_from_reference=bool(raw.get("rates_from_reference", False)),
+        tilt_compensation_damping=float(raw.get("tilt_compensation_damping", 0.0)),
     )
 
 

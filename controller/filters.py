@@ -559,15 +559,18 @@ class CommandFilter:
     that follows the input ``u`` with bandwidth ``omega_rad_s``: no numerical
     differentiation, so input noise reaches the acceleration through
     w^2 / (s + w)^2 (about w^2 = 900 s^-2 at most for w = 30) and not through the
-    1246 s^-2 white-noise gain of the 15-sample Taylor fit. ``update`` integrates
-    the zero-order-held input over one period in ``substeps`` steps.
+    1246 s^-2 white-noise gain of the 15-sample Taylor fit. ``update`` advances the
+    linear ODE exactly over one period of zero-order-held input (its transition
+    matrix is e^{-wh} [[1 + wh, h], [-w^2 h, 1 - wh]]), so the triple is the
+    filter's true state at the sample instants, whatever the period.
     """
 
-    def __init__(self, *, n: int, dt_s: float, omega_rad_s: float, substeps: int = 10) -> None:
-        if not (dt_s > 0 and omega_rad_s > 0 and substeps >= 1):
-            raise FilterConfigError("dt_s and omega_rad_s must be > 0, substeps >= 1")
-        self._n, self._dt_s = int(n), float(dt_s)
-        self._w, self._sub = float(omega_rad_s), int(substeps)
+    def __init__(self, *, n: int, dt_s: float, omega_rad_s: float) -> None:
+        if not (dt_s > 0 and omega_rad_s > 0):
+            raise FilterConfigError("dt_s and omega_rad_s must be > 0")
+        self._n, self._dt_s, self._w = int(n), float(dt_s), float(omega_rad_s)
+        wh = self._w * self._dt_s
+        self._phi = math.exp(-wh) * np.array([[1.0 + wh, self._dt_s], [-self._w * wh, 1.0 - wh]])
         self._est = np.zeros((3, self._n))
 
     def reset(self, x0: Array) -> None:
@@ -576,13 +579,10 @@ class CommandFilter:
         self._est[0] = np.asarray(x0, dtype=float)
 
     def update(self, u: Array) -> Array:
-        """One period with input u (n,); returns (3, n): value, rate, acceleration."""
+        """One period with input u (n,) held; returns (3, n): value, rate, acceleration."""
         u = np.asarray(u, dtype=float)
-        w, h = self._w, self._dt_s / self._sub
-        x, v = self._est[0].copy(), self._est[1].copy()
-        for _ in range(self._sub):
-            a = w * w * (u - x) - 2.0 * w * v
-            x = x + h * v + 0.5 * h * h * a
-            v = v + h * a
-        self._est = np.stack((x, v, w * w * (u - x) - 2.0 * w * v))
+        w = self._w
+        # Deviation from the equilibrium (u, 0) decays with the transition matrix.
+        x, v = self._phi @ np.stack((self._est[0] - u, self._est[1]))
+        self._est = np.stack((u + x, v, -w * w * x - 2.0 * w * v))
         return self._est.copy()

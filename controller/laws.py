@@ -26,7 +26,7 @@ import numpy as np
 
 from controller.adaptive import AdaptiveTerm, RbfRegressor, grid_centres
 from controller.allocation import Allocation
-from controller.clik import Clik, wrap_angle
+from controller.clik import Clik, tilt_compensation, wrap_angle
 from controller.config import ControllerConfig
 from controller.coordinates import ZETA_IDX, euler_rate_matrix, rotation_from_ypr
 from controller.filters import CommandFilter, FirstOrderDifferentiator, TaylorDifferentiator
@@ -175,6 +175,15 @@ class _HierarchicalLaw:
             self.clik.reset(xi[ZETA_IDX])
             self.output.status = Status.NONFINITE_REFERENCE
             return Status.NONFINITE_REFERENCE
+        damping = self.clik.gains.tilt_compensation_damping
+        if damping > 0.0:
+            # The tilt the vehicle needs (against the disturbance, to accelerate) swings the
+            # end-effector 0.47 m below it; the arm takes it out as a feedforward on the joint
+            # references, and the CLIK's own state stays that of a level vehicle.
+            A = tilt_compensation(terms.J, damping)
+            zeta_r, zeta_r_dot = zeta_r.copy(), zeta_r_dot.copy()
+            zeta_r[4:10] += A @ xi[4:6]
+            zeta_r_dot[4:10] += A @ xi_dot[4:6]
         out = self.output
         out.ee_error = self.clik.e
         status, f_z, mu_B, tau = self._bottom(terms, zeta_r, zeta_r_dot, zeta_r_ddot, dt_s)

@@ -184,3 +184,28 @@ def test_rates_from_reference_ignores_the_measured_zeta_rates(robot, desc):
         ref=ref,
     )
     assert np.abs(a1 - a0).max() > 0.01
+
+
+def test_tilt_compensation_cancels_the_end_effector_motion_of_a_tilt(robot):
+    """J_q A = -J_sigma where J_q is invertible; first-order check on the kinematics too."""
+    from controller.clik import tilt_compensation
+
+    rng = np.random.default_rng(2)
+    while True:  # a configuration clear of the arm's singularities
+        xi, _ = random_state(rng)
+        J = robot.terms(xi, np.zeros(12)).J
+        if np.linalg.svd(J[:, 6:12], compute_uv=False).min() > 0.05:
+            break
+    A = tilt_compensation(J, 1e-7)
+    np.testing.assert_allclose(J[:, 6:12] @ A, -J[:, co.SIGMA_IDX], atol=1e-9)
+    # Tilt by 1 mrad and move the joints by A dsigma: the end-effector pose stays put.
+    d_sigma = np.array([1e-3, -1e-3])
+    moved = xi.copy()
+    moved[co.SIGMA_IDX] += d_sigma
+    moved[6:12] += A @ d_sigma
+    p0, R0 = robot.end_effector_pose(xi)
+    p1, R1 = robot.end_effector_pose(moved)
+    assert np.linalg.norm(p1 - p0) < 1e-5  # second order in the 1e-3 rad step
+    assert np.linalg.norm(orientation_error(R1, R0)) < 1e-5
+    # Damping trades exactness for bounded joint motion: |A| shrinks as the damping grows.
+    assert np.linalg.norm(tilt_compensation(J, 0.3)) < np.linalg.norm(A)

@@ -363,6 +363,59 @@ def test_taylor_grow_rejects_initial_derivatives() -> None:
 # ------------------------------------------------------------------ command filter
 
 
+def test_command_filter_step_response_is_the_analytic_critically_damped_one() -> None:
+    """x'' = w^2 (u - x) - 2 w x' from rest: x = u (1 - (1 + w t) e^{-wt}), its rate and acceleration."""
+    w, u = 30.0, np.array([0.2, -0.1])
+    f = CommandFilter(n=2, dt_s=DT_S, omega_rad_s=w)
+    f.reset(np.zeros(2))
+    worst = 0.0
+    for k in range(1, 101):
+        x, v, a = f.update(u)
+        t = k * DT_S
+        e = math.exp(-w * t)
+        expected = np.stack(
+            (u * (1 - (1 + w * t) * e), u * w * w * t * e, u * w * w * (1 - w * t) * e)
+        )
+        worst = max(worst, float(np.abs((np.stack((x, v, a)) - expected) / (u * w * w)).max()))
+    assert worst < 1e-12  # exact discretisation: the ODE's own solution at the samples
+
+
+def test_command_filter_tracks_a_ramp_with_lag_2_over_omega() -> None:
+    """Type-1 steady state for a ramp: rate = slope, value lags by 2/w."""
+    w, slope = 20.0, 0.5
+    f = CommandFilter(n=1, dt_s=DT_S, omega_rad_s=w)
+    f.reset([0.0])
+    for k in range(1, 601):
+        x, v, _ = f.update([slope * k * DT_S])
+    # Each input is the ramp's value at the end of the period it is held over: it leads by dt/2.
+    assert v[0] == pytest.approx(slope, rel=1e-3)
+    assert x[0] == pytest.approx(slope * (600 * DT_S - 2.0 / w + DT_S / 2), abs=1e-6)
+
+
+def test_command_filter_matches_a_fine_integration_of_its_ode() -> None:
+    """Against RK4 at h/200 with the same held inputs: value, rate and acceleration agree."""
+    w, h = 30.0, DT_S
+    f = CommandFilter(n=1, dt_s=h, omega_rad_s=w)
+    f.reset([0.1])
+    rng = np.random.default_rng(1)
+    x, v = 0.1, 0.0
+    sub = h / 200
+
+    def deriv(x, v, u):
+        return v, w * w * (u - x) - 2.0 * w * v
+
+    for u in np.sin(1.5 * h * np.arange(200)) + 0.05 * rng.normal(size=200):
+        for _ in range(200):
+            k1 = deriv(x, v, u)
+            k2 = deriv(x + sub / 2 * k1[0], v + sub / 2 * k1[1], u)
+            k3 = deriv(x + sub / 2 * k2[0], v + sub / 2 * k2[1], u)
+            k4 = deriv(x + sub * k3[0], v + sub * k3[1], u)
+            x += sub / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
+            v += sub / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
+        est = f.update([u])[:, 0]
+        np.testing.assert_allclose(est, [x, v, deriv(x, v, u)[1]], atol=1e-9)
+
+
 def test_command_filter_white_noise_gain_is_below_the_taylor_differentiator() -> None:
     """Acceleration noise per unit input noise: w^2 / (s + w)^2 vs the 15-sample Taylor fit."""
     rng = np.random.default_rng(0)
@@ -382,5 +435,3 @@ def test_command_filter_config_errors() -> None:
         CommandFilter(n=1, dt_s=0.0, omega_rad_s=30.0)
     with pytest.raises(FilterConfigError):
         CommandFilter(n=1, dt_s=DT_S, omega_rad_s=-1.0)
-    with pytest.raises(FilterConfigError):
-        CommandFilter(n=1, dt_s=DT_S, omega_rad_s=30.0, substeps=0)
