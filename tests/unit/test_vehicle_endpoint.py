@@ -1,0 +1,188 @@
+"""Unit tests of the endpoint shell (bridge/vehicle.py) driven by hand with a fake clock.
+
+No thread: the test calls ``step(now)`` itself. The link is a real loopback UDP
+socket pair (the shell's job is moving bytes), the clock is a variable, so every
+reply is checked deterministically: COMMAND_ACK routing, the parameter protocol
+with PARAM_ERROR + PARAM_VALUE on refusal, REQUEST_MESSAGE, SET_MESSAGE_INTERVAL,
+and that one STATUSTEXT is sent for a refusal a client retries.
+"""
+
+from __future__ import annotations
+
+import math
+import socket
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mavlink
+
+from bridge.hil import HilDecoder, HilEncoder
+from bridge.params import vehicle_param_store
+from bridge.vehicle import LinkError, UdpLink, VehicleEndpoint, VehicleEndpointConfig
+from bridge.vehicle_state import ArmEvent, ParamEvent, VehicleState
+from controller.config import ControllerConfig
+from mission.validation import MissionLimits, mission_validator
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.t = 100.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+class Gcs:
+    """A raw ground station socket: sends frames as system 255, reads what comes back."""
+
+    def __init__(self) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(1.0)
+        self.port = self.sock.getsockname()[1]
+        self.encoder = HilEncoder(system_id=255, component_id=190)
+        self.decoder = HilDecoder()
+        self.vehicle: tuple[str, int] | None = None
+
+    def recv_all(self) -> list[mavlink.MAVLink_message]:
+        out = []
+        self.sock.settimeout(0.02)  # loopback: the datagrams are there once step() returned
+        while True:
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except TimeoutError:
+                return out
+            self.vehicle = addr
+            out += self.decoder.feed(data)
+
+    def send(self, msg: mavlink.MAVLink_message) -> None:
+        assert self.vehicle is not None
+        self.sock.sendto(self.encoder.pack(msg), self.vehicle)
+
+
+@pytest.fixture
+def rig() -> Iterator[tuple[VehicleEndpoint, Gcs, Clock]]:
+    gcs, clock = Gcs(), Clock()
+    endpoint = VehicleEndpoint(
+        VehicleEndpointConfig(links=(f"udpout:127.0.0.1:{gcs.port}",)),
+        params=vehicle_param_store(ControllerConfig.load()),
+        validator=mission_validator(limits=MissionLimits()),
+        clock=clock,
+    )
+    endpoint.step()
+    gcs.recv_all()  # first telemetry burst: learns the vehicle's address
+    yield endpoint, gcs, clock
+    endpoint.stop()
+    gcs.sock.close()
+
+
+def exchange(rig, msg) -> list[mavlink.MAVLink_message]:
+    endpoint, gcs, clock = rig
+    gcs.send(msg)
+    clock.t += 0.001
+    endpoint.step()
+    return [m for m in gcs.recv_all() if m.get_type() not in ("HEARTBEAT",)]
+
+
+def of(msgs, kind: str) -> list:
+    return [m for m in msgs if m.get_type() == kind]
+
+
+def test_link_urls_are_checked() -> None:
+    with pytest.raises(LinkError):
+        UdpLink("tcp:127.0.0.1:5760", system_id=1, component_id=1)
+    with pytest.raises(LinkError):
+        UdpLink("udpout:127.0.0.1", system_id=1, component_id=1)
+
+
+def test_arming_is_refused_then_accepted_with_a_state(rig) -> None:
+    endpoint = rig[0]
+    cmd = mavlink.MAVLink_command_long_message(1, 1, 400, 0, 1, *(math.nan,) * 6)
+    (ack,) = of(exchange(rig, cmd), "COMMAND_ACK")
+    assert (ack.command, ack.result, ack.target_system) == (400, mavlink.MAV_RESULT_DENIED, 255)
+    endpoint.publish(
+        VehicleState(
+            valid=True,
+            p_WB_W_m=np.array([0, 0, 2.0]),
+            R_WB=np.eye(3),
+            v_WB_W_m_s=np.zeros(3),
+            omega_B_rad_s=np.zeros(3),
+        )
+    )
+    (ack,) = of(exchange(rig, cmd), "COMMAND_ACK")
+    assert ack.result == mavlink.MAV_RESULT_ACCEPTED
+    assert endpoint.poll_events() == [ArmEvent(True, reason="command")]
+    assert endpoint.status().armed
+
+
+def test_refused_param_set_answers_error_and_current_value_once_noted(rig) -> None:
+    endpoint, _, _ = rig
+    set_nan = mavlink.MAVLink_param_set_message(1, 1, b"MB_KPP_X", math.nan, 9)
+    replies = exchange(rig, set_nan)
+    (err,) = of(replies, "PARAM_ERROR")
+    assert (err.param_id, err.error) == ("MB_KPP_X", mavlink.MAV_PARAM_ERROR_VALUE_OUT_OF_RANGE)
+    (value,) = of(replies, "PARAM_VALUE")
+    assert (value.param_id, value.param_value, value.param_type) == ("MB_KPP_X", 12.0, 9)
+    assert value.param_count == len(endpoint.params)
+    assert "not a finite number" in of(replies, "STATUSTEXT")[0].text
+    # A client retrying the same set gets the answer again, but not a second STATUSTEXT.
+    again = exchange(rig, set_nan)
+    assert of(again, "PARAM_ERROR") and not of(again, "STATUSTEXT")
+    assert endpoint.poll_events() == []
+
+
+def test_accepted_param_set_echoes_and_emits_an_event(rig) -> None:
+    endpoint, _, _ = rig
+    replies = exchange(rig, mavlink.MAVLink_param_set_message(1, 1, b"MB_KPP_X", 14.0, 9))
+    assert of(replies, "PARAM_VALUE")[0].param_value == 14.0
+    assert endpoint.poll_events() == [ParamEvent("MB_KPP_X", 14.0, ("model_based", "K_pP", 0))]
+
+
+def test_unknown_param_read_is_a_param_error(rig) -> None:
+    replies = exchange(rig, mavlink.MAVLink_param_request_read_message(1, 1, b"NO_SUCH", -1))
+    assert of(replies, "PARAM_ERROR")[0].error == mavlink.MAV_PARAM_ERROR_DOES_NOT_EXIST
+
+
+def test_param_list_sends_every_parameter(rig) -> None:
+    endpoint, _, _ = rig
+    replies = exchange(rig, mavlink.MAVLink_param_request_list_message(1, 1))
+    values = of(replies, "PARAM_VALUE")
+    assert [v.param_index for v in values] == list(range(len(endpoint.params)))
+
+
+def test_request_message_autopilot_version_acks_then_sends(rig) -> None:
+    cmd = mavlink.MAVLink_command_long_message(1, 1, 512, 0, 148, *(math.nan,) * 6)
+    replies = exchange(rig, cmd)
+    kinds = [m.get_type() for m in replies if m.get_type() in ("COMMAND_ACK", "AUTOPILOT_VERSION")]
+    assert kinds == ["COMMAND_ACK", "AUTOPILOT_VERSION"]
+    assert of(replies, "COMMAND_ACK")[0].result == mavlink.MAV_RESULT_ACCEPTED
+    cmd = mavlink.MAVLink_command_long_message(1, 1, 512, 0, 9999, *(math.nan,) * 6)
+    assert of(exchange(rig, cmd), "COMMAND_ACK")[0].result == mavlink.MAV_RESULT_UNSUPPORTED
+
+
+def test_set_message_interval_then_the_stream_runs(rig) -> None:
+    endpoint, gcs, clock = rig
+    odometry = mavlink.MAVLINK_MSG_ID_ODOMETRY
+    cmd = mavlink.MAVLink_command_long_message(1, 1, 511, 0, odometry, 50_000, *(math.nan,) * 5)
+    assert of(exchange(rig, cmd), "COMMAND_ACK")[0].result == mavlink.MAV_RESULT_ACCEPTED
+    endpoint.publish(
+        VehicleState(
+            valid=True,
+            p_WB_W_m=np.array([0, 0, 2.0]),
+            R_WB=np.eye(3),
+            v_WB_W_m_s=np.zeros(3),
+            omega_B_rad_s=np.zeros(3),
+        )
+    )
+    got = 0
+    for _ in range(10):  # 0.5 s of fake time at 50 ms steps: 10 ODOMETRY
+        clock.t += 0.05
+        endpoint.step()
+        got += len(of(gcs.recv_all(), "ODOMETRY"))
+    assert got == 10
+
+
+def test_command_for_another_component_is_ignored(rig) -> None:
+    cmd = mavlink.MAVLink_command_long_message(1, 100, 400, 0, 1, *(math.nan,) * 6)
+    assert of(exchange(rig, cmd), "COMMAND_ACK") == []

@@ -1,0 +1,100 @@
+"""Unit tests of bridge/params.py: the vehicle's parameter table, bounds and refusals."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from bridge.params import (
+    ParamError,
+    ParamSpec,
+    ParamStore,
+    apply_param,
+    gain_param_specs,
+    mission_limits,
+    vehicle_param_store,
+)
+from controller.config import ControllerConfig
+
+
+@pytest.fixture(scope="module")
+def config() -> ControllerConfig:
+    return ControllerConfig.load()
+
+
+@pytest.fixture
+def store(config) -> ParamStore:
+    return vehicle_param_store(config)
+
+
+def test_every_gain_of_tables_iii_and_iv_is_a_parameter_with_its_toml_value(config, store) -> None:
+    specs = {s.name: s for s in store.specs}
+    assert specs["MB_KPP_X"].default == 12.0 and specs["MB_KPP_X"].unit == "1/s^2"
+    assert specs["MB_KTHE_P"].default == 400.0
+    assert specs["MB_CLIK_KV_4"].default == 7.0
+    assert specs["PID_KPP_Z"].default == 200.0
+    assert specs["PID_KQP_6"].default == pytest.approx(0.2)
+    assert specs["AD_Q_7"].default == 100.0 and specs["AD_Q_7"].min == 0.0
+    # Every spec's path leads back to its value in the configuration.
+    for s in gain_param_specs(config):
+        obj = config
+        for key in s.path:
+            obj = obj[key] if isinstance(key, int) else getattr(obj, key)
+        assert float(np.float32(obj)) == s.default, s.name
+        assert len(s.name) <= 16 and s.min <= s.default <= s.max
+
+
+def test_bounds_are_a_hundredth_to_ten_times_the_value(store) -> None:
+    s = store.specs[store.index("MB_KPP_X")]
+    assert (s.min, s.max) == (pytest.approx(0.12), 120.0)
+
+
+@pytest.mark.parametrize(
+    ("value", "reason"),
+    [
+        (math.nan, "MB_KPP_X nan refused: not a finite number"),
+        (math.inf, "MB_KPP_X inf refused: not a finite number"),
+        (1e9, "MB_KPP_X 1e+09 refused: outside [0.12, 120] 1/s^2"),
+        (0.0, "MB_KPP_X 0 refused: outside [0.12, 120] 1/s^2"),
+    ],
+)
+def test_refused_sets_keep_the_value_and_say_why(store, value, reason) -> None:
+    result = store.set("MB_KPP_X", value)
+    assert (result.accepted, result.value, result.reason) == (False, 12.0, reason)
+    assert store.get("MB_KPP_X") == 12.0
+
+
+def test_accepted_set_is_stored_as_float32(store) -> None:
+    result = store.set("MB_KPP_X", 13.3)
+    assert result.accepted and result.value == float(np.float32(13.3)) == store.get("MB_KPP_X")
+
+
+def test_unknown_parameter_is_a_key_error(store) -> None:
+    with pytest.raises(KeyError):
+        store.set("NO_SUCH", 1.0)
+    assert store.index("NO_SUCH") is None
+
+
+def test_table_errors_are_raised_at_configuration_time() -> None:
+    spec = ParamSpec(name="A", default=1.0, min=0.0, max=2.0, unit="", description="")
+    with pytest.raises(ParamError, match="declared twice"):
+        ParamStore([spec, spec])
+    with pytest.raises(ParamError, match=r"1\.\.16 characters"):
+        ParamStore([ParamSpec(name="X" * 17, default=1, min=0, max=2, unit="", description="")])
+    with pytest.raises(ParamError, match="outside"):
+        ParamStore([ParamSpec(name="B", default=3, min=0, max=2, unit="", description="")])
+
+
+def test_apply_param_rebuilds_only_the_path(config) -> None:
+    new = apply_param(config, ("model_based", "clik", "K_p", 2), 5.0)
+    assert new.model_based.clik.K_p.tolist() == [9.0, 9.0, 5.0, 8.0, 8.0, 8.0]
+    assert config.model_based.clik.K_p[2] == 9.0  # the old configuration is untouched
+    assert new.pid is config.pid
+    assert apply_param(config, ("adaptive", "beta"), 2.0).adaptive.beta == 2.0
+
+
+def test_mission_limits_follow_the_mis_parameters(store) -> None:
+    store.set("MIS_MAX_SPEED", 0.8)
+    assert mission_limits(store).max_speed_m_s == pytest.approx(0.8)
