@@ -24,15 +24,15 @@ FIELDS = {
 
 
 @pytest.fixture(scope="module")
-def short_reproduction(tmp_path_factory):
-    """22 s of the case study (the disturbance starts at 20 s) for the three laws."""
+def reproduction(tmp_path_factory):
+    """The whole 60 s case study for the three laws, default seed (~30 s on two cores)."""
     out = tmp_path_factory.mktemp("reproduce")
-    code = main(["reproduce", "--out", str(out), "--duration", "22", "--jobs", "2"])
+    code = main(["reproduce", "--out", str(out), "--jobs", "2"])
     return out, code
 
 
-def test_writes_the_figures_and_the_results(short_reproduction):
-    out, code = short_reproduction
+def test_writes_the_figures_and_the_results(reproduction):
+    out, code = reproduction
     assert code in (0, 1)  # 1: a check failed, which results.md says
     doc = json.loads((out / "results.json").read_text())
     for law in ("adaptive", "model_based", "pid"):
@@ -53,6 +53,30 @@ def test_writes_the_figures_and_the_results(short_reproduction):
         image = imread(png)
         assert image.shape[0] > 200 and image.shape[1] > 400
         assert float(np.std(image[..., :3])) > 0.02, f"{png.name} looks blank"
+
+
+def test_tracking_figures_of_the_three_laws(reproduction):
+    """What the reproduction achieves today (docs/assumptions.md), with a margin of ~15 %.
+
+    The issue's bound (adaptive <= 1.5 cm) and the low-level RMS ordering are not
+    met yet; results.md reports them as FAIL, and these assertions pin the figures
+    we do reach so that a regression shows.
+    """
+    doc = json.loads((reproduction[0] / "results.json").read_text())
+    peak = {
+        law: doc[law]["ee_pos_err_peak_after_20s_m"] for law in ("adaptive", "model_based", "pid")
+    }
+    assert peak["adaptive"] < 0.035  # measured 2.93 cm (seeds 0-4: 2.77-3.22)
+    assert peak["adaptive"] < peak["model_based"] < peak["pid"]  # 2.9 < 5.9 < 11.0 cm
+    assert peak["pid"] >= 2.0 * peak["adaptive"]  # the paper: ~4 cm vs ~1 cm
+    rms = {law: doc[law]["lowlevel_rms"] for law in ("adaptive", "model_based", "pid")}
+    assert rms["adaptive"]["vehicle_position_m"] < rms["model_based"]["vehicle_position_m"]
+    assert rms["adaptive"]["joints_rad"] < rms["pid"]["joints_rad"]
+    for law in ("adaptive", "model_based", "pid"):
+        assert 0.0 <= doc[law]["thrust_min_n"] and doc[law]["thrust_max_n"] <= 12.31 + 1e-9
+        assert doc[law]["ee_pos_err_max_m"] < 0.5  # nobody diverges
+    d = doc["adaptive"]["disturbance_peak_n"]
+    assert 5.0 < d["x"] < 6.5 and 5.0 < d["y"] < 6.5 and 0.9 < d["z"] < 1.8  # paper 5.8, 5.8, 1.6
 
 
 def test_the_same_seed_gives_the_same_numbers_bit_for_bit():
