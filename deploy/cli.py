@@ -24,6 +24,10 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         bench.bench_controller(steps=args.calls)
     elif args.what == "scenario":
         bench.bench_scenario(duration_s=args.duration)
+    elif args.what == "sitl":
+        from deploy.bench_sitl import bench_sitl
+
+        bench_sitl(duration_s=args.duration)
     return 0
 
 
@@ -66,6 +70,7 @@ def _cmd_plant(args: argparse.Namespace) -> int:
             stale_action=args.stale_action,
             connect_timeout_s=args.connect_timeout or None,
             health_period_s=args.health_period,
+            record_path=args.record,
         )
     except (LockstepConfigError, PlantConfigError) as exc:
         print(f"amsitl plant: error: {exc}", file=sys.stderr)
@@ -109,7 +114,100 @@ def _add_plant_parser(sub) -> None:
         "--connect-timeout", type=float, default=30.0, help="wait for an autopilot [s]; 0 = forever"
     )
     p.add_argument("--health-period", type=float, default=2.0, help="health line period [s]")
+    p.add_argument("--record", default=None, help="write the per-frame truth (.npz) at exit")
     p.set_defaults(func=_cmd_plant)
+
+
+def _cmd_controller(args: argparse.Namespace) -> int:
+    from controller.config import DEFAULT_PATH, GainsError
+    from controller.node import ControllerConfigError, ControllerNodeConfig, run_controller
+
+    try:
+        config = ControllerNodeConfig(
+            instance=args.instance,
+            host=args.host,
+            port=args.port,
+            zenoh_connect=args.zenoh_connect,
+            law=args.law,
+            gains_path=args.config or str(DEFAULT_PATH),
+            autostart=args.autostart,
+            duration_s=args.duration,
+            connect_timeout_s=args.connect_timeout,
+            frame_timeout_s=args.frame_timeout,
+            joint_state_timeout_s=args.joint_timeout,
+            log_path=args.log,
+        )
+        return run_controller(config)
+    except (ControllerConfigError, GainsError, OSError) as exc:
+        print(f"amsitl controller: error: {exc}", file=sys.stderr)
+        return 2
+
+
+def _add_controller_parser(sub) -> None:
+    p = sub.add_parser(
+        "controller",
+        help="the controller process (our autopilot: TCP client of the plant, Zenoh arm)",
+    )
+    p.add_argument("--instance", type=int, default=0, help="vehicle instance N (default 0)")
+    p.add_argument("--host", default="127.0.0.1", help="the plant's address")
+    p.add_argument("--port", type=int, default=None, help="the plant's TCP port (default 4560 + N)")
+    p.add_argument(
+        "--zenoh-connect",
+        default=None,
+        help="the plant's Zenoh endpoint (default tcp/<host>:7447+N)",
+    )
+    p.add_argument("--law", choices=["adaptive", "model_based", "pid"], default="adaptive")
+    p.add_argument("--config", default=None, help="gains TOML (default controller/gains.toml)")
+    p.add_argument("--autostart", action="store_true", help="arm at start (no mission link yet)")
+    p.add_argument("--duration", type=float, default=None, help="stop at this sim time [s]")
+    p.add_argument("--connect-timeout", type=float, default=30.0, help="reach the plant [s]")
+    p.add_argument(
+        "--frame-timeout", type=float, default=10.0, help="plant silent this long = gone [s]"
+    )
+    p.add_argument(
+        "--joint-timeout", type=float, default=1.0, help="wait for a frame's joint state [s]"
+    )
+    p.add_argument("--log", default=None, help="write the per-step log (.npz) here at exit")
+    p.set_defaults(func=_cmd_controller)
+
+
+def _cmd_sitl(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from deploy.sitl import SitlConfig, SitlConfigError, run_sitl
+
+    try:
+        config = SitlConfig(
+            law=args.law,
+            duration_s=args.duration,
+            out_dir=Path(args.out),
+            seed=args.seed,
+            speed_factor=args.speed_factor,
+            instance=args.instance,
+            gains_path=args.config,
+            lockstep_timeout_s=args.timeout,
+        )
+    except SitlConfigError as exc:
+        print(f"amsitl sitl: error: {exc}", file=sys.stderr)
+        return 2
+    return run_sitl(config)
+
+
+def _add_sitl_parser(sub) -> None:
+    p = sub.add_parser(
+        "sitl", help="plant and controller as two processes in strict lockstep: fly the helix"
+    )
+    p.add_argument("--law", choices=["adaptive", "model_based", "pid"], default="adaptive")
+    p.add_argument(
+        "--speed-factor", type=float, default=None, help="sim/wall pace (default: unpaced)"
+    )
+    p.add_argument("--duration", type=float, default=None, help="sim seconds (default: 60)")
+    p.add_argument("--out", default="sitl_out", help="output directory (results.json)")
+    p.add_argument("--seed", type=int, default=0, help="noise seed")
+    p.add_argument("--instance", type=int, default=0, help="vehicle instance N (ports 4560+N)")
+    p.add_argument("--config", default=None, help="controller gains TOML")
+    p.add_argument("--timeout", type=float, default=1.0, help="strict lockstep timeout [s]")
+    p.set_defaults(func=_cmd_sitl)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -122,7 +220,7 @@ def build_parser() -> argparse.ArgumentParser:
     check.set_defaults(func=_cmd_check)
 
     bench = sub.add_parser("bench", help="benchmarks that print figures")
-    bench.add_argument("what", choices=["model", "controller", "scenario"])
+    bench.add_argument("what", choices=["model", "controller", "scenario", "sitl"])
     bench.add_argument("--calls", type=int, default=5000, help="timed calls per row")
     bench.add_argument(
         "--duration", type=float, default=60.0, help="scenario: simulated seconds per law"
@@ -141,6 +239,8 @@ def build_parser() -> argparse.ArgumentParser:
     rep.set_defaults(func=_cmd_reproduce)
 
     _add_plant_parser(sub)
+    _add_controller_parser(sub)
+    _add_sitl_parser(sub)
     return parser
 
 

@@ -2,7 +2,10 @@
 
 Plant at 1 kHz, controller at 200 Hz with zero-order hold, measurement noise on
 the pose feed, rates from the configured estimator (controller/observer.py), the
-helix reference.
+helix reference. The control logic is `controller.loop.ControlLoop`, the same
+object the controller process runs; with ``wire_float32`` (default) the run
+also models the MAVLink wire, so `amsitl sitl` in strict lockstep gives the
+same series for the same seed (tests/system/test_sitl.py).
 Everything runs in one process, deterministically for a seed.
 """
 
@@ -13,16 +16,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from controller.allocation import Allocation
+import controller.loop
 from controller.clik import orientation_error
 from controller.config import ControllerConfig
-from controller.laws import Status, make_law
+from controller.loop import ControlLoop
 from controller.model import RobotModel
-from controller.observer import generalized_input, make_estimator
 from mission.trajectory import HelixTrajectory
 from plant.description import RobotDescription
 from plant.disturbances import DisturbanceConfig
-from plant.physics import MeasurementNoise, Plant
+from plant.physics import MeasurementNoise, Plant, PoseFeedNoise
 
 LAWS = ("adaptive", "model_based", "pid")
 
@@ -38,6 +40,9 @@ class Scenario:
     noise: MeasurementNoise | None = field(default_factory=MeasurementNoise)
     disturbances: DisturbanceConfig = field(default_factory=DisturbanceConfig)
     true_velocities: bool = False  # feed the law the true dxi instead of the filtered one (tests)
+    # Model the MAVLink wire of the processes: the pose through ODOMETRY's float32
+    # fields and the motor commands u as float32 (what `amsitl sitl` does exactly).
+    wire_float32: bool = True
 
 
 @dataclass
@@ -59,6 +64,55 @@ class RunLog:
     status: list = field(default_factory=list)
     saturated: list = field(default_factory=list)
 
+    def record(
+        self,
+        robot: RobotModel,
+        *,
+        t_s: float,
+        ref_p_W_m: np.ndarray,
+        ref_R_WE: np.ndarray,
+        xi_r: np.ndarray,
+        delta_hat_norm: float,
+        status: int,
+        saturated: bool,
+        xi_true: np.ndarray,
+        applied: np.ndarray,
+        disturbance_n: np.ndarray,
+    ) -> None:
+        """Append one control step: the controller's side and the plant's truth over it.
+
+        The in-process run and `deploy.sitl.merge_records` both build the log
+        with this, so the two logs are computed alike.
+
+        Parameters
+        ----------
+        robot : the model giving the true end-effector pose of ``xi_true``.
+        t_s : time of the step [s].
+        ref_p_W_m, ref_R_WE : (3,), (3, 3) the end-effector reference at t_s.
+        xi_r : (12,) the law's configuration reference.
+        delta_hat_norm, status, saturated : the law's adaptive norm, status, saturation flag.
+        xi_true : (12,) true configuration at t_s.
+        applied : (14,) controls the plant applied over the step (rotors [N], joints [N m]).
+        disturbance_n : (3,) aerodynamic force of eq. (73) in the step's last physics step [N].
+        """
+        p_e, R_e = robot.end_effector_pose(xi_true)
+        self.t_s.append(t_s)
+        self.p_e.append(p_e)
+        self.p_e_d.append(ref_p_W_m)
+        self.ee_pos_err_m.append(float(np.linalg.norm(ref_p_W_m - p_e)))
+        self.ee_ori_err_rad.append(float(np.linalg.norm(orientation_error(R_e, ref_R_WE))))
+        e = xi_r - xi_true
+        e[3] = math.remainder(e[3], 2 * math.pi)
+        self.vehicle_pos_err_m.append(float(np.linalg.norm(e[0:3])))
+        self.vehicle_att_err_rad.append(float(np.linalg.norm(e[3:6])))
+        self.joint_err_rad.append(float(np.linalg.norm(e[6:12])))
+        self.rotor_forces_n.append(applied[:8])
+        self.joint_torques_nm.append(applied[8:])
+        self.disturbance_n.append(disturbance_n)
+        self.delta_hat_norm.append(delta_hat_norm)
+        self.status.append(int(status))
+        self.saturated.append(saturated)
+
     def arrays(self) -> dict[str, np.ndarray]:
         """The log as numpy arrays."""
         return {k: np.asarray(v) for k, v in self.__dict__.items()}
@@ -66,76 +120,99 @@ class RunLog:
 
 def make_trajectory(robot: RobotModel, xi0: np.ndarray) -> HelixTrajectory:
     """The paper's helix starting at the end-effector pose of xi0."""
-    p0, R0 = robot.end_effector_pose(xi0)
-    return HelixTrajectory(p0_W_m=p0, R0_WE=R0)
+    return controller.loop.make_trajectory(robot, xi0)
+
+
+class PoseWire:
+    """The pose feed through the MAVLink link, as the processes carry it.
+
+    The plant encodes ODOMETRY (`plant.node.pose_feed_message`: float32 NED
+    position and FRD->NED quaternion), the bytes are packed and parsed with the
+    link's own codec, and the controller decodes them
+    (`controller.node.xi_from_pose_message`). The joint positions travel as
+    float64 on Zenoh and are exact.
+    """
+
+    def __init__(self, noise: MeasurementNoise | None) -> None:
+        # The two process shells' codecs (imported here: a run without the wire needs neither).
+        from bridge.hil import HilDecoder, HilEncoder
+        from controller.node import xi_from_pose_message
+        from plant.node import pose_feed_message
+
+        self.noise = noise
+        self._encoder, self._decoder = HilEncoder(), HilDecoder()
+        self._encode, self._decode = pose_feed_message, xi_from_pose_message
+
+    def __call__(self, t_us: int, xi_meas: np.ndarray) -> np.ndarray:
+        """What the controller reads (12,) of the plant's noisy pose xi_meas (12,)."""
+        data = self._encoder.pack(self._encode(t_us, xi_meas, self.noise))
+        (msg,) = self._decoder.feed(data)
+        return self._decode(msg, xi_meas[6:12])
+
+
+def control_steps(duration_s: float, period_us: int) -> int:
+    """Control steps of a run: frames the plant advances before t >= duration (ceil)."""
+    return -(-round(duration_s * 1e6) // period_us)
 
 
 def run_in_process(
     law_name: str, scenario: Scenario = Scenario(), *, desc=None, config=None
 ) -> RunLog:
-    """Fly the helix with one law, plant and controller in this process."""
+    """Fly the helix with one law, plant and controller in this process.
+
+    Step k happens at t_k = k * control period (t_us integer, as the frames'
+    time_usec): the true state is sampled, the pose feed's noise added
+    (`plant.physics.PoseFeedNoise`, the plant process's draws), the loop run,
+    its commands held over the next ``physics_rate / control_rate`` physics steps.
+    """
     desc = desc or RobotDescription.load()
     config = config or ControllerConfig.load()
+    if scenario.control_rate_hz != config.control_rate_hz:
+        raise ValueError(
+            f"scenario control rate {scenario.control_rate_hz} Hz differs from the gains' "
+            f"{config.control_rate_hz} Hz"
+        )
     robot = RobotModel(desc)
     plant = Plant(
         desc, disturbances=scenario.disturbances, timestep_s=1.0 / scenario.physics_rate_hz
     )
-    law = make_law(law_name, robot=robot, config=config)
     steps_per_control = round(scenario.physics_rate_hz / scenario.control_rate_hz)
-    dt_c = steps_per_control / scenario.physics_rate_hz
-    xi0 = plant.xi()
-    traj = make_trajectory(robot, xi0)
-    duration = traj.total_duration_s if scenario.duration_s is None else scenario.duration_s
-    rng = np.random.default_rng(scenario.seed)
-    std = scenario.noise.std_vector() if scenario.noise else None
-    estimator = make_estimator(config, robot)
-    allocation = Allocation(desc)
-
-    def applied_input(xi: np.ndarray, rotor_forces_n: np.ndarray, tau_nm: np.ndarray):
-        return generalized_input(xi, allocation.wrench_from_forces(rotor_forces_n), tau_nm)
-
-    xi_meas0 = xi0 + (rng.normal(size=12) * std if std is not None else 0.0)
-    hold = plant.applied_controls()
-    estimator.reset(xi_meas0, applied_input(xi_meas0, hold[:8], hold[8:]))
-    law.reset(xi_meas0)
+    loop = ControlLoop(
+        law_name, robot=robot, config=config, float32_motor_commands=scenario.wire_float32
+    )
+    duration = (
+        loop.trajectory.total_duration_s if scenario.duration_s is None else scenario.duration_s
+    )
+    noise = PoseFeedNoise(scenario.noise, scenario.seed)
+    wire = PoseWire(scenario.noise) if scenario.wire_float32 else None
     log = RunLog()
-    n_control = math.floor(duration / dt_c + 1e-9)
-    for k in range(n_control):
-        t = k * dt_c
+    for k in range(control_steps(duration, loop.period_us)):
+        t_us = k * loop.period_us
+        t = controller.loop.sim_time_s(t_us)
         xi_true = plant.xi()
-        xi_meas = xi_true + rng.normal(size=12) * std if std is not None else xi_true
-        xi_hat, xi_dot = estimator.update(xi_meas)
-        if scenario.true_velocities:
-            xi_hat, xi_dot = xi_meas, plant.xi_dot()
-        ref = traj.at(t)
-        law.set_state(np.array(xi_hat), np.array(xi_dot))
-        law.set_reference(ref)
-        status = law.update(dt_c)
-        out = law.output
-        if status != Status.NONFINITE_INPUT:
+        xi_meas = noise.sample(xi_true)
+        if wire is not None:
+            xi_meas = wire(t_us, xi_meas)
+        true_rates = plant.xi_dot() if scenario.true_velocities else None
+        out = loop.step(t, xi_meas, true_rates=true_rates)
+        if out is not None and out.applied:
             plant.set_controls(out.rotor_forces_n, out.joint_torques_nm)
-            tau_applied = np.clip(out.joint_torques_nm, -desc.max_torque_nm, desc.max_torque_nm)
-            estimator.set_input(applied_input(xi_hat, out.rotor_forces_n, tau_applied))
-        # Log the true errors at this instant.
-        p_e, R_e = robot.end_effector_pose(xi_true)
-        log.t_s.append(t)
-        log.p_e.append(p_e)
-        log.p_e_d.append(ref.p_W_m)
-        log.ee_pos_err_m.append(float(np.linalg.norm(ref.p_W_m - p_e)))
-        log.ee_ori_err_rad.append(float(np.linalg.norm(orientation_error(R_e, ref.R_WE))))
-        e = out.xi_r - xi_true
-        e[3] = math.remainder(e[3], 2 * math.pi)
-        log.vehicle_pos_err_m.append(float(np.linalg.norm(e[0:3])))
-        log.vehicle_att_err_rad.append(float(np.linalg.norm(e[3:6])))
-        log.joint_err_rad.append(float(np.linalg.norm(e[6:12])))
         applied = plant.applied_controls()
-        log.rotor_forces_n.append(applied[:8])
-        log.joint_torques_nm.append(applied[8:])
-        log.delta_hat_norm.append(out.delta_hat_norm)
-        log.status.append(int(status))
-        log.saturated.append(out.saturated)
         plant.step(steps_per_control)
-        log.disturbance_n.append(plant.disturbance_W[0:3].copy())
+        if out is not None:
+            log.record(
+                robot,
+                t_s=t,
+                ref_p_W_m=out.ref.p_W_m,
+                ref_R_WE=out.ref.R_WE,
+                xi_r=out.xi_r,
+                delta_hat_norm=out.delta_hat_norm,
+                status=int(out.status),
+                saturated=out.saturated,
+                xi_true=xi_true,
+                applied=applied,
+                disturbance_n=plant.disturbance_W[0:3].copy(),
+            )
     return log
 
 

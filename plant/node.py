@@ -9,16 +9,24 @@ Frame k (simulated time t_k = k * frame period, time_usec = t_k in us):
 
 1. the frame is built from the state at t_k (`FrameBuilder`): HIL_SENSOR
    (id 0, all fields), HIL_STATE_QUATERNION (truth), ODOMETRY (the noisy pose
-   of the paper's "motion capture" feed, xi + N(0, diag(std)^2) drawn from a
-   generator seeded with ``seed``; velocities NaN = not measured), HIL_GPS
-   every 100 ms and HEARTBEAT every 1 s of simulated time; the joint state
-   (noisy q of the same draw) goes out on Zenoh;
+   of the paper's "motion capture" feed, one draw of
+   `plant.physics.PoseFeedNoise` per frame from frame 0, the in-process run's
+   draws; velocities NaN = not measured), HIL_GPS every 100 ms and HEARTBEAT
+   every 1 s of simulated time; the joint state (noisy q of the same draw)
+   goes out on Zenoh. HIL_SENSOR goes first in every mode (PX4 stamps
+   ODOMETRY with the clock HIL_SENSOR advances). Sending the pose first in
+   strict mode, to let our controller start while the rest is encoded, was
+   measured and gained nothing on a loaded 2-core machine;
 2. the lockstep machine (`bridge.lockstep.Lockstep`) says when frame k+1 may
    be simulated; meanwhile HIL_ACTUATOR_CONTROLS and torque commands are read;
 3. the controls are applied with zero-order hold for the frame (rotors from the
    last valid actuator message, zero unless armed, zero while the peer is lost;
    arm torques from the last command, or the watchdog's failsafe when stale)
    and the physics advances frame period / 1 ms steps.
+
+A reconnecting autopilot is sent the last frame again, and its joint state
+(published before the new peer subscribed). With ``record_path`` the plant
+writes the truth of each frame at exit (`TruthRecord`, used by ``amsitl sitl``).
 
 The shell owns sockets, clocks, signals and the health line; the pure parts
 (frame contents, lockstep, watchdog, actuator maps) are tested alone.
@@ -37,6 +45,7 @@ from typing import TextIO
 
 import mujoco
 import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
 
 from bridge.arm_messages import SEQ_MODULO, JointState, TorqueCmd
 from bridge.hil import (
@@ -65,7 +74,7 @@ from controller.coordinates import rotation_from_ypr
 from plant.description import RobotDescription
 from plant.disturbances import DisturbanceConfig
 from plant.motor import HOLD_BANDWIDTH_RAD_S, HoldGains, RotorMotors, hold_torque_nm
-from plant.physics import MeasurementNoise, Plant
+from plant.physics import MeasurementNoise, Plant, PoseFeedNoise
 from plant.sensors import (
     SensorConfig,
     sample_barometer,
@@ -111,6 +120,8 @@ class PlantNodeConfig:
     ready_timeout_s : strict mode: wall time to wait for the controller's Zenoh
         subscription before frame 0 (a joint state put before it is lost).
     health_period_s : wall time between health lines.
+    record_path : write the truth of every simulated frame and the health
+        counters to this ``.npz`` at exit (`TruthRecord`); None = no record.
     """
 
     instance: int = 0
@@ -130,6 +141,7 @@ class PlantNodeConfig:
     connect_timeout_s: float | None = 30.0
     ready_timeout_s: float = 10.0
     health_period_s: float = 2.0
+    record_path: str | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "stale_action", StaleAction(self.stale_action))
@@ -163,14 +175,26 @@ class PlantNodeConfig:
 # ------------------------------------------------------------------ frame (pure)
 
 
-def noisy_xi(xi: np.ndarray, noise: MeasurementNoise | None, rng: np.random.Generator):
-    """The pose feed xi + N(0, diag(std)^2) (12,), one draw of 12 per frame.
+def pose_feed_message(
+    t_us: int, xi_meas: np.ndarray, noise: MeasurementNoise | None
+) -> mavlink.MAVLink_odometry_message:
+    """ODOMETRY of the noisy pose xi_meas (12,) at frame time ``t_us`` [us].
 
-    Same draw as ``deploy.scenario.run_in_process`` (``rng.normal(size=12) * std``).
+    The "motion capture" feed: position and attitude only (velocities NaN, not
+    measured), with the feed's standard deviations on the covariance diagonal.
+    The in-process run builds the same message to model the wire
+    (`deploy.scenario`), so this is the one place the pose feed is encoded.
     """
-    if noise is None:
-        return np.array(xi, dtype=float)
-    return xi + rng.normal(size=12) * noise.std_vector()
+    nan3 = np.full(3, math.nan)
+    pose = PoseFeed(
+        p_WB_W_m=xi_meas[0:3],
+        R_WB=rotation_from_ypr(xi_meas[3:6]),
+        v_WB_W_m_s=nan3,
+        omega_B_rad_s=nan3,
+        position_std_m=noise.vehicle_position_m if noise else 0.0,
+        orientation_std_rad=noise.vehicle_orientation_rad if noise else 0.0,
+    )
+    return encode_odometry(time_usec=t_us, pose=pose)
 
 
 class FrameBuilder:
@@ -186,15 +210,23 @@ class FrameBuilder:
         self.plant = plant
         self.config = config
         self.encoder = HilEncoder()
-        self.pose_rng = np.random.default_rng(config.seed)
+        self.pose_noise = PoseFeedNoise(config.noise, config.seed)
         self.sensor_rng = np.random.default_rng([config.seed, 1])  # independent of the pose feed
         period = config.lockstep.frame_period_us
         self.frame_dt_s = period * 1e-6
         self.gps_every = max(1, round(100_000 / period))
         self.heartbeat_every = max(1, round(1_000_000 / period))
 
-    def build(self, k: int) -> tuple[bytes, JointState]:
-        """Frame ``k``: the MAVLink bytes to send and the joint state to publish."""
+    def pose(self, k: int) -> tuple[bytes, JointState]:
+        """Frame ``k``'s pose feed: the ODOMETRY bytes and the joint state (one noise draw)."""
+        cfg = self.config
+        t_us = k * cfg.lockstep.frame_period_us
+        xi_meas = self.pose_noise.sample(self.plant.xi())  # qpos only: no mj_forward needed
+        data = self.encoder.pack(pose_feed_message(t_us, xi_meas, cfg.noise))
+        return data, JointState(seq=k % SEQ_MODULO, t_us=t_us, q_rad=xi_meas[6:12])
+
+    def sensors(self, k: int) -> bytes:
+        """Frame ``k``'s HIL_SENSOR, HIL_STATE_QUATERNION and, when due, HIL_GPS and HEARTBEAT."""
         cfg, plant = self.config, self.plant
         t_us = k * cfg.lockstep.frame_period_us
         mujoco.mj_forward(plant.model, plant.data)  # derived quantities of the current state
@@ -216,25 +248,59 @@ class FrameBuilder:
                 time_usec=t_us, truth=VehicleTruth(**vars(kin)), origin=sens.home
             ),
         ]
-        xi_meas = noisy_xi(plant.xi(), cfg.noise, self.pose_rng)
-        nan3 = np.full(3, math.nan)
-        noise = cfg.noise
-        pose = PoseFeed(
-            p_WB_W_m=xi_meas[0:3],
-            R_WB=rotation_from_ypr(xi_meas[3:6]),
-            v_WB_W_m_s=nan3,  # a pose feed: velocities are not measured
-            omega_B_rad_s=nan3,
-            position_std_m=noise.vehicle_position_m if noise else 0.0,
-            orientation_std_rad=noise.vehicle_orientation_rad if noise else 0.0,
-        )
-        msgs.append(encode_odometry(time_usec=t_us, pose=pose))
         if k % self.gps_every == 0:
             gps = sample_gps(p_WB_W_m=kin.p_WB_W_m, v_WB_W_m_s=kin.v_WB_W_m_s, config=sens, rng=rng)
             msgs.append(encode_hil_gps(time_usec=t_us, **vars(gps)))
         if k % self.heartbeat_every == 0:
             msgs.append(encode_heartbeat())
-        data = b"".join(self.encoder.pack(m) for m in msgs)
-        return data, JointState(seq=k % SEQ_MODULO, t_us=t_us, q_rad=xi_meas[6:12])
+        return b"".join(self.encoder.pack(m) for m in msgs)
+
+    def build(self, k: int) -> tuple[bytes, JointState]:
+        """Frame ``k``: the MAVLink bytes (sensors first, they drive PX4's clock) and joint state."""
+        sensors = self.sensors(k)
+        pose, joint_state = self.pose(k)
+        return sensors + pose, joint_state
+
+
+class TruthRecord:
+    """The ground truth of each simulated frame, for the launcher's results (no I/O but `save`).
+
+    One row per frame advanced: the frame time [us], the true configuration xi
+    (12,) at that time, the controls applied over the frame (14,: rotor thrusts
+    [N] after MuJoCo's clipping, joint torques [N m]) and the aerodynamic force
+    of eq. (73) (3,) [N] in the frame's last physics step. These are the plant
+    side of `deploy.scenario.RunLog.record`; the controller logs the other side.
+    """
+
+    def __init__(self) -> None:
+        self.t_us: list[int] = []
+        self.xi: list[np.ndarray] = []
+        self.applied: list[np.ndarray] = []
+        self.disturbance_n: list[np.ndarray] = []
+
+    def add(self, t_us: int, xi: np.ndarray, applied: np.ndarray, disturbance_n: np.ndarray):
+        """Append one frame (arrays are copied by the caller)."""
+        self.t_us.append(t_us)
+        self.xi.append(xi)
+        self.applied.append(applied)
+        self.disturbance_n.append(disturbance_n)
+
+    def save(self, path: str, health: dict) -> None:
+        """Write the record and the health counters (JSON) to ``path`` (.npz), atomically."""
+        import json
+        import os
+
+        n = len(self.t_us)
+        tmp = f"{path}.tmp.npz"
+        np.savez(
+            tmp,
+            t_us=np.asarray(self.t_us, dtype=np.int64),
+            xi=np.asarray(self.xi, dtype=float).reshape(n, 12),
+            applied=np.asarray(self.applied, dtype=float).reshape(n, 14),
+            disturbance_n=np.asarray(self.disturbance_n, dtype=float).reshape(n, 3),
+            health=np.array(json.dumps(health)),
+        )
+        os.replace(tmp, path)  # a reader never sees half a file
 
 
 # ------------------------------------------------------------------ the shell
@@ -293,11 +359,13 @@ class PlantNode:
         self._tau_t_us = -1
         self._q_hold: np.ndarray | None = None
         self._last_frame = b""
-        self._wall0 = math.nan
+        self._wall0 = self._cpu0 = math.nan
         self._next_health = math.inf
         self.connections = 0
         self.rejected_actuators = 0
         self.dropped_connections = 0
+        self._last_joint_state: JointState | None = None
+        self.record = TruthRecord() if config.record_path else None
 
     # -------------------------------------------------------------- lifecycle
     def request_stop(self, reason: str = "stop requested") -> None:
@@ -339,6 +407,8 @@ class PlantNode:
         finally:
             self._health(final=True)
             self._close()
+            if self.record is not None:
+                self.record.save(self.config.record_path, self.health_counters())
 
     def _close(self) -> None:
         self._drop_peer(quiet=True)
@@ -363,7 +433,7 @@ class PlantNode:
             and not self._link.wait_ready(cfg.ready_timeout_s)
         ):
             self._say("warning: no arm torque subscriber yet; the first joint states may be lost")
-        self._wall0 = time.monotonic()
+        self._wall0, self._cpu0 = time.monotonic(), time.process_time()
         self._next_health = self._wall0 + cfg.health_period_s
         duration_us = None if cfg.duration_s is None else round(cfg.duration_s * 1e6)
         self._send_frame()
@@ -424,13 +494,18 @@ class PlantNode:
         else:
             self._q_hold = None
             tau = self._tau
-        self.plant.set_controls(forces, tau)
-        self.plant.step(self.substeps)
+        plant = self.plant
+        plant.set_controls(forces, tau)
+        if self.record is not None:
+            xi, applied = plant.xi(), plant.applied_controls()
+        plant.step(self.substeps)
+        if self.record is not None:
+            self.record.add(t_us, xi, applied, plant.disturbance_W[0:3].copy())
         self.k += 1
 
     def _send_frame(self) -> None:
         data, joint_state = self.frames.build(self.k)
-        self._last_frame = data
+        self._last_frame, self._last_joint_state = data, joint_state
         self._write(data)
         self._link.send(joint_state)
         self.lock.frame_sent(t_us=joint_state.t_us, wall_s=time.monotonic())
@@ -478,15 +553,18 @@ class PlantNode:
         self._say(f"autopilot connected from {addr[0]}:{addr[1]}")
         if self._last_frame:  # a reconnecting peer needs the frame it must answer
             self._write(self._last_frame)
+            # ... and its joint state: the first was published before the peer subscribed
+            self._link.wait_ready(min(self.config.ready_timeout_s, 1.0))
+            self._link.send(self._last_joint_state)
 
     def _drop_peer(self, *, quiet: bool = False) -> None:
         if self._peer is None:
             return
         self._peer.sock.close()
         self._peer = None
-        self.dropped_connections += 1
         self._motors, self._armed = None, False
-        if not quiet:
+        if not quiet:  # quiet: our own close at exit, not a peer lost
+            self.dropped_connections += 1
             self._say("autopilot disconnected")
 
     def _wait_io(self, until_s: float, reason: Reason) -> None:
@@ -557,6 +635,29 @@ class PlantNode:
             f"timeouts={s.timeouts} stale_arm={self.watchdog.episodes} "
             f"rejected_actuators={self.rejected_actuators} connections={self.connections}{junk}"
         )
+
+    def health_counters(self) -> dict:
+        """The health line's figures as a dict (for results.json)."""
+        s = self.lock.stats
+        wall = time.monotonic() - self._wall0 if math.isfinite(self._wall0) else 0.0
+        sim = s.sim_time_us * 1e-6
+        return {
+            "sim_time_s": sim,
+            "wall_s": wall,
+            "sim_wall_ratio": sim / wall if wall > 0 else 0.0,
+            "frames": s.frames,
+            "answers": s.answers,
+            "torque_answers": s.torque_answers,
+            "brakes": s.brakes,
+            "timeouts": s.timeouts,
+            "stale_arm": self.watchdog.episodes,
+            "rejected_actuators": self.rejected_actuators,
+            "connections": self.connections,
+            "dropped_connections": self.dropped_connections,
+            "stop_reason": self.stop_reason,
+            # CPU time [s] of all threads (Zenoh's included) since frame 0, for the benchmark
+            "cpu_loop_s": time.process_time() - self._cpu0 if math.isfinite(self._cpu0) else 0.0,
+        }
 
     def _health(self, *, final: bool = False) -> None:
         if not math.isfinite(self._wall0):

@@ -39,6 +39,34 @@ class MeasurementNoise:
         )
 
 
+class PoseFeedNoise:
+    """The noise of the pose feed: the one definition of its random draws.
+
+    Sample k of a run is xi_k + N(0, diag(std)^2), with one draw of 12 normals
+    per sample from ``numpy.random.default_rng(seed)`` and nothing else drawn
+    from that generator. The plant process draws one sample per frame from
+    frame 0 (`plant.node.FrameBuilder`) and the in-process run one per control
+    step from step 0 (`deploy.scenario.run_in_process`); with a 5 ms frame both
+    see the same sequence, which is what makes the two runs identical.
+
+    Parameters
+    ----------
+    noise : standard deviations; None = noise-free (the generator is not used).
+    seed : seed of the generator.
+    """
+
+    def __init__(self, noise: MeasurementNoise | None, seed: int) -> None:
+        self.noise = noise
+        self._std = None if noise is None else noise.std_vector()
+        self._rng = np.random.default_rng(seed)
+
+    def sample(self, xi: np.ndarray) -> np.ndarray:
+        """The next noisy sample (12,) of the true configuration xi (12,)."""
+        if self._std is None:
+            return np.array(xi, dtype=float)
+        return xi + self._rng.normal(size=12) * self._std
+
+
 class Plant:
     """The aerial manipulator in MuJoCo.
 

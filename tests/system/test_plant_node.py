@@ -9,6 +9,7 @@ deadline and every process is killed by PID in a fixture's finally.
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import signal
@@ -395,3 +396,38 @@ def test_sigterm_stops_the_plant_cleanly(start_plant, peers, hover) -> None:
     assert plant.proc.wait(timeout=3.0) == 0
     err = plant.proc.stderr.read().decode()
     assert "stopping: SIGTERM" in err and "final health" in err
+
+
+def test_strict_records_the_truth_in_px4s_frame_order(start_plant, peers, hover, tmp_path):
+    # Given a strict plant that records its truth, 0.5 s long
+    record = tmp_path / "truth.npz"
+    plant = start_plant("--lockstep", "strict", "--duration", "0.5", "--record", str(record))
+    peer = FakeAutopilot(plant, hover)
+    peers.append(peer)
+    peer.connect()
+    order: list[str] = []
+    original = peer.decoder.feed
+
+    def feed(data: bytes) -> list:
+        msgs = original(data)
+        order.extend(m.get_type() for m in msgs)
+        return msgs
+
+    peer.decoder.feed = feed
+    # When it is flown to its end with the hover controls
+    with pytest.raises(ConnectionError):
+        peer.run(frames=10_000)
+    assert plant.proc.wait(timeout=10.0) == 0
+    # Then each frame's HIL_SENSOR (PX4's clock) comes before its pose feed
+    firsts = [t for t in order if t in ("ODOMETRY", "HIL_SENSOR")]
+    assert firsts[:4] == ["HIL_SENSOR", "ODOMETRY"] * 2
+    # and the record holds one row per simulated frame: time, truth, applied controls
+    rec = np.load(record)
+    assert np.array_equal(rec["t_us"], np.arange(100) * 5000)
+    assert rec["xi"].shape == (100, 12) and rec["disturbance_n"].shape == (100, 3)
+    desc = RobotDescription.load()
+    np.testing.assert_allclose(rec["xi"][0], desc.initial_xi(), atol=1e-12)
+    f_hover = desc.max_rotor_force_n * hover.motors**2  # to float32 rounding of u on the wire
+    np.testing.assert_allclose(rec["applied"][:, :8], np.tile(f_hover, (100, 1)), rtol=1e-6)
+    health = json.loads(str(rec["health"]))
+    assert health["frames"] == 101 and health["timeouts"] == 0

@@ -1,0 +1,271 @@
+"""Tests of the controller process (``amsitl controller``) and of the loop it shares.
+
+The process tests run the real ``amsitl controller`` as a subprocess against a
+fake plant written here: a TCP server on 127.0.0.1:4560+N whose frames are
+the plant's own (`plant.node.FrameBuilder`) and the plant end of the Zenoh arm
+link. Every process is killed by PID in a fixture's finally; every wait is
+bounded. The pure tests pin the two wire claims the SITL equivalence rests on.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mavlink
+
+from bridge.hil import (
+    ActuatorCommand,
+    HilDecoder,
+    HilEncoder,
+    encode_hil_actuator_controls,
+)
+from bridge.zenoh_link import ArmLink, Role, default_endpoint
+from controller.config import ControllerConfig
+from controller.loop import ControlLoop, float32_motor_channel
+from controller.node import EXIT_NO_PLANT, EXIT_PLANT_GONE
+from deploy.scenario import PoseWire
+from deploy.sitl import free_instance
+from plant.description import RobotDescription
+from plant.motor import RotorMotors
+from plant.node import FrameBuilder, PlantNodeConfig, pose_feed_message
+from plant.physics import MeasurementNoise, Plant
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+# ------------------------------------------------------------------ pure
+
+
+def test_float32_motor_channel_is_what_the_plant_applies(desc, allocation) -> None:
+    # Given rotor forces across the range (and beyond it)
+    rng = np.random.default_rng(1)
+    forces = rng.uniform(-1.0, 1.1 * desc.max_rotor_force_n, size=(50, 8))
+    motors = RotorMotors(desc)
+    enc, dec = HilEncoder(component_id=1), HilDecoder()
+    for f in forces:
+        # When they go through the loop's channel and through the real wire
+        u, f_loop = float32_motor_channel(allocation, f)
+        data = enc.pack(encode_hil_actuator_controls(time_usec=0, motors=u, armed=True))
+        (msg,) = dec.feed(data)
+        cmd = dec.decode_actuator_controls(msg)
+        assert isinstance(cmd, ActuatorCommand)
+        # Then the plant applies exactly the forces the loop told its estimator
+        assert np.array_equal(motors.forces_n(cmd.motors, armed=True), f_loop)
+
+
+def test_the_pose_wire_rounds_only_the_vehicle_pose(desc) -> None:
+    rng = np.random.default_rng(2)
+    wire = PoseWire(MeasurementNoise())
+    for _ in range(20):
+        xi = desc.initial_xi() + rng.normal(scale=0.3, size=12)
+        xi_w = wire(0, xi)
+        np.testing.assert_allclose(xi_w[0:6], xi[0:6], atol=1e-6)  # float32 of ~2 m, of angles
+        assert np.array_equal(xi_w[6:12], xi[6:12])  # joints: float64 on Zenoh
+
+
+def test_the_loop_starts_on_its_first_finite_sample(robot) -> None:
+    loop = ControlLoop("adaptive", robot=robot, config=ControllerConfig.load())
+    assert loop.step(0.0, np.full(12, math.nan)) is None
+    assert not loop.started
+    xi0 = robot.desc.initial_xi() + 1e-3
+    out = loop.step(0.005, xi0)
+    assert loop.started and out is not None and out.applied
+    # at rest at the sample, under the input balancing gravity there: estimate = sample
+    assert np.array_equal(loop.estimator.xi, xi0)
+    assert np.array_equal(loop.estimator.xi_dot, np.zeros(12))
+
+
+def test_the_shared_loop_imports_no_protocol_library() -> None:
+    # The core both runners share stays a pure library (STYLE.md, "Boundaries you can check").
+    code = (
+        "import sys, controller.loop\n"
+        "bad = [m for m in ('pymavlink', 'zenoh', 'rerun', 'mujoco', 'socket') if m in sys.modules]\n"
+        "print(', '.join(bad), file=sys.stderr)\n"
+        "sys.exit(1 if bad else 0)"
+    )
+    done = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, timeout=60)
+    assert done.returncode == 0, done.stderr.decode()
+
+
+# ------------------------------------------------------------- fake plant
+
+
+class FakePlant:
+    """The plant's side of the link, driven by the test: frames out, answers in."""
+
+    def __init__(self, instance: int) -> None:
+        self.instance = instance
+        self.server = socket.create_server(("127.0.0.1", 4560 + instance))
+        self.link = ArmLink.open(
+            instance=instance, role=Role.PLANT, listen=[default_endpoint(instance)]
+        )
+        self.frames = FrameBuilder(
+            Plant(RobotDescription.load()), PlantNodeConfig(instance=instance)
+        )
+        self.decoder = HilDecoder()
+        self.conn: socket.socket | None = None
+
+    def accept(self, timeout_s: float = 20.0) -> None:
+        self.server.settimeout(timeout_s)
+        self.conn, _ = self.server.accept()
+        self.conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        assert self.link.wait_ready(10.0), "the controller never subscribed to joint_state"
+
+    def send_frame(self, k: int, *, pose: bytes | None = None) -> int:
+        """Frame k (its pose replaced by ``pose`` bytes if given); its time [us]."""
+        pose_bytes, joint_state = self.frames.pose(k)
+        self.link.send(joint_state)
+        self.conn.sendall((pose if pose is not None else pose_bytes) + self.frames.sensors(k))
+        return joint_state.t_us
+
+    def answer(self, t_us: int, timeout_s: float = 10.0):
+        """The (actuator message, torque command) answering frame ``t_us``."""
+        deadline = time.monotonic() + timeout_s
+        act = None
+        while act is None:
+            assert time.monotonic() < deadline, "no HIL_ACTUATOR_CONTROLS"
+            self.conn.settimeout(max(0.01, deadline - time.monotonic()))
+            data = self.conn.recv(65536)
+            assert data, "the controller closed the link"
+            for msg in self.decoder.feed(data):
+                if msg.get_type() == "HIL_ACTUATOR_CONTROLS":
+                    act = msg
+        tau = self.link.recv(max(0.0, deadline - time.monotonic()))
+        assert tau is not None, "no torque_cmd"
+        assert act.time_usec == t_us and tau.t_us == t_us
+        return self.decoder.decode_actuator_controls(act), tau
+
+    def close(self) -> None:
+        if self.conn is not None:
+            self.conn.close()
+        self.server.close()
+        self.link.close()
+
+
+@pytest.fixture
+def run() -> Iterator:
+    """Start ``amsitl controller`` and fake plants; all stopped in the finally."""
+    procs: list[subprocess.Popen] = []
+    plants: list[FakePlant] = []
+
+    def start(*args: str, plant: bool = True) -> tuple[subprocess.Popen, FakePlant | None, int]:
+        n = free_instance()
+        fake = FakePlant(n) if plant else None
+        if fake is not None:
+            plants.append(fake)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "deploy.cli", "controller", "--instance", str(n), *args],
+            cwd=REPO,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        )
+        procs.append(proc)
+        return proc, fake, n
+
+    try:
+        yield start
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(p.pid, signal.SIGKILL)
+            p.wait(5.0)
+        for f in plants:
+            f.close()
+
+
+# --------------------------------------------------------------- process
+
+
+def test_controller_flies_frames_skips_bad_poses_and_reports_a_dead_plant(run, tmp_path) -> None:
+    # Given a controller armed at start, logging, connected to the fake plant
+    log = tmp_path / "controller.npz"
+    proc, plant, _ = run("--autostart", "--log", str(log))
+    plant.accept()
+    # When 20 frames are sent
+    for k in range(20):
+        t_us = plant.send_frame(k)
+        cmd, tau = plant.answer(t_us)
+        # Then each is answered, armed, in lockstep, near hover, torques stamped with it
+        assert cmd.armed and cmd.lockstep and cmd.time_usec == t_us
+        assert np.all((cmd.motors > 0.5) & (cmd.motors < 0.9)), cmd.motors
+        assert tau.seq == k and np.all(np.isfinite(tau.tau_arm_nm))
+    # When a NaN pose and a pose in an unsupported frame arrive
+    enc = HilEncoder()
+    xi_nan = np.full(12, math.nan)
+    bad = [
+        enc.pack(pose_feed_message(20 * 5000, xi_nan, None)),
+        enc.pack(
+            mavlink.MAVLink_odometry_message(
+                21 * 5000,
+                mavlink.MAV_FRAME_BODY_FRD,
+                mavlink.MAV_FRAME_BODY_FRD,
+                0,
+                0,
+                0,
+                [1, 0, 0, 0],
+                0,
+                0,
+                0,
+                0,
+                0,
+                0,
+                [math.nan] * 21,
+                [math.nan] * 21,
+                0,
+                0,
+                100,
+            )
+        ),
+    ]
+    for k, pose in zip((20, 21), bad, strict=True):
+        t_us = plant.send_frame(k, pose=pose)
+        # Then they are still answered (the sample is skipped, the estimate predicted)
+        cmd, _ = plant.answer(t_us)
+        assert cmd.armed and np.all(np.isfinite(cmd.motors))
+    t_us = plant.send_frame(22)
+    plant.answer(t_us)
+    # When the plant closes the link mid-run
+    plant.conn.close()
+    plant.conn = None
+    # Then the controller exits non-zero at once, saying so
+    code = proc.wait(timeout=5.0)
+    err = proc.stderr.read().decode()
+    assert code == EXIT_PLANT_GONE, err
+    assert "the plant closed the connection at sim t=0.110 s" in err
+    counters = json.loads(str(np.load(log)["counters"]))
+    assert counters["invalid_pose"] == 2 and counters["answers"] == 23
+    assert counters["missing_joint_state"] == 0
+
+
+def test_a_disarmed_controller_answers_with_motors_off(run) -> None:
+    _proc, plant, _ = run()
+    plant.accept()
+    for k in range(3):
+        cmd, tau = plant.answer(plant.send_frame(k))
+        assert not cmd.armed and np.all(cmd.motors == 0.0)
+        assert np.all(tau.tau_arm_nm == 0.0)
+
+
+def test_no_plant_is_a_clear_error(run) -> None:
+    t0 = time.monotonic()
+    proc, _, n = run("--autostart", "--connect-timeout", "1", plant=False)
+    code = proc.wait(timeout=20.0)
+    err = proc.stderr.read().decode()
+    assert code == EXIT_NO_PLANT, err
+    assert f"no plant on 127.0.0.1:{4560 + n} within 1.0 s" in err
+    assert time.monotonic() - t0 < 15.0

@@ -1,0 +1,254 @@
+"""System tests of ``amsitl sitl``: plant and controller as real processes on 127.0.0.1.
+
+* Equivalence: the scenario through the two processes in strict lockstep gives
+  the in-process run's series (same seed) to 1e-9 — in fact bit for bit — and
+  two SITL runs are identical.
+* Supervision: killing the controller mid-run makes the launcher exit non-zero
+  within a few seconds naming it, and no process of the run survives.
+* Restart: a plant whose controller died accepts a new controller.
+
+Every process is started by a fixture that kills it by PID (or process group)
+in a finally; every wait has a wall-clock bound; Zenoh runs in peer mode on
+loopback with scouting off (`bridge.zenoh_link`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from controller.node import EXIT_PLANT_GONE
+from deploy.scenario import Scenario, metrics, run_in_process
+from deploy.sitl import Launcher, SitlConfig, free_instance
+
+REPO = Path(__file__).resolve().parents[2]
+SIM_S = 2.5  # simulated seconds of the equivalence runs
+
+
+def _alive(pid: int) -> bool:
+    """True while ``pid`` exists and is not a zombie."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(") ")[-1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+def _kill_group(pid: int) -> None:
+    for kill in (os.killpg, os.kill):
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            kill(pid, signal.SIGKILL)
+
+
+class Procs:
+    """Processes started by a test, killed by PID / process group in a finally."""
+
+    def __init__(self) -> None:
+        self.started: list[subprocess.Popen] = []
+        self.pids: list[int] = []  # grandchildren the launcher reported
+
+    def start(self, *args: str) -> subprocess.Popen:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "deploy.cli", *args],
+            cwd=REPO,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+            start_new_session=True,
+        )
+        self.started.append(proc)
+        return proc
+
+    def cleanup(self) -> None:
+        for pid in self.pids:
+            _kill_group(pid)
+        for proc in self.started:
+            if proc.poll() is None:
+                _kill_group(proc.pid)
+            proc.wait(5.0)
+
+
+@pytest.fixture
+def procs() -> Iterator[Procs]:
+    p = Procs()
+    try:
+        yield p
+    finally:
+        p.cleanup()
+
+
+class Lines:
+    """A background reader of a process's stderr, with a bounded wait for a pattern."""
+
+    def __init__(self, proc: subprocess.Popen) -> None:
+        self.lines: list[str] = []
+        self._cond = threading.Condition()
+        threading.Thread(target=self._read, args=(proc,), daemon=True).start()
+
+    def _read(self, proc: subprocess.Popen) -> None:
+        for raw in proc.stderr:
+            with self._cond:
+                self.lines.append(raw.decode(errors="replace").rstrip("\n"))
+                self._cond.notify_all()
+
+    def wait_for(self, pattern: str, timeout_s: float = 30.0, *, start: int = 0) -> re.Match:
+        deadline = time.monotonic() + timeout_s
+        rx = re.compile(pattern)
+        with self._cond:
+            while True:
+                for line in self.lines[start:]:
+                    if m := rx.search(line):
+                        return m
+                remaining = deadline - time.monotonic()
+                assert remaining > 0, f"no {pattern!r} within {timeout_s} s:\n" + "\n".join(
+                    self.lines[-20:]
+                )
+                self._cond.wait(remaining)
+
+    def text(self) -> str:
+        with self._cond:
+            return "\n".join(self.lines)
+
+
+# --------------------------------------------------------------- equivalence
+
+
+def _launch(tmp_path: Path, name: str, seed: int) -> tuple[dict, dict]:
+    """One SITL run through `Launcher` (children killed in its finally); (results, log arrays)."""
+    import io
+
+    out = tmp_path / name
+    config = SitlConfig(
+        duration_s=SIM_S,
+        out_dir=out,
+        seed=seed,
+        instance=free_instance(),
+        lockstep_timeout_s=10.0,  # a loaded CI machine must not turn a slow frame into a failure
+    )
+    sink = io.StringIO()
+    outcome = Launcher(config, log=sink).launch()
+    assert outcome.code == 0, sink.getvalue()
+    assert not any(_alive(pid) for pid in outcome.pids)
+    assert json.loads((out / "results.json").read_text()) == json.loads(json.dumps(outcome.results))
+    return outcome.results, outcome.log.arrays()
+
+
+def test_sitl_equals_the_in_process_run_and_repeats_itself(tmp_path) -> None:
+    # Given the same law, seed and duration
+    seed = 3
+    # When the scenario runs in-process and twice through the processes
+    reference = run_in_process("adaptive", Scenario(seed=seed, duration_s=SIM_S))
+    first, a = _launch(tmp_path, "first", seed)
+    second, b = _launch(tmp_path, "second", seed)
+    ref = reference.arrays()
+    # Then the end-effector error series agree with the in-process run to 1e-9
+    assert a["ee_pos_err_m"].shape == ref["ee_pos_err_m"].shape == (500,)
+    np.testing.assert_allclose(a["ee_pos_err_m"], ref["ee_pos_err_m"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(a["ee_ori_err_rad"], ref["ee_ori_err_rad"], rtol=0, atol=1e-9)
+    # (bit for bit, in fact, in every series: the runs share their code and their bits)
+    for key in ref:
+        assert np.array_equal(a[key], ref[key]), key
+    # and the two SITL runs are identical
+    for key in a:
+        assert np.array_equal(a[key], b[key]), key
+    # and results.json carries reproduce's layout for the law plus the health of both processes
+    expected = metrics(reference)
+    assert {k: first["adaptive"][k] for k in expected} == expected
+    assert first["scenario"] == {"seed": seed, "duration_s": SIM_S}
+    plant = first["health"]["plant"]
+    assert plant["frames"] == 501 and plant["timeouts"] == 0 and plant["stale_arm"] == 0
+    assert first["health"]["controller"]["invalid_pose"] == 0
+    assert second["health"]["plant"]["answers"] == plant["answers"]
+
+
+# --------------------------------------------------------------- supervision
+
+
+def test_killing_the_controller_stops_the_launcher_with_no_orphan(procs, tmp_path) -> None:
+    # Given a long SITL run that has started flying
+    n = free_instance()
+    launcher = procs.start("sitl", "--duration", "60", "--instance", str(n), "--out", str(tmp_path))
+    lines = Lines(launcher)
+    m = lines.wait_for(r"started the plant \(pid (\d+)\) and the controller \(pid (\d+)\)")
+    plant_pid, ctrl_pid = int(m.group(1)), int(m.group(2))
+    procs.pids += [plant_pid, ctrl_pid]
+    lines.wait_for(r"plant and controller connected")
+    time.sleep(0.5)  # let it fly a little
+    # When the controller is killed
+    t_kill = time.monotonic()
+    os.kill(ctrl_pid, signal.SIGKILL)
+    # Then the launcher exits non-zero within a few seconds, naming the controller
+    code = launcher.wait(timeout=10.0)
+    assert time.monotonic() - t_kill < 5.0
+    assert code != 0
+    assert re.search(r"the controller \(pid \d+\) exited with code -9", lines.text()), lines.text()
+    # and neither child is left behind
+    assert not _alive(plant_pid) and not _alive(ctrl_pid)
+    assert not (tmp_path / "results.json").exists()
+
+
+def test_ctrl_c_stops_the_launcher_and_both_children(procs, tmp_path) -> None:
+    # Given a SITL run that has started flying
+    n = free_instance()
+    launcher = procs.start("sitl", "--duration", "60", "--instance", str(n), "--out", str(tmp_path))
+    lines = Lines(launcher)
+    m = lines.wait_for(r"started the plant \(pid (\d+)\) and the controller \(pid (\d+)\)")
+    pids = [int(m.group(1)), int(m.group(2))]
+    procs.pids += pids
+    lines.wait_for(r"plant and controller connected")
+    # When it gets Ctrl-C
+    launcher.send_signal(signal.SIGINT)
+    # Then it exits 128 + SIGINT within a few seconds, and its children are gone
+    assert launcher.wait(timeout=10.0) == 128 + signal.SIGINT
+    assert "SIGINT: stopping the plant and the controller" in lines.text()
+    assert not any(_alive(pid) for pid in pids)
+
+
+def _health(lines: Lines, key: str) -> list[int]:
+    return [int(v) for v in re.findall(rf"\b{key}=(\d+)", lines.text())]
+
+
+def test_a_restarted_controller_is_accepted(procs) -> None:
+    # Given a strict plant that waits up to 20 s for a lost controller, and a controller
+    n = free_instance()
+    plant = procs.start("plant", "--instance", str(n), "--timeout", "20", "--health-period", "0.2")
+    plant_lines = Lines(plant)
+    first = procs.start("controller", "--instance", str(n), "--autostart")
+    plant_lines.wait_for(r"autopilot connected")
+    plant_lines.wait_for(r"health .*frames=([1-9]\d{2,})")  # >= 100 frames flown
+    # When the controller dies and a new one starts
+    mark = len(plant_lines.lines)
+    os.kill(first.pid, signal.SIGKILL)
+    first.wait(5.0)
+    plant_lines.wait_for(r"autopilot disconnected", start=mark)
+    frames_at_loss = max(_health(plant_lines, "frames"))
+    second = procs.start("controller", "--instance", str(n), "--autostart")
+    second_lines = Lines(second)
+    plant_lines.wait_for(r"autopilot connected", start=mark)
+    # Then the plant runs on with it: frames advance and it counts two connections
+    deadline = time.monotonic() + 15.0
+    while max(_health(plant_lines, "frames")) < frames_at_loss + 100:
+        assert time.monotonic() < deadline, plant_lines.text()
+        assert plant.poll() is None, plant_lines.text()
+        time.sleep(0.1)
+    assert max(_health(plant_lines, "connections")) == 2
+    assert max(_health(plant_lines, "timeouts")) == 0
+    # and the plant still flies (its health line), then stops cleanly
+    plant.send_signal(signal.SIGTERM)
+    assert plant.wait(5.0) == 0
+    # and the controller, losing its plant (a close or a reset, whichever it meets), says so
+    assert second.wait(10.0) == EXIT_PLANT_GONE, second_lines.text()
+    assert re.search(r"error: .* at sim t=\d+\.\d+ s; exiting", second_lines.text())
