@@ -37,7 +37,9 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     from deploy.reproduce import default_jobs, reproduce
 
     jobs = args.jobs or default_jobs()
-    return reproduce(Path(args.out), seed=args.seed, duration_s=args.duration, jobs=jobs)
+    return reproduce(
+        Path(args.out), seed=args.seed, duration_s=args.duration, jobs=jobs, rerun=not args.no_rerun
+    )
 
 
 def _cmd_plant(args: argparse.Namespace) -> int:
@@ -70,6 +72,10 @@ def _cmd_plant(args: argparse.Namespace) -> int:
             stale_action=args.stale_action,
             connect_timeout_s=args.connect_timeout or None,
             health_period_s=args.health_period,
+            zenoh_config=args.zenoh_config,
+            zenoh_credentials=args.zenoh_credentials,
+            rerun=args.rerun,
+            recording_id=args.recording_id,
             record_path=args.record,
         )
     except (LockstepConfigError, PlantConfigError) as exc:
@@ -114,6 +120,16 @@ def _add_plant_parser(sub) -> None:
         "--connect-timeout", type=float, default=30.0, help="wait for an autopilot [s]; 0 = forever"
     )
     p.add_argument("--health-period", type=float, default=2.0, help="health line period [s]")
+    p.add_argument(
+        "--zenoh-config", default=None, help="Zenoh config file (ACL, TLS: deploy/zenoh/)"
+    )
+    p.add_argument("--zenoh-credentials", default=None, help="Zenoh user:password file")
+    p.add_argument(
+        "--rerun",
+        default=None,
+        help="Rerun sink for the plant's share: save=PATH.rrd | spawn | connect[=URL] | web",
+    )
+    p.add_argument("--recording-id", default=None, help="Rerun recording id shared by the run")
     p.add_argument("--record", default=None, help="write the per-frame truth (.npz) at exit")
     p.set_defaults(func=_cmd_plant)
 
@@ -236,6 +252,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--duration", type=float, default=None, help="simulated seconds (default: the helix, 60)"
     )
     rep.add_argument("--jobs", type=int, default=0, help="parallel runs (default: one per core)")
+    rep.add_argument("--no-rerun", action="store_true", help="do not write the <law>.rrd recordings")
     rep.set_defaults(func=_cmd_reproduce)
 
     _add_plant_parser(sub)

@@ -164,8 +164,36 @@ def _num(x: float | None, scale: float = 1.0) -> str:
     return "n/a" if x is None else f"{scale * x:.3g}"
 
 
+def write_recordings(logs: dict, out_dir: Path, *, seed: int) -> list[Path]:
+    """One Rerun recording per law, ``out_dir/<law>.rrd``, written after the runs (no cost in them)."""
+    from types import SimpleNamespace
+
+    from bridge.rerun_log import RunRecorder, new_recording_id
+    from plant.description import RobotDescription
+
+    desc = RobotDescription.load()
+    paths = []
+    for law, arrays in logs.items():
+        path = out_dir / f"{law}.rrd"
+        with RunRecorder(
+            sink=f"save={path}",
+            recording_id=new_recording_id(),
+            desc=desc,
+            recording_name=f"amsitl reproduce {law} seed {seed}",
+        ) as rec:
+            rec.log_desired_path(arrays["p_e_d"][::10])
+            rec.log_run(SimpleNamespace(**arrays))
+        paths.append(path)
+    return paths
+
+
 def reproduce(
-    out_dir: Path, *, seed: int = 0, duration_s: float | None = None, jobs: int = 1
+    out_dir: Path,
+    *,
+    seed: int = 0,
+    duration_s: float | None = None,
+    jobs: int = 1,
+    rerun: bool = True,
 ) -> int:
     """Run the case study, write figures and results into ``out_dir``; 0 if every check passes."""
     from deploy.figures import write_figures
@@ -182,6 +210,7 @@ def reproduce(
     (out_dir / "results.json").write_text(json.dumps(doc, indent=2) + "\n")
     (out_dir / "results.md").write_text(results_markdown(results, checks, scenario))
     figures = write_figures(logs, out_dir)
+    recordings = write_recordings(logs, out_dir, seed=seed) if rerun else []
     for law, r in results.items():
         print(
             f"{law:<12} ee peak after 20 s {_cm(r['ee_pos_err_peak_after_20s_m']):>9}  "
@@ -190,7 +219,10 @@ def reproduce(
         )
     for c in checks:
         print(f"{'PASS' if c.passed else 'FAIL'}  {c.name}: {c.detail}")
-    print(f"wrote {out_dir / 'results.json'}, results.md and {len(figures)} figures")
+    print(
+        f"wrote {out_dir / 'results.json'}, results.md, {len(figures)} figures"
+        + (f" and {len(recordings)} Rerun recordings (<law>.rrd)" if recordings else "")
+    )
     return 0 if all(c.passed for c in checks) else 1
 
 

@@ -50,6 +50,7 @@ class RunLog:
     """Per-control-step time series (N samples at the control rate)."""
 
     t_s: list = field(default_factory=list)
+    xi: list = field(default_factory=list)  # true configuration (12,)
     p_e: list = field(default_factory=list)
     p_e_d: list = field(default_factory=list)
     ee_pos_err_m: list = field(default_factory=list)
@@ -97,6 +98,7 @@ class RunLog:
         """
         p_e, R_e = robot.end_effector_pose(xi_true)
         self.t_s.append(t_s)
+        self.xi.append(xi_true.copy())
         self.p_e.append(p_e)
         self.p_e_d.append(ref_p_W_m)
         self.ee_pos_err_m.append(float(np.linalg.norm(ref_p_W_m - p_e)))
@@ -112,6 +114,10 @@ class RunLog:
         self.delta_hat_norm.append(delta_hat_norm)
         self.status.append(int(status))
         self.saturated.append(saturated)
+
+    def row(self, i: int) -> dict:
+        """Step i as keyword arguments of `bridge.rerun_log.RunRecorder.log_step`."""
+        return {k: v[i] for k, v in self.__dict__.items()}
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The log as numpy arrays."""
@@ -156,7 +162,7 @@ def control_steps(duration_s: float, period_us: int) -> int:
 
 
 def run_in_process(
-    law_name: str, scenario: Scenario = Scenario(), *, desc=None, config=None
+    law_name: str, scenario: Scenario = Scenario(), *, desc=None, config=None, recorder=None
 ) -> RunLog:
     """Fly the helix with one law, plant and controller in this process.
 
@@ -164,6 +170,8 @@ def run_in_process(
     time_usec): the true state is sampled, the pose feed's noise added
     (`plant.physics.PoseFeedNoise`, the plant process's draws), the loop run,
     its commands held over the next ``physics_rate / control_rate`` physics steps.
+    ``recorder`` (a `bridge.rerun_log.RunRecorder`) gets every logged step live;
+    it only reads copies, so the results are the same with or without it.
     """
     desc = desc or RobotDescription.load()
     config = config or ControllerConfig.load()
@@ -213,6 +221,8 @@ def run_in_process(
                 applied=applied,
                 disturbance_n=plant.disturbance_W[0:3].copy(),
             )
+            if recorder is not None:
+                recorder.log_step(**log.row(-1))
     return log
 
 

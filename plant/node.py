@@ -122,6 +122,11 @@ class PlantNodeConfig:
     health_period_s : wall time between health lines.
     record_path : write the truth of every simulated frame and the health
         counters to this ``.npz`` at exit (`TruthRecord`); None = no record.
+    zenoh_config, zenoh_credentials : Zenoh config file (access control, TLS:
+        deploy/zenoh/) and credentials file, passed to `bridge.zenoh_link.ArmLink.open`.
+    rerun : Rerun sink spec (`bridge.rerun_sink.parse_sink`) for the plant's share of
+        the run (true pose, rotor thrusts, joint torques, disturbance); None = off.
+    recording_id : Rerun recording id shared with the other processes of the run.
     """
 
     instance: int = 0
@@ -142,6 +147,10 @@ class PlantNodeConfig:
     ready_timeout_s: float = 10.0
     health_period_s: float = 2.0
     record_path: str | None = None
+    zenoh_config: str | None = None
+    zenoh_credentials: str | None = None
+    rerun: str | None = None
+    recording_id: str | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "stale_action", StaleAction(self.stale_action))
@@ -156,6 +165,13 @@ class PlantNodeConfig:
             raise PlantConfigError(f"duration_s must be >= 0, got {self.duration_s}")
         if self.stale_after_us < 0:
             raise PlantConfigError(f"stale_after_us must be >= 0, got {self.stale_after_us}")
+        if self.rerun is not None:
+            from bridge.rerun_sink import RerunSinkError, parse_sink
+
+            try:
+                parse_sink(self.rerun)
+            except RerunSinkError as exc:
+                raise PlantConfigError(f"--rerun: {exc}") from None
 
     @property
     def tcp_port(self) -> int:
@@ -366,6 +382,7 @@ class PlantNode:
         self.dropped_connections = 0
         self._last_joint_state: JointState | None = None
         self.record = TruthRecord() if config.record_path else None
+        self.recorder = None  # bridge.rerun_log.RunRecorder when config.rerun is set
 
     # -------------------------------------------------------------- lifecycle
     def request_stop(self, reason: str = "stop requested") -> None:
@@ -391,7 +408,11 @@ class PlantNode:
             try:
                 self._listener = socket.create_server((cfg.host, cfg.tcp_port), backlog=1)
                 self._link = ArmLink.open(
-                    instance=cfg.instance, role=Role.PLANT, listen=[cfg.zenoh_endpoint]
+                    instance=cfg.instance,
+                    role=Role.PLANT,
+                    listen=[cfg.zenoh_endpoint],
+                    config_file=cfg.zenoh_config,
+                    credentials_file=cfg.zenoh_credentials,
                 )
             except Exception as exc:  # port in use, bad address: say so, no traceback
                 self._say(
@@ -403,12 +424,16 @@ class PlantNode:
                 f"listening on tcp {cfg.host}:{cfg.tcp_port}, zenoh {cfg.zenoh_endpoint}, "
                 f"lockstep {cfg.lockstep.mode}"
             )
+            if cfg.rerun:
+                self.recorder = _open_recorder(cfg, self.plant.desc)
             return self._serve()
         finally:
             self._health(final=True)
             self._close()
             if self.record is not None:
                 self.record.save(self.config.record_path, self.health_counters())
+            if self.recorder is not None:
+                self.recorder.close()
 
     def _close(self) -> None:
         self._drop_peer(quiet=True)
@@ -496,11 +521,22 @@ class PlantNode:
             tau = self._tau
         plant = self.plant
         plant.set_controls(forces, tau)
-        if self.record is not None:
+        logging = self.record is not None or self.recorder is not None
+        if logging:
             xi, applied = plant.xi(), plant.applied_controls()
         plant.step(self.substeps)
-        if self.record is not None:
-            self.record.add(t_us, xi, applied, plant.disturbance_W[0:3].copy())
+        if logging:
+            disturbance = plant.disturbance_W[0:3].copy()
+            if self.record is not None:
+                self.record.add(t_us, xi, applied, disturbance)
+            if self.recorder is not None:  # buffered: a few us per frame
+                self.recorder.log_step(
+                    t_s=t_us * 1e-6,
+                    xi=xi,
+                    rotor_forces_n=applied[:8],
+                    joint_torques_nm=applied[8:],
+                    disturbance_n=disturbance,
+                )
         self.k += 1
 
     def _send_frame(self) -> None:
@@ -667,6 +703,18 @@ class PlantNode:
 
     def _say(self, text: str) -> None:
         print(f"amsitl plant[{self.config.instance}]: {text}", file=self.log, flush=True)
+
+
+def _open_recorder(cfg: PlantNodeConfig, desc):
+    """The plant's Rerun recorder (imported only when asked for: rerun is slow to import)."""
+    from bridge.rerun_log import RunRecorder, new_recording_id
+    from bridge.rerun_sink import parse_sink
+
+    return RunRecorder(
+        sink=parse_sink(cfg.rerun).for_process("plant"),
+        recording_id=cfg.recording_id or new_recording_id(),
+        desc=desc,
+    )
 
 
 def run_plant(config: PlantNodeConfig) -> int:

@@ -431,3 +431,39 @@ def test_strict_records_the_truth_in_px4s_frame_order(start_plant, peers, hover,
     np.testing.assert_allclose(rec["applied"][:, :8], np.tile(f_hover, (100, 1)), rtol=1e-6)
     health = json.loads(str(rec["health"]))
     assert health["frames"] == 101 and health["timeouts"] == 0
+
+
+def test_plant_saves_its_share_of_the_run_to_rerun(start_plant, peers, hover, tmp_path):
+    # Given a strict plant saving its Rerun share, 0.5 s long (100 frames simulated)
+    from rerun.chunk import RrdReader
+
+    from bridge import rerun_scene as scene
+
+    rrd = tmp_path / "run.rrd"
+    plant = start_plant(
+        "--lockstep", "strict", "--duration", "0.5",
+        "--rerun", f"save={rrd}", "--recording-id", "test-run-1",
+    )  # fmt: skip
+    peer = FakeAutopilot(plant, hover)
+    peers.append(peer)
+    peer.connect()
+    with pytest.raises(ConnectionError):
+        peer.run(frames=10_000)
+    assert plant.proc.wait(timeout=10.0) == 0
+    # Then its file (named for the process) holds one sample per frame of each plant series
+    (path,) = tmp_path.glob("run.plant*.rrd")
+    rows: dict[str, int] = {}
+    for chunk in RrdReader(path).stream():
+        if not chunk.is_static:
+            rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
+    for key in ("rotor_forces_n", "joint_torques_nm", "disturbance_n"):
+        entity, _ = scene.SCALAR_SERIES[key]
+        assert rows[f"/{entity}"] == 100, (key, rows)
+    assert rows[f"/{scene.VEHICLE}"] == 25  # 3D decimated by 4
+    assert "test-run-1" in path.read_bytes().decode("latin-1")
+
+
+def test_bad_rerun_spec_is_a_clear_error(start_plant) -> None:
+    plant = start_plant("--rerun", "bogus=1")
+    assert plant.proc.wait(timeout=30.0) == 2
+    assert "--rerun" in plant.stderr()

@@ -11,6 +11,7 @@ from deploy.cli import main
 from deploy.reproduce import assess
 from deploy.scenario import Scenario, run_in_process
 
+FIELDS_LAWS = ("adaptive", "model_based", "pid")
 FIELDS = {
     "ee_pos_err_peak_after_20s_m",
     "ee_pos_err_rms_m",
@@ -44,6 +45,7 @@ def test_writes_the_figures_and_the_results(reproduction):
         }
     assert doc["paper"]["disturbance_peak_n"] == {"x": 5.8, "y": 5.8, "z": 1.6}
     assert code == (0 if all(c["passed"] for c in doc["checks"]) else 1)
+    assert all((out / f"{law}.rrd").stat().st_size > 100_000 for law in doc if law in FIELDS_LAWS)
     md = (out / "results.md").read_text()
     assert "| figure | adaptive | model_based | pid | paper |" in md
     from matplotlib.image import imread
@@ -119,3 +121,25 @@ def test_checks_pass_on_the_papers_figures_and_fail_on_each_violation():
             c.name for c in assess({**paper_like, **change}, max_force_n=12.31) if not c.passed
         ]
         assert any(name in f for f in failed), (name, failed)
+
+
+def test_live_rerun_logging_changes_nothing_and_logs_every_step(tmp_path):
+    from rerun.chunk import RrdReader
+
+    from bridge import rerun_scene as scene
+    from bridge.rerun_log import RunRecorder
+    from plant.description import RobotDescription
+
+    scenario = Scenario(seed=1, duration_s=1.0)
+    plain = run_in_process("adaptive", scenario).arrays()
+    path = tmp_path / "live.rrd"
+    with RunRecorder(sink=f"save={path}", recording_id="t", desc=RobotDescription.load()) as rec:
+        logged = run_in_process("adaptive", scenario, recorder=rec).arrays()
+    for key, value in plain.items():
+        np.testing.assert_array_equal(value, logged[key], err_msg=key)
+    rows: dict[str, int] = {}
+    for chunk in RrdReader(path).stream():
+        if not chunk.is_static:
+            rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
+    for key in ("ee_pos_err_m", "rotor_forces_n", "delta_hat_norm"):
+        assert rows[f"/{scene.SCALAR_SERIES[key][0]}"] == len(plain["t_s"]) == 200, key
