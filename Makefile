@@ -11,9 +11,9 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e '.[test]'
 	touch $(STAMP)
 
-## The main job (until the SITL issue lands: the model check).
+## The main job: fly the paper's helix with the plant and the controller as two processes.
 run: $(STAMP)
-	$(VENV)/bin/amsitl check
+	$(VENV)/bin/amsitl sitl --out out/sitl
 
 ## The whole test suite: lint, then pytest.
 test: $(STAMP)
