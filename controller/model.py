@@ -146,6 +146,15 @@ class RobotModel:
         J = self._map.J
         return J.T @ pin.crba(self.model, self.data, self._map.q) @ J
 
+    def mass_matrix_and_gravity(self, xi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(M(xi) (12, 12), g(xi) (12,)) of eq. (14), as `terms` computes them, in one pass."""
+        self._map.update(xi)
+        J, q = self._map.J, self._map.q
+        M_pin = pin.crba(self.model, self.data, q)
+        g_pin = pin.computeGeneralizedGravity(self.model, self.data, q)
+        J_T = J.T
+        return J_T @ M_pin @ J, J_T @ g_pin
+
     def coriolis(self, xi: np.ndarray, xi_dot: np.ndarray) -> np.ndarray:
         """C(xi, dxi) dxi (12,) in xi coordinates (see the module docstring)."""
         ff = self._map

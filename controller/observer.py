@@ -110,8 +110,8 @@ class ModelObserver:
         if not self._started:
             self.reset(xi_meas, self._u)
         dt = self.dt_s
-        t = self.robot.terms(self.xi, self.xi_dot, with_coriolis=False)
-        acc = np.linalg.solve(t.M, self._u - t.g) + self.unmodelled
+        M, g = self.robot.mass_matrix_and_gravity(self.xi)
+        acc = np.linalg.solve(M, self._u - g) + self.unmodelled
         xi = self.xi + dt * self.xi_dot + 0.5 * dt * dt * acc
         xi_dot = self.xi_dot + dt * acc
         if np.all(np.isfinite(xi_meas)):

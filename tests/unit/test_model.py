@@ -198,3 +198,13 @@ def test_jacobian_dot_alone_equals_the_terms_one(robot):
     for _ in range(5):
         xi, xi_dot = random_state(rng)
         np.testing.assert_array_equal(robot.jacobian_dot(xi, xi_dot), robot.terms(xi, xi_dot).J_dot)
+
+
+def test_mass_matrix_and_gravity_alone_equal_the_terms_ones(robot):
+    rng = np.random.default_rng(12)
+    for _ in range(5):
+        xi, xi_dot = random_state(rng)
+        M, g = robot.mass_matrix_and_gravity(xi)
+        t = robot.terms(xi, xi_dot, with_coriolis=False)
+        np.testing.assert_array_equal(M, t.M)
+        np.testing.assert_array_equal(g, t.g)
