@@ -101,10 +101,13 @@ def bench_scenario(*, duration_s: float = 60.0) -> dict[str, float]:
     from plant.physics import Plant
 
     plant = Plant(RobotDescription.load())
-    n = round(duration_s * 1000)
+    hover = plant.model.key("hover").ctrl
     t0 = time.perf_counter()
-    for _ in range(n // 5):
-        plant.step(5)
+    for _ in range(round(duration_s)):  # open-loop hover is unstable: restart it every second
+        plant.reset()
+        plant.set_controls(hover[:8], hover[8:])
+        for _ in range(200):
+            plant.step(5)
     floor = time.perf_counter() - t0
     print(f"{'run':<24}  {'wall_s':>7}  {'sim/wall':>8}")
     print(f"{'MuJoCo plant alone':<24}  {floor:7.2f}  {duration_s / floor:8.1f}")
