@@ -5,7 +5,6 @@ from __future__ import annotations
 import base64
 import io
 import json
-import os
 import shutil
 import signal
 import socket
@@ -411,10 +410,9 @@ def _screenshot_when_drawn(url: str, *, profile: Path, timeout_s: float) -> tupl
         browser.wait(10)
 
 
-@pytest.mark.skipif(shutil.which("chromium") is None, reason="no headless Chromium here")
 @pytest.mark.skipif(
-    not os.environ.get("AMSITL_BROWSER_TESTS"),
-    reason="~10 s of software rendering; set AMSITL_BROWSER_TESTS=1",
+    shutil.which("chromium") is None,
+    reason="no headless Chromium here (.ci/run installs Debian's chromium)",
 )
 def test_the_web_viewer_draws_the_scene(tmp_path: Path, desc) -> None:
     web_port, grpc_port = _free_port(), _free_port()
