@@ -157,16 +157,19 @@ class _HierarchicalLaw:
             return Status.NUMERICAL_FAILURE
 
     def _step(self, xi, xi_dot, ref, dt_s: float) -> Status:
-        terms = self.robot.terms(xi, xi_dot, with_coriolis=self.with_coriolis)
-        clik_terms, clik_rates = terms, xi_dot
+        clik_rates = xi_dot
         if self.clik.gains.rates_from_reference:
             # J_dot along [dzeta_r, dsigma]: no measured zeta rate in the CLIK's rate terms.
             clik_rates = xi_dot.copy()
             clik_rates[ZETA_IDX] = self.clik.zeta_r_dot
+        if self.with_coriolis and clik_rates is not xi_dot:  # C dxi needs the measured rates
+            terms = self.robot.terms(xi, xi_dot)
             J_dot = self.robot.jacobian_dot(xi, clik_rates)
             clik_terms = dataclasses.replace(
                 terms, J_dot=J_dot, v_e=terms.J @ clik_rates, J_dot_xi_dot=J_dot @ clik_rates
             )
+        else:  # one pass: M, g and the kinematics do not depend on the rates
+            terms = clik_terms = self.robot.terms(xi, clik_rates, with_coriolis=self.with_coriolis)
         zeta_r, zeta_r_dot, zeta_r_ddot = self.clik.update(
             terms=clik_terms, xi_dot=clik_rates, sigma_ddot=np.zeros(2), ref=ref, dt_s=dt_s
         )
