@@ -132,6 +132,18 @@ def test_rates_from_reference_gives_eq59_when_the_plant_follows_the_reference(ro
     np.testing.assert_allclose(ref.p_W_m - p_e, expected, rtol=2e-3, atol=2e-6)
 
 
+def _reference_rate_clik(rates_from_reference: bool) -> Clik:
+    return Clik(
+        ClikGains(
+            K_p=np.full(6, 9.0),
+            K_v=np.full(6, 8.0),
+            k_N=0.6,
+            attitude_feedthrough=False,
+            rates_from_reference=rates_from_reference,
+        )
+    )
+
+
 def test_rates_from_reference_ignores_the_measured_zeta_rates(robot, desc):
     """No measured zeta rate reaches ddzeta_r; the measured pose still does."""
     rng = np.random.default_rng(3)
@@ -140,15 +152,7 @@ def test_rates_from_reference_ignores_the_measured_zeta_rates(robot, desc):
     ref = _hover_reference(robot, xi, np.array([0.01, 0.02, -0.01]))
     out = {}
     for variant in (True, False):
-        clik = Clik(
-            ClikGains(
-                K_p=np.full(6, 9.0),
-                K_v=np.full(6, 8.0),
-                k_N=0.6,
-                attitude_feedthrough=False,
-                rates_from_reference=variant,
-            )
-        )
+        clik = _reference_rate_clik(variant)
         clik.reset(xi[z])
         clik.zeta_r_dot = rng.normal(scale=0.3, size=10)
         rates = np.zeros(12)
@@ -162,15 +166,7 @@ def test_rates_from_reference_ignores_the_measured_zeta_rates(robot, desc):
     assert out[True] == 0.0
     assert out[False] > 0.1  # the measured-rate variant feels the perturbation
     # The pose error is still closed on the measured pose.
-    clik = Clik(
-        ClikGains(
-            K_p=np.full(6, 9.0),
-            K_v=np.full(6, 8.0),
-            k_N=0.6,
-            attitude_feedthrough=False,
-            rates_from_reference=True,
-        )
-    )
+    clik = _reference_rate_clik(True)
     clik.reset(xi[z])
     a0 = clik.acceleration(
         terms=robot.terms(xi, np.zeros(12)), xi_dot=np.zeros(12), sigma_ddot=np.zeros(2), ref=ref
