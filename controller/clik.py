@@ -40,6 +40,9 @@ class ClikGains:
     # > 0: the arm's references absorb the end-effector motion of the measured roll/pitch
     # (`tilt_compensation`), with this damping of the least-squares inverse of J_q; 0: off.
     tilt_compensation_damping: float = 0.0
+    # With tilt compensation on: the arm also absorbs the vehicle's position and yaw
+    # tracking error (dq = P J_[p,psi] e_v), as a fast micro-manipulator on the vehicle.
+    vehicle_error_compensation: bool = False
 
 
 def orientation_error(R_e: np.ndarray, R_d: np.ndarray) -> np.ndarray:
@@ -161,15 +164,23 @@ class Clik:
         return zeta_r, zeta_r_dot, a
 
 
-def tilt_compensation(J: np.ndarray, damping: float) -> np.ndarray:
-    """A (6, 2) with dq = A dsigma cancelling the end-effector motion of a roll/pitch change.
+def arm_inverse(J: np.ndarray, damping: float) -> np.ndarray:
+    """P = J_q^T (J_q J_q^T + damping^2 I)^-1 (6, 6): the damped least-squares inverse of J_q.
 
-    Minimises |J_q dq + J_sigma dsigma|^2 + damping^2 |dq|^2, i.e.
-    A = -J_q^T (J_q J_q^T + damping^2 I)^-1 J_sigma (damped because J_q is singular at
-    the stretched-elbow start pose). J is J_xi (6, 12) of eq. (7)-(10).
+    dq = P dx moves the end-effector by dx (6,) as closely as the arm alone can,
+    damped because J_q is singular at the stretched-elbow start pose. J is J_xi (6, 12)
+    of eq. (7)-(10).
     """
-    J_q, J_s = J[:, 6:12], J[:, SIGMA_IDX]
-    return -J_q.T @ np.linalg.solve(J_q @ J_q.T + damping * damping * np.eye(6), J_s)
+    J_q = J[:, 6:12]
+    return J_q.T @ np.linalg.inv(J_q @ J_q.T + damping * damping * np.eye(6))
+
+
+def tilt_compensation(J: np.ndarray, damping: float) -> np.ndarray:
+    """A = -P J_sigma (6, 2): dq = A dsigma cancels the end-effector motion of a roll/pitch change.
+
+    Minimises |J_q dq + J_sigma dsigma|^2 + damping^2 |dq|^2 (`arm_inverse`).
+    """
+    return -arm_inverse(J, damping) @ J[:, SIGMA_IDX]
 
 
 def wrap_angle(a: float) -> float:

@@ -48,7 +48,12 @@ def _clik(raw: dict) -> ClikGains:
         damping=_scalar(raw, "damping", allow_zero=True),
         attitude_feedthrough=bool(raw["attitude_feedthrough"]),
         rates_from_reference=bool(raw.get("rates_from_reference", False)),
-        tilt_compensation_damping=float(raw.get("tilt_compensation_damping", 0.0)),
+        tilt_compensation_damping=(
+            _scalar(raw, "tilt_compensation_damping", allow_zero=True)
+            if "tilt_compensation_damping" in raw
+            else 0.0
+        ),
+        vehicle_error_compensation=bool(raw.get("vehicle_error_compensation", False)),
     )
 
 

@@ -26,7 +26,7 @@ import numpy as np
 
 from controller.adaptive import AdaptiveTerm, RbfRegressor, grid_centres
 from controller.allocation import Allocation
-from controller.clik import Clik, tilt_compensation, wrap_angle
+from controller.clik import Clik, arm_inverse, wrap_angle
 from controller.config import ControllerConfig
 from controller.coordinates import ZETA_IDX, euler_rate_matrix, rotation_from_ypr
 from controller.filters import CommandFilter, FirstOrderDifferentiator, TaylorDifferentiator
@@ -183,10 +183,20 @@ class _HierarchicalLaw:
             # The tilt the vehicle needs (against the disturbance, to accelerate) swings the
             # end-effector 0.47 m below it; the arm takes it out as a feedforward on the joint
             # references, and the CLIK's own state stays that of a level vehicle.
-            A = tilt_compensation(terms.J, damping)
+            J = terms.J
+            P = arm_inverse(J, damping)
+            A = -P @ J[:, 4:6]
             zeta_r, zeta_r_dot = zeta_r.copy(), zeta_r_dot.copy()
             zeta_r[4:10] += A @ xi[4:6]
             zeta_r_dot[4:10] += A @ xi_dot[4:6]
+            if self.clik.gains.vehicle_error_compensation:
+                # Where the vehicle lags its reference the end-effector moves by -J_v e_v;
+                # the arm puts it back (the vehicle error itself is left to the inner loop).
+                B = P @ J[:, 0:4]
+                e_v = zeta_r[0:4] - xi[0:4]
+                e_v[3] = wrap_angle(e_v[3])
+                zeta_r[4:10] += B @ e_v
+                zeta_r_dot[4:10] += B @ (zeta_r_dot[0:4] - xi_dot[0:4])
         out = self.output
         out.ee_error = self.clik.e
         status, f_z, mu_B, tau = self._bottom(terms, zeta_r, zeta_r_dot, zeta_r_ddot, dt_s)

@@ -203,5 +203,12 @@ def test_tilt_compensation_cancels_the_end_effector_motion_of_a_tilt(robot):
     p1, R1 = robot.end_effector_pose(moved)
     assert np.linalg.norm(p1 - p0) < 1e-5  # second order in the 1e-3 rad step
     assert np.linalg.norm(orientation_error(R1, R0)) < 1e-5
+    # The same inverse moves the end-effector by what the vehicle's lag displaced it:
+    # J_q P J_v e_v = J_v e_v (vehicle_error_compensation).
+    from controller.clik import arm_inverse
+
+    e_v = np.array([0.01, -0.02, 0.005, 0.01])
+    P = arm_inverse(J, 1e-7)
+    np.testing.assert_allclose(J[:, 6:12] @ P @ J[:, 0:4] @ e_v, J[:, 0:4] @ e_v, atol=1e-9)
     # Damping trades exactness for bounded joint motion: |A| shrinks as the damping grows.
     assert np.linalg.norm(tilt_compensation(J, 0.3)) < np.linalg.norm(A)
