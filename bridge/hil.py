@@ -41,8 +41,16 @@ pymavlink's own parser, which after a bad frame drops everything the bad header
 claimed, it rescans from the byte after a rejected start marker, so a stray
 0xFD/0xFE in garbage never swallows the valid frame behind it. Frames with an
 unknown id cannot be CRC-checked (no CRC_EXTRA); they are skipped whole only if
-a start marker (or the end of the data) follows them, otherwise their marker is
-treated as garbage. Signed frames are accepted without checking the signature
+a start marker (or the end of the data) follows them and no frame of a known id
+with a valid CRC starts inside them, otherwise their marker is treated as
+garbage (a truncated frame followed by a valid one can otherwise read as an
+unknown id whose length ends exactly at the next marker). Likewise an
+incomplete candidate is given up as soon as a complete valid frame has arrived
+inside the length it claims: a truncated frame must not hold back the valid
+frame behind it (in strict lockstep that would stall the link until the
+timeout). The price: a frame whose payload tunnels a whole MAVLink frame, and
+that arrives in pieces, is lost, its inner frame decoded instead; nothing on
+the HIL link does that. Signed frames are accepted without checking the signature
 (this link is local, unsigned by PX4).
 """
 
@@ -556,8 +564,9 @@ class HilDecoder:
 
     Returns every frame of a message id known to ``common.xml`` whose CRC
     checks (HEARTBEAT, COMMAND_LONG, HIL_ACTUATOR_CONTROLS, ...); everything
-    else is skipped and counted in `stats`. The internal buffer never holds
-    more than one incomplete frame (<= 280 bytes).
+    else is skipped and counted in `stats`. The internal buffer holds at most
+    an incomplete frame, or an unknown-id frame and the incomplete candidate
+    starting inside it (< 2 x 280 bytes).
     """
 
     def __init__(self) -> None:
@@ -609,8 +618,29 @@ class HilDecoder:
         hits = [i for i in (buf.find(_V1, start), buf.find(_V2, start)) if i >= 0]
         return min(hits) if hits else len(buf)
 
-    def _frame_at(self, buf: bytearray, pos: int) -> tuple[int, int, Message | None]:
-        """Classify the candidate frame starting at ``buf[pos]`` (a start marker)."""
+    def _complete_frame_after(self, buf: bytearray, pos: int) -> bool:
+        """True if a complete, CRC-valid frame of a known id starts after ``buf[pos]``.
+
+        The candidate at ``pos`` is incomplete; if its claimed length covers a
+        whole valid frame that has already arrived, the candidate is a truncated
+        frame or garbage. Waiting for it would hold that frame back (in strict
+        lockstep: a stall until the timeout), so its marker is skipped instead.
+        """
+        inner = self._next_marker(buf, pos + 1)
+        while inner < len(buf):
+            if self._frame_at(buf, inner, probe=True)[0] == _FRAME:
+                return True
+            inner = self._next_marker(buf, inner + 1)
+        return False
+
+    def _frame_at(
+        self, buf: bytearray, pos: int, *, probe: bool = False
+    ) -> tuple[int, int, Message | None]:
+        """Classify the candidate frame starting at ``buf[pos]`` (a start marker).
+
+        ``probe``: only ask whether a CRC-valid frame of a known id starts here
+        (no counting, no decoding, unknown ids are not frames).
+        """
         avail = len(buf) - pos
         if buf[pos] == _V2:
             if avail >= 3 and buf[pos + 2] & ~mavlink.MAVLINK_IFLAG_SIGNED:
@@ -633,18 +663,33 @@ class HilDecoder:
         if msg_type is not None and payload_len > msg_type.unpacker.size:
             return _SKIP_BYTE, 0, None  # longer than the message can be: not a frame
         if avail < length:
+            if not probe and self._complete_frame_after(buf, pos):
+                return _SKIP_BYTE, 0, None
             return _NEED_MORE, 0, None
         if msg_type is None:
+            if probe:
+                return _SKIP_BYTE, 0, None
             end = pos + length
-            if end == len(buf) or buf[end] in _MARKERS:
-                return _UNKNOWN, length, None
-            return _SKIP_BYTE, 0, None
+            if not (end == len(buf) or buf[end] in _MARKERS):
+                return _SKIP_BYTE, 0, None
+            inner = self._next_marker(buf, pos + 1)
+            while inner < end:  # a valid frame inside wins: this marker was garbage
+                status, _, _ = self._frame_at(buf, inner, probe=True)
+                if status == _FRAME:
+                    return _SKIP_BYTE, 0, None
+                if status == _NEED_MORE:
+                    return _NEED_MORE, 0, None
+                inner = self._next_marker(buf, inner + 1)
+            return _UNKNOWN, length, None
         crc_at = pos + header_len + payload_len
         crc = mavlink.x25crc(buf[pos + 1 : crc_at])
         crc.accumulate(bytes([msg_type.crc_extra]))
         if crc.crc != buf[crc_at] | buf[crc_at + 1] << 8:
-            self.stats.bad_crc += 1
+            if not probe:
+                self.stats.bad_crc += 1
             return _SKIP_BYTE, 0, None
+        if probe:
+            return _FRAME, length, None
         try:
             msg = self._mav.decode(bytearray(buf[pos : pos + length]))
         except mavlink.MAVError:

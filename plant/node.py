@@ -8,7 +8,7 @@ for one autopilot, speaks MAVLink 2 as system 1, component 200
 Frame k (simulated time t_k = k * frame period, time_usec = t_k in us):
 
 1. the frame is built from the state at t_k (`FrameBuilder`): HIL_SENSOR
-   (id 0, all fields), HIL_STATE_QUATERNION (truth), ODOMETRY (the noisy pose
+   (id 0, all fields unless a sensor failed), HIL_STATE_QUATERNION (truth), ODOMETRY (the noisy pose
    of the paper's "motion capture" feed, one draw of
    `plant.physics.PoseFeedNoise` per frame from frame 0, the in-process run's
    draws; velocities NaN = not measured), HIL_GPS every 100 ms and HEARTBEAT
@@ -21,19 +21,37 @@ Frame k (simulated time t_k = k * frame period, time_usec = t_k in us):
    be simulated; meanwhile HIL_ACTUATOR_CONTROLS and torque commands are read;
 3. the controls are applied with zero-order hold for the frame (rotors from the
    last valid actuator message, zero unless armed, zero while the peer is lost;
-   arm torques from the last command, or the watchdog's failsafe when stale)
-   and the physics advances frame period / 1 ms steps.
+   arm torques from the last command, or the watchdog's failsafe when stale),
+   through the failures in force (`plant.failures`), and the physics advances
+   frame period / 1 ms steps;
+4. the physics guards run: a MuJoCo divergence (NaN/Inf/huge state, after
+   which MuJoCo silently resets the data) ends the process with
+   `EXIT_DIVERGED`; a crash (floor impact too fast, tilt past the limit) is
+   reported once and, with ``on_crash = "exit"``, ends it with `EXIT_CRASHED`.
+
+Failure injection: MAV_CMD_INJECT_FAILURE (420) arrives as COMMAND_LONG on the
+HIL link addressed to the plant (target system 1, component 200, or 0 for
+either); every such command is answered with COMMAND_ACK (command 420, the
+MAV_RESULT, target = the sender) on the same link, right away. Other
+COMMAND_LONGs (PX4's SET_MESSAGE_INTERVAL) need no reply and get none. The
+unit mapping and the effects are in `plant.failures`.
 
 A reconnecting autopilot is sent the last frame again, and its joint state
 (published before the new peer subscribed). With ``record_path`` the plant
 writes the truth of each frame at exit (`TruthRecord`, used by ``amsitl sitl``).
 
 The shell owns sockets, clocks, signals and the health line; the pure parts
-(frame contents, lockstep, watchdog, actuator maps) are tested alone.
+(frame contents, the receive path `PeerInput`, lockstep, watchdog, actuator
+maps, failures) are tested alone.
+
+Exit codes: 0 done (duration, signal), 3 strict lockstep timeout, 4 no
+autopilot / cannot listen, 6 physics diverged, 7 crashed (``on_crash = "exit"``);
+``amsitl plant`` adds 2 for a bad setting.
 """
 
 from __future__ import annotations
 
+import enum
 import math
 import select
 import signal
@@ -49,6 +67,9 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from bridge.arm_messages import SEQ_MODULO, JointState, TorqueCmd
 from bridge.hil import (
+    SIM_COMPONENT_ID,
+    SIM_SYSTEM_ID,
+    ActuatorCommand,
     HilDecoder,
     HilEncoder,
     PoseFeed,
@@ -73,6 +94,14 @@ from bridge.lockstep import (
 from controller.coordinates import rotation_from_ypr
 from plant.description import RobotDescription
 from plant.disturbances import DisturbanceConfig
+from plant.failures import (
+    MAV_CMD_INJECT_FAILURE,
+    ODOMETRY_QUALITY_OK,
+    CrashConfig,
+    CrashDetector,
+    FailureState,
+    physics_fault,
+)
 from plant.motor import HOLD_BANDWIDTH_RAD_S, HoldGains, RotorMotors, hold_torque_nm
 from plant.physics import MeasurementNoise, Plant, PoseFeedNoise
 from plant.sensors import (
@@ -88,12 +117,21 @@ BASE_PORT = 4560  # PX4's simulator port; instance N listens on 4560 + N
 EXIT_OK = 0
 EXIT_STRICT_TIMEOUT = 3
 EXIT_NO_PEER = 4  # no autopilot within the connect timeout, or the ports are unavailable
+EXIT_DIVERGED = 6  # MuJoCo's state went NaN/Inf/huge (and MuJoCo reset it): results invalid
+EXIT_CRASHED = 7  # the vehicle crashed and on_crash is "exit"
 #: Longest single wait [s]: bounds the reaction to a signal or a new connection.
 _WAIT_SLICE_S = 0.05
 
 
 class PlantConfigError(ValueError):
     """An impossible plant-process setting."""
+
+
+class OnCrash(enum.StrEnum):
+    """What a detected crash leads to."""
+
+    CONTINUE = "continue"  # report it once (stderr, health), keep simulating
+    EXIT = "exit"  # report it and stop with EXIT_CRASHED
 
 
 @dataclass(frozen=True)
@@ -127,6 +165,9 @@ class PlantNodeConfig:
     rerun : Rerun sink spec (`bridge.rerun_sink.parse_sink`) for the plant's share of
         the run (true pose, rotor thrusts, joint torques, disturbance); None = off.
     recording_id : Rerun recording id shared with the other processes of the run.
+    failure_injection : accept MAV_CMD_INJECT_FAILURE (False: every one DENIED).
+    crash : what counts as a crash (`plant.failures.CrashConfig`).
+    on_crash : continue (report only) or exit with `EXIT_CRASHED`.
     """
 
     instance: int = 0
@@ -151,9 +192,13 @@ class PlantNodeConfig:
     zenoh_credentials: str | None = None
     rerun: str | None = None
     recording_id: str | None = None
+    failure_injection: bool = True
+    crash: CrashConfig = field(default_factory=CrashConfig)
+    on_crash: OnCrash = OnCrash.CONTINUE
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "stale_action", StaleAction(self.stale_action))
+        object.__setattr__(self, "on_crash", OnCrash(self.on_crash))
         if self.instance < 0:
             raise PlantConfigError(f"instance must be >= 0, got {self.instance}")
         period = self.lockstep.frame_period_us
@@ -192,7 +237,11 @@ class PlantNodeConfig:
 
 
 def pose_feed_message(
-    t_us: int, xi_meas: np.ndarray, noise: MeasurementNoise | None
+    t_us: int,
+    xi_meas: np.ndarray,
+    noise: MeasurementNoise | None,
+    *,
+    quality: int = ODOMETRY_QUALITY_OK,
 ) -> mavlink.MAVLink_odometry_message:
     """ODOMETRY of the noisy pose xi_meas (12,) at frame time ``t_us`` [us].
 
@@ -200,17 +249,24 @@ def pose_feed_message(
     measured), with the feed's standard deviations on the covariance diagonal.
     The in-process run builds the same message to model the wire
     (`deploy.scenario`), so this is the one place the pose feed is encoded.
+    ``quality < 0`` (the feed failed, `plant.failures`) marks the covariance
+    unknown as well.
     """
     nan3 = np.full(3, math.nan)
+    if quality < 0:
+        pos_std = att_std = math.nan
+    else:
+        pos_std = noise.vehicle_position_m if noise else 0.0
+        att_std = noise.vehicle_orientation_rad if noise else 0.0
     pose = PoseFeed(
         p_WB_W_m=xi_meas[0:3],
         R_WB=rotation_from_ypr(xi_meas[3:6]),
         v_WB_W_m_s=nan3,
         omega_B_rad_s=nan3,
-        position_std_m=noise.vehicle_position_m if noise else 0.0,
-        orientation_std_rad=noise.vehicle_orientation_rad if noise else 0.0,
+        position_std_m=pos_std,
+        orientation_std_rad=att_std,
     )
-    return encode_odometry(time_usec=t_us, pose=pose)
+    return encode_odometry(time_usec=t_us, pose=pose, quality=quality)
 
 
 class FrameBuilder:
@@ -220,11 +276,16 @@ class FrameBuilder:
     ----------
     plant : the physics.
     config : the plant settings.
+    failures : the failures the sensors and the pose feed go through (default:
+        a `FailureState` of the config's seed, with none in force).
     """
 
-    def __init__(self, plant: Plant, config: PlantNodeConfig) -> None:
+    def __init__(
+        self, plant: Plant, config: PlantNodeConfig, failures: FailureState | None = None
+    ) -> None:
         self.plant = plant
         self.config = config
+        self.failures = failures or FailureState(seed=config.seed, enabled=config.failure_injection)
         self.encoder = HilEncoder()
         self.pose_noise = PoseFeedNoise(config.noise, config.seed)
         self.sensor_rng = np.random.default_rng([config.seed, 1])  # independent of the pose feed
@@ -238,7 +299,8 @@ class FrameBuilder:
         cfg = self.config
         t_us = k * cfg.lockstep.frame_period_us
         xi_meas = self.pose_noise.sample(self.plant.xi())  # qpos only: no mj_forward needed
-        data = self.encoder.pack(pose_feed_message(t_us, xi_meas, cfg.noise))
+        feed = self.failures.pose(xi_meas)  # after the draw: failures leave the noise stream alone
+        data = self.encoder.pack(pose_feed_message(t_us, feed.xi, cfg.noise, quality=feed.quality))
         return data, JointState(seq=k % SEQ_MODULO, t_us=t_us, q_rad=xi_meas[6:12])
 
     def sensors(self, k: int) -> bytes:
@@ -258,15 +320,18 @@ class FrameBuilder:
         )
         mag = sample_magnetometer(R_WB=kin.R_WB, dt_s=self.frame_dt_s, config=sens, rng=rng)
         baro = sample_barometer(p_WB_W_m=kin.p_WB_W_m, config=sens, rng=rng)
+        readings = self.failures.hil_sensor(imu, mag, baro)
         msgs = [
-            encode_hil_sensor(time_usec=t_us, **vars(imu), mag_B_gauss=mag, **vars(baro)),
+            encode_hil_sensor(time_usec=t_us, **vars(readings)),  # always: PX4's clock
             encode_hil_state_quaternion(
                 time_usec=t_us, truth=VehicleTruth(**vars(kin)), origin=sens.home
             ),
         ]
         if k % self.gps_every == 0:
             gps = sample_gps(p_WB_W_m=kin.p_WB_W_m, v_WB_W_m_s=kin.v_WB_W_m_s, config=sens, rng=rng)
-            msgs.append(encode_hil_gps(time_usec=t_us, **vars(gps)))
+            gps = self.failures.gps(gps)  # drawn first either way: the noise stream stays aligned
+            if gps is not None:
+                msgs.append(encode_hil_gps(time_usec=t_us, **vars(gps)))
         if k % self.heartbeat_every == 0:
             msgs.append(encode_heartbeat())
         return b"".join(self.encoder.pack(m) for m in msgs)
@@ -319,6 +384,121 @@ class TruthRecord:
         os.replace(tmp, path)  # a reader never sees half a file
 
 
+# ------------------------------------------------------------ receive path (pure)
+
+
+@dataclass
+class InputCounters:
+    """Counters of the plant's receive path (monotonic over the process's lifetime)."""
+
+    actuators: int = 0  # HIL_ACTUATOR_CONTROLS received, valid or not
+    rejected_actuators: int = 0  # of which not applied (bad values, or from the future)
+    future_actuators: int = 0  # of the rejected: strict mode, time_usec after the last frame
+    failure_commands: int = 0  # MAV_CMD_INJECT_FAILURE to the plant (each one ACKed)
+    ignored_commands: int = 0  # other COMMAND_LONGs, or addressed to someone else
+
+
+@dataclass
+class Inbound:
+    """What one chunk of the autopilot's stream asks of the shell.
+
+    Attributes
+    ----------
+    actuator_times_us : one entry per HIL_ACTUATOR_CONTROLS, valid or not, in
+        order: the ``time_usec`` it answers, or -1 when it must not count as an
+        answer (it still resets the px4 brake: every path that receives one does).
+    command : the newest valid actuator command, None if none.
+    replies : frames (COMMAND_ACK) to send back on the link now.
+    log : sentences for the log (each failure command and its result).
+    """
+
+    actuator_times_us: list[int] = field(default_factory=list)
+    command: ActuatorCommand | None = None
+    replies: bytes = b""
+    log: list[str] = field(default_factory=list)
+
+
+class PeerInput:
+    """The plant's MAVLink receive path without the socket: bytes in, validated effects out.
+
+    Framing and CRC (`bridge.hil.HilDecoder`), actuator validation
+    (`bridge.hil.decode_hil_actuator_controls`: finite, in [0, 1]) and failure
+    commands (answered with COMMAND_ACK). Nothing invalid leaves it: a
+    rejected actuator message only counts, a refused command only changes the
+    ACK. In strict mode an actuator message stamped after the last frame sent
+    answers a frame that does not exist yet and is rejected too (its stamp
+    would otherwise mark every later frame answered); px4 mode does not check
+    stamps (a PX4 without lockstep stamps with its own clock).
+
+    Parameters
+    ----------
+    failures : where MAV_CMD_INJECT_FAILURE goes.
+    encoder : the plant's encoder (ACKs share the frames' sequence numbers).
+    strict : strict lockstep (stamps checked).
+    """
+
+    def __init__(self, failures: FailureState, *, encoder: HilEncoder, strict: bool) -> None:
+        self.failures = failures
+        self.encoder = encoder
+        self.strict = strict
+        self.decoder = HilDecoder()
+        self.counters = InputCounters()
+
+    def new_stream(self) -> None:
+        """A new connection: a fresh parser (the old one may hold half a frame)."""
+        self.decoder = HilDecoder()
+
+    def feed(self, data: bytes, *, last_frame_t_us: int) -> Inbound:
+        """Parse ``data``; ``last_frame_t_us`` is the time of the last frame sent [us]."""
+        out = Inbound()
+        replies: list[bytes] = []
+        c = self.counters
+        for msg in self.decoder.feed(data):
+            kind = msg.get_type()
+            if kind == "HIL_ACTUATOR_CONTROLS":
+                c.actuators += 1
+                t_us = int(msg.time_usec)
+                if self.strict and t_us > last_frame_t_us:
+                    c.rejected_actuators += 1
+                    c.future_actuators += 1
+                    out.actuator_times_us.append(-1)
+                    continue
+                out.actuator_times_us.append(t_us)
+                cmd = self.decoder.decode_actuator_controls(msg)
+                if isinstance(cmd, Rejection):
+                    c.rejected_actuators += 1
+                    continue
+                out.command = cmd
+            elif kind == "COMMAND_LONG":
+                ack = self._command(msg, out.log)
+                if ack is not None:
+                    replies.append(self.encoder.pack(ack))
+            # HEARTBEAT, anything else: nothing to do
+        out.replies = b"".join(replies)
+        return out
+
+    def _command(
+        self, msg: mavlink.MAVLink_command_long_message, log: list[str]
+    ) -> mavlink.MAVLink_command_ack_message | None:
+        """The ACK of a command to the plant; None for commands that need no reply."""
+        ours = msg.target_system in (0, SIM_SYSTEM_ID) and msg.target_component in (
+            0,
+            SIM_COMPONENT_ID,
+        )
+        if msg.command != MAV_CMD_INJECT_FAILURE or not ours:
+            self.counters.ignored_commands += 1  # PX4's SET_MESSAGE_INTERVAL needs no reply
+            return None
+        self.counters.failure_commands += 1
+        outcome = self.failures.inject(msg.param1, msg.param2, msg.param3)
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        log.append(
+            f"failure injection from {src[0]}:{src[1]}: {outcome.text} -> {outcome.result.name}"
+        )
+        return mavlink.MAVLink_command_ack_message(
+            MAV_CMD_INJECT_FAILURE, int(outcome.result), 0, 0, *src
+        )
+
+
 # ------------------------------------------------------------------ the shell
 
 
@@ -327,7 +507,6 @@ class _Peer:
     """The connected autopilot (one at a time)."""
 
     sock: socket.socket
-    decoder: HilDecoder = field(default_factory=HilDecoder)
 
 
 class PlantNode:
@@ -353,7 +532,14 @@ class PlantNode:
         self.plant = Plant(
             desc, disturbances=config.disturbances, timestep_s=config.physics_step_us * 1e-6
         )
-        self.frames = FrameBuilder(self.plant, config)
+        self.failures = FailureState(seed=config.seed, enabled=config.failure_injection)
+        self.frames = FrameBuilder(self.plant, config, self.failures)
+        self.input = PeerInput(
+            self.failures,
+            encoder=self.frames.encoder,
+            strict=config.lockstep.mode is Mode.STRICT,
+        )
+        self.crash = CrashDetector(self.plant.model, config.crash)
         self.lock = Lockstep(config.lockstep)
         self.watchdog = ArmWatchdog(max_age_us=config.stale_after_us)
         self.motors = RotorMotors(desc)
@@ -378,8 +564,9 @@ class PlantNode:
         self._wall0 = self._cpu0 = math.nan
         self._next_health = math.inf
         self.connections = 0
-        self.rejected_actuators = 0
         self.dropped_connections = 0
+        self.dropped_torques = 0  # torque commands the failed servo bus did not deliver
+        self.diverged = ""  # why the physics stopped being trustworthy, if it did
         self._last_joint_state: JointState | None = None
         self.record = TruthRecord() if config.record_path else None
         self.recorder = None  # bridge.rerun_log.RunRecorder when config.rerun is set
@@ -474,7 +661,9 @@ class PlantNode:
                 if self._timeout_is_fatal():
                     return EXIT_STRICT_TIMEOUT
                 continue
-            self._advance()
+            code = self._advance()
+            if code is not None:
+                return code
             self._send_frame()
             if time.monotonic() >= self._next_health:
                 self._health()
@@ -494,12 +683,13 @@ class PlantNode:
         self._say(f"warning: lockstep timeout at t={t_s:.3f} s: failsafe until the peer answers")
         return False
 
-    def _advance(self) -> None:
-        """Apply the controls for frame k and simulate to frame k+1."""
+    def _advance(self) -> int | None:
+        """Apply the controls for frame k and simulate to frame k+1; an exit code to stop."""
         t_us = self.lock.stats.sim_time_us
         data = self.plant.data
         lost = self.lock.degraded or self._peer is None
         forces = self.motors.forces_n(None if lost else self._motors, armed=self._armed)
+        forces = self.failures.rotor_thrusts_n(forces)  # a stuck rotor ignores arming and links
         episodes = self.watchdog.episodes
         if self.watchdog.update(t_us):
             q, dq = data.qpos[7:13], data.qvel[6:12]
@@ -538,6 +728,31 @@ class PlantNode:
                     disturbance_n=disturbance,
                 )
         self.k += 1
+        return self._guard(t_us + self.config.lockstep.frame_period_us)
+
+    def _guard(self, t_us: int) -> int | None:
+        """The physics guards after the step to ``t_us``; an exit code to stop."""
+        fault = physics_fault(self.plant.data)
+        if fault is not None:
+            self.diverged = fault
+            self.stop_reason = "physics diverged"
+            self._say(
+                f"error: physics diverged in the frame ending at t={t_us * 1e-6:.3f} s: {fault}; "
+                f"exiting (code {EXIT_DIVERGED}): a reset state is not the vehicle's"
+            )
+            return EXIT_DIVERGED
+        crash = self.crash.update(self.plant.data, t_us)
+        if crash is None:
+            return None
+        exiting = self.config.on_crash is OnCrash.EXIT
+        self._say(
+            f"{'error' if exiting else 'warning'}: vehicle crashed at t={t_us * 1e-6:.3f} s: "
+            f"{crash.reason}" + (f"; exiting (code {EXIT_CRASHED})" if exiting else "; continuing")
+        )
+        if exiting:
+            self.stop_reason = "crashed"
+            return EXIT_CRASHED
+        return None
 
     def _send_frame(self) -> None:
         data, joint_state = self.frames.build(self.k)
@@ -583,6 +798,7 @@ class PlantNode:
         conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         conn.settimeout(self.config.lockstep.timeout_s)  # bounds a blocked send
         self._peer = _Peer(conn)
+        self.input.new_stream()
         self.connections += 1
         self.lock.reset()
         self._motors, self._armed = None, False
@@ -632,22 +848,25 @@ class PlantNode:
         if not data:
             self._drop_peer()
             return
-        for msg in peer.decoder.feed(data):
-            if msg.get_type() != "HIL_ACTUATOR_CONTROLS":
-                continue  # HEARTBEAT, COMMAND_LONG SET_MESSAGE_INTERVAL...: no reply needed
-            self.lock.actuators_received(int(msg.time_usec))  # every path resets the brake
-            cmd = peer.decoder.decode_actuator_controls(msg)
-            if isinstance(cmd, Rejection):
-                self.rejected_actuators += 1
-                continue
-            self._motors, self._armed = cmd.motors, cmd.armed
+        inbound = self.input.feed(data, last_frame_t_us=self.lock.stats.sim_time_us)
+        for t_us in inbound.actuator_times_us:
+            self.lock.actuators_received(t_us)  # every path resets the brake
+        if inbound.command is not None:
+            self._motors, self._armed = inbound.command.motors, inbound.command.armed
+        for line in inbound.log:
+            self._say(line)
+        if inbound.replies:
+            self._write(inbound.replies)
 
     def _drain_torques(self) -> None:
         while (msg := self._link.recv(0.0)) is not None:
             self._on_torque(msg)
 
     def _on_torque(self, msg: TorqueCmd) -> None:
-        self.lock.torques_received(msg.t_us)
+        self.lock.torques_received(msg.t_us)  # the simulation link works even if the servos fail
+        if self.failures.arm_stream_off:
+            self.dropped_torques += 1  # never reaches the servos: the watchdog will see it stale
+            return
         self.watchdog.command_received(msg.t_us)
         if msg.t_us >= self._tau_t_us:
             self._tau, self._tau_t_us = np.array(msg.tau_arm_nm), msg.t_us
@@ -659,7 +878,7 @@ class PlantNode:
         wall = time.monotonic() - self._wall0 if math.isfinite(self._wall0) else 0.0
         sim = s.sim_time_us * 1e-6
         ratio = sim / wall if wall > 0 else 0.0
-        dec = self._peer.decoder.stats if self._peer else None
+        dec = self.input.decoder.stats if self._peer else None
         junk = (
             f" garbage={dec.garbage_bytes} bad_crc={dec.bad_crc} unknown_id={dec.unknown_id}"
             if dec
@@ -669,7 +888,9 @@ class PlantNode:
             f"health sim={sim:.3f}s wall={wall:.3f}s ratio={ratio:.2f}x frames={s.frames} "
             f"answers={s.answers} torques={s.torque_answers} brakes={s.brakes} "
             f"timeouts={s.timeouts} stale_arm={self.watchdog.episodes} "
-            f"rejected_actuators={self.rejected_actuators} connections={self.connections}{junk}"
+            f"rejected_actuators={self.input.counters.rejected_actuators} "
+            f"failures={len(self.failures.active())} crashed={int(self.crash.crash is not None)} "
+            f"connections={self.connections}{junk}"
         )
 
     def health_counters(self) -> dict:
@@ -687,7 +908,15 @@ class PlantNode:
             "brakes": s.brakes,
             "timeouts": s.timeouts,
             "stale_arm": self.watchdog.episodes,
-            "rejected_actuators": self.rejected_actuators,
+            "rejected_actuators": self.input.counters.rejected_actuators,
+            "future_actuators": self.input.counters.future_actuators,
+            "failure_commands": self.input.counters.failure_commands,
+            "failure_commands_refused": self.failures.refused,
+            "failures_active": self.failures.active(),
+            "dropped_torques": self.dropped_torques,
+            "crash": "" if self.crash.crash is None else self.crash.crash.reason,
+            "crash_t_s": None if self.crash.crash is None else self.crash.crash.t_us * 1e-6,
+            "diverged": self.diverged,
             "connections": self.connections,
             "dropped_connections": self.dropped_connections,
             "stop_reason": self.stop_reason,

@@ -254,6 +254,7 @@ def test_strict_frames_flow_and_the_vehicle_hovers(start_plant, peers, hover) ->
     err = plant.stderr()
     assert "timeouts=0" in err.splitlines()[-1] or "final health" in err
     assert _health_values(err, "brakes")[-1] == 0
+    assert _health_values(err, "crashed")[-1] == 0 and "diverged" not in err
 
 
 def test_strict_survives_garbage_unknown_ids_and_bad_crc(start_plant, peers, hover) -> None:
@@ -316,26 +317,30 @@ def test_strict_plant_measures_its_ratio(start_plant, peers, hover) -> None:
 
 
 def test_px4_silent_peer_does_not_deadlock_and_no_brake(start_plant, peers, hover) -> None:
-    # Given a px4-mode plant at real time, and a peer silent for the first 0.5 s
+    # Given a px4-mode plant at real time, and a peer silent for the first 0.25 s (the vehicle
+    # falls meanwhile: 0.3 m, 2.5 m/s; longer and it would hit the floor, a crash)
     plant = start_plant(
         "--lockstep", "px4", "--max-unanswered", "2", "--health-period", "0.5", "--no-arm-lockstep"
     )
-    peer = FakeAutopilot(plant, hover, arm=False)
+    # ... that then answers with 1.3 x the hover commands (1.7 x its weight), to stop the fall
+    climb = Hover(motors=np.minimum(1.3 * hover.motors, 1.0), tau_nm=hover.tau_nm)
+    peer = FakeAutopilot(plant, climb, arm=False)
     peers.append(peer)
     peer.connect()
     t0 = time.monotonic()
-    deadline = t0 + 0.5
+    deadline = t0 + 0.25
     while time.monotonic() < deadline:
         peer.read(0.05)
     silent_frames = len(peer.sensor_times)
     # Then frames kept coming while it was silent (paced by the wall clock)
-    assert 50 <= silent_frames <= 150, silent_frames
+    assert 25 <= silent_frames <= 75, silent_frames
     # When it then answers every frame for 1 s
     peer.run(frames=200)
     err = plant.stderr()
-    # Then the brake never fired and nothing timed out
+    # Then the brake never fired, nothing timed out, and the vehicle never touched the floor
     assert _health_values(err, "brakes")[-1] == 0
     assert _health_values(err, "timeouts")[-1] == 0
+    assert _health_values(err, "crashed")[-1] == 0 and "diverged" not in err
     ratio = _health_values(err, "ratio")[-1]
     assert 0.7 < ratio < 1.3, ratio
 
