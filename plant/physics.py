@@ -90,6 +90,8 @@ class Plant:
         self.data = mujoco.MjData(self.model)
         self.disturbances = disturbances or DisturbanceConfig()
         self._vehicle = self.model.body("vehicle").id
+        # Diagonal of M in data.M (CSR, lower triangle: the last entry of each row).
+        self._joint_madr = (self.model.M_rowadr + self.model.M_rownnz - 1)[6:].copy()
         self._ee = self.model.site("ee").id
         self.disturbance_W = np.zeros(6)  # d of eq. (73) applied (as -d) in the last step
         self.reset()
@@ -129,7 +131,12 @@ class Plant:
                 data.xfrc_applied[self._vehicle] = -d  # world force and torque at the CoM
                 self.disturbance_W = d
             if dist.joint_friction_enabled:
-                data.qfrc_applied[6:] = dist.joint_friction_torque(qvel[6:])
+                # Eq. (74) is applied explicitly, and its slope 2 F |dq| makes the explicit step
+                # unstable on the light wrist above ~6 rad/s (a crash, a tumble). Friction never
+                # does more than stop a joint within one step: cap it there (M_ii |dq_i| / h).
+                dq = qvel[6:]
+                cap = data.M[self._joint_madr] * np.abs(dq) / self.model.opt.timestep
+                data.qfrc_applied[6:] = np.clip(dist.joint_friction_torque(dq), -cap, cap)
             mujoco.mj_step(self.model, data)
 
     # ------------------------------------------------------------------ state
