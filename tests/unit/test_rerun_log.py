@@ -339,7 +339,7 @@ def test_log_run_writes_a_real_in_process_run(tmp_path: Path, desc) -> None:
     assert rows["/plots/ee_error/position_m"] == len(log.t_s) == 200
     assert rows["/plots/thrust_n"] == len(log.t_s)
     assert rows["/world/ee_trail"] == len(log.t_s) // 4
-    assert "/world/vehicle" not in rows  # a RunLog has no xi: no vehicle pose
+    assert rows["/world/vehicle"] == len(log.t_s) // 4  # the RunLog keeps the true xi
     after = log.arrays()
     assert all(np.array_equal(before[k], after[k]) for k in before)
 
