@@ -101,6 +101,9 @@ class LockstepConfig:
     speed_factor : simulated / wall time target; None or inf = unpaced (strict
         only; px4 mode needs a finite factor).
     timeout_s : wall-clock limit of a stall (strict) or a brake (px4) [s].
+    start_timeout_s : strict mode: wall-clock limit for the first answer of a run
+        (frame 0), which a controller may hold back until it is armed and told to fly;
+        None = ``timeout_s``.
     max_unanswered : px4 mode: frames without an actuator message before the brake.
     require_torques : strict mode: also wait for the arm torques.
     on_timeout : strict mode: exit or failsafe.
@@ -111,6 +114,7 @@ class LockstepConfig:
     frame_period_us: int = 5000
     speed_factor: float | None = None
     timeout_s: float = 1.0
+    start_timeout_s: float | None = None
     max_unanswered: int = 10
     require_torques: bool = True
     on_timeout: OnTimeout = OnTimeout.EXIT
@@ -127,6 +131,12 @@ class LockstepConfig:
             raise LockstepConfigError("px4 mode is paced: give a finite speed_factor")
         if not (math.isfinite(self.timeout_s) and self.timeout_s > 0.0):
             raise LockstepConfigError(f"timeout_s must be finite and > 0, got {self.timeout_s}")
+        if self.start_timeout_s is not None and not (
+            math.isfinite(self.start_timeout_s) and self.start_timeout_s > 0.0
+        ):
+            raise LockstepConfigError(
+                f"start_timeout_s must be finite and > 0, got {self.start_timeout_s}"
+            )
         if self.max_unanswered < 1:
             raise LockstepConfigError(f"max_unanswered must be >= 1, got {self.max_unanswered}")
         if not self.max_lag_s >= 0.0:
@@ -272,7 +282,10 @@ class Lockstep:
         if self.degraded:
             # failsafe free run: at least real time when unpaced
             return self._pace(wall_s, fallback_period_s=self.config.frame_period_us * 1e-6)
-        deadline = self._f.sent_wall_s + self.config.timeout_s
+        limit = self.config.timeout_s
+        if self._f.actuators_t_us < 0 and self.config.start_timeout_s is not None:
+            limit = self.config.start_timeout_s  # nothing answered yet: the start gate's wait
+        deadline = self._f.sent_wall_s + limit
         if wall_s >= deadline and not self._stall_reported:
             return self._timeout()
         return Decision(Action.WAIT, self.missing(), deadline)

@@ -18,6 +18,9 @@ Names follow PX4's ``GROUP_NAME`` upper case, at most 16 characters:
 ``PID_*``          PID baseline, Table IV: ``PID_KPP_X``, ``PID_ATT_PPI_PSI``
                    (K_phiP of the PI on psi), ``PID_KQI_6``, ``PID_CLIK_KP_1``, ...
 ``MIS_*``          mission acceptance (mission/validation.py) and takeoff
+``COM_*``          link-loss failsafe, PX4's names and defaults
+                   (`bridge.vehicle_commander`): ``COM_DL_LOSS_T``,
+                   ``COM_OF_LOSS_T``, ``COM_FAIL_ACT_T``
 =================  ===========================================================
 
 Gain bounds are a sanity envelope, 1/100 to 10 times the value in
@@ -388,9 +391,39 @@ def mission_param_specs() -> list[ParamSpec]:
     ]
 
 
+def failsafe_param_specs() -> list[ParamSpec]:
+    """Link-loss times of `bridge.vehicle_commander` (PX4's names, defaults and ranges)."""
+    return [
+        ParamSpec(
+            name="COM_DL_LOSS_T",
+            default=10.0,
+            min=0.0,
+            max=300.0,
+            unit="s",
+            description="ground-station link loss time before the failsafe; 0 = off",
+        ),
+        ParamSpec(
+            name="COM_OF_LOSS_T",
+            default=1.0,
+            min=0.0,
+            max=60.0,
+            unit="s",
+            description="API (MAVSDK) link loss time before the failsafe; 0 = off",
+        ),
+        ParamSpec(
+            name="COM_FAIL_ACT_T",
+            default=5.0,
+            min=0.0,
+            max=25.0,
+            unit="s",
+            description="link-loss failsafe: hold this long, then land",
+        ),
+    ]
+
+
 def vehicle_param_store(config: ControllerConfig) -> ParamStore:
-    """The vehicle's table: every gain of ``config`` and the ``MIS_*`` values."""
-    return ParamStore([*gain_param_specs(config), *mission_param_specs()])
+    """The vehicle's table: every gain of ``config``, the ``MIS_*`` and ``COM_*`` values."""
+    return ParamStore([*gain_param_specs(config), *mission_param_specs(), *failsafe_param_specs()])
 
 
 def mission_limits(store: ParamStore) -> MissionLimits:

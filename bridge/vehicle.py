@@ -21,11 +21,36 @@ Embedding in the controller process (narrow interface, never blocks the caller):
     endpoint.publish(VehicleState(...))   # each control step (latest wins)
     for event in endpoint.poll_events():  # ArmEvent, MissionStartEvent, HoldEvent,
         ...                               # ParamEvent, MissionAcceptedEvent, ...
-    status = endpoint.status()            # armed, mode, mission, mission_state, home
+    status = endpoint.status()            # armed, mode, mission, mission_state, home,
+                                          # failsafe, links_lost
     endpoint.stop()
 
 ``step(now_s)`` does one non-blocking pass instead of the thread, for a caller that
 polls from its own loop (or a test with a fake clock).
+
+Security: MAVLink 2 signing per link (`bridge.signing`): ``signing_key_file``
+holds the vehicle's key, ``signing`` gives each link ``off``, ``optional`` or
+``required``. Links that are not ``off`` sign every frame they send. On a
+``required`` link a frame that is unsigned, wrongly signed or replayed is dropped
+before anything reads it (no reply, no effect, not even link liveness), counted
+in ``counters`` (``signing_unsigned``, ``signing_bad``, ``signing_replay``) and
+reported by a STATUSTEXT at most every ``signing_warn_interval_s`` per link; on an
+``optional`` link unsigned frames pass too (signed ones must still verify and be
+fresh). SETUP_SIGNING changes the key only
+while disarmed and only when it is itself signed with the current key (any
+link), so the first key comes from the key file, never over the air; an all-zero
+key (signing off) is refused too. A new key is used at once and written back to
+the key file.
+
+Link loss: the commander (`bridge.vehicle_commander`) watches each link's peer
+(from its first HEARTBEAT on); ``link_roles`` says which links are ground
+stations' (loss time ``COM_DL_LOSS_T``) and which are API links
+(``COM_OF_LOSS_T``), and a role is lost when all its watched links are silent.
+Its HoldEvent / LandEvent carry the failsafe's ``reason``. MAVSDK sends only
+a 1 Hz HEARTBEAT when idle, too seldom for a 1 s loss time, so on links whose loss
+time is under 3 s the endpoint sends a PING request every ``ping_interval_s``;
+MAVSDK (and PX4) answer it, and the answer keeps the link alive. The endpoint
+answers PING requests itself, as PX4 does.
 """
 
 from __future__ import annotations
@@ -42,10 +67,26 @@ from dataclasses import dataclass, field
 from pymavlink.dialects.v20 import common as mavlink
 
 from bridge.frames import PX4_SITL_HOME, GeodeticOrigin
-from bridge.hil import HilDecoder, HilEncoder
+from bridge.hil import HilDecoder
 from bridge.mission_protocol import MissionProtocol, Validator
 from bridge.params import MAV_PARAM_TYPE_REAL32, ParamStore, mission_limits, vehicle_param_store
-from bridge.vehicle_commander import Commander, param_int
+from bridge.signing import (
+    LinkEncoder,
+    SigningGate,
+    SigningKeyError,
+    SigningMode,
+    Verdict,
+    load_key,
+    save_key,
+    timestamp_from_unix,
+)
+from bridge.vehicle_commander import (
+    HOLD_TIME_PARAM,
+    LOSS_TIME_PARAM,
+    Commander,
+    LinkRole,
+    param_int,
+)
 from bridge.vehicle_state import (
     CommanderStatus,
     MissionAcceptedEvent,
@@ -70,6 +111,8 @@ API_PORT = 14540
 MAX_DATAGRAMS_PER_STEP = 256
 #: Frames are batched into datagrams no larger than this (no IP fragmentation on Ethernet).
 MAX_DATAGRAM_BYTES = 1400
+#: Links whose loss time is shorter than this are probed with PING (see the module docstring).
+PROBE_BELOW_S = 3.0
 _MISSION_MESSAGES = frozenset(
     {
         "MISSION_COUNT",
@@ -84,7 +127,18 @@ _MISSION_MESSAGES = frozenset(
 )
 
 
-class LinkError(ValueError):
+_DROP_COUNTERS = {
+    Verdict.UNSIGNED: "signing_unsigned",
+    Verdict.BAD_SIGNATURE: "signing_bad",
+    Verdict.REPLAY: "signing_replay",
+}
+
+
+class VehicleConfigError(ValueError):
+    """The endpoint's configuration is inconsistent (raised at construction)."""
+
+
+class LinkError(VehicleConfigError):
     """A link URL is malformed."""
 
 
@@ -99,8 +153,21 @@ class VehicleEndpointConfig:
     links : ``udpout:HOST:PORT`` (send to a listener) or ``udpin:HOST:PORT`` (listen).
     origin : geodetic position of the world origin (telemetry, takeoff altitude).
     state_timeout_s : a vehicle state older than this is no state [s].
-    mission_item_timeout_s, mission_retries : mission upload re-request timing.
+    mission_item_timeout_s, mission_retries : mission upload re-request timing: PX4's
+        (``mavlink_mission.h``: re-request after 250 ms, give up after 5 s). MAVSDK
+        waits 5 x 0.5 s for the next request, so a lost request or item must be
+        re-requested well within 2.5 s for uploads to survive a lossy link.
     max_mission_items : largest mission accepted.
+    link_roles : ``"gcs"`` or ``"api"`` per link (which loss time applies); empty:
+        the second link is the API link and every other one a ground station's
+        (`for_instance` order; an extra link defaults to the longer GCS loss time,
+        the safe side if it is a ground station such as MAVProxy).
+    link_names : names for STATUSTEXT ("GCS link lost"); empty: from the roles.
+    signing_key_file : the 32-byte signing key (`bridge.signing.parse_key`), or None.
+    signing : ``"off"``, ``"optional"`` or ``"required"`` per link; empty: all off.
+    signing_warn_interval_s : at most one STATUSTEXT per link about dropped frames
+        in this time [s].
+    ping_interval_s : PING probe period on links with a short loss time [s].
     """
 
     system_id: int = 1
@@ -108,9 +175,54 @@ class VehicleEndpointConfig:
     links: tuple[str, ...] = (f"udpout:127.0.0.1:{GCS_PORT}", f"udpout:127.0.0.1:{API_PORT}")
     origin: GeodeticOrigin = field(default_factory=lambda: PX4_SITL_HOME)
     state_timeout_s: float = 0.5
-    mission_item_timeout_s: float = 1.0
-    mission_retries: int = 5
+    mission_item_timeout_s: float = 0.25
+    mission_retries: int = 20
     max_mission_items: int = 2000
+    link_roles: tuple[str, ...] = ()
+    link_names: tuple[str, ...] = ()
+    signing_key_file: str | None = None
+    signing: tuple[str, ...] = ()
+    signing_warn_interval_s: float = 5.0
+    ping_interval_s: float = 0.25
+
+    def __post_init__(self) -> None:
+        n = len(self.links)
+        for name in ("link_roles", "link_names", "signing"):
+            given = getattr(self, name)
+            if given and len(given) != n:
+                raise VehicleConfigError(f"{name} has {len(given)} entries for {n} links")
+        try:
+            self.roles()
+            modes = self.signing_modes()
+        except ValueError as exc:
+            raise VehicleConfigError(str(exc)) from None
+        if self.signing_key_file is None and any(m is not SigningMode.OFF for m in modes):
+            raise VehicleConfigError("signing is on for a link but no signing_key_file is set")
+        if not self.ping_interval_s > 0.0 or not self.signing_warn_interval_s >= 0.0:
+            raise VehicleConfigError("ping_interval_s must be > 0, signing_warn_interval_s >= 0")
+
+    def roles(self) -> tuple[LinkRole, ...]:
+        """The role of each link."""
+        if self.link_roles:
+            return tuple(LinkRole(r) for r in self.link_roles)
+        return tuple(LinkRole.API if i == 1 else LinkRole.GCS for i in range(len(self.links)))
+
+    def names(self) -> tuple[str, ...]:
+        """The name of each link: GCS, API, GCS2, ... unless given."""
+        if self.link_names:
+            return self.link_names
+        seen: dict[LinkRole, int] = {}
+        out = []
+        for role in self.roles():
+            seen[role] = seen.get(role, 0) + 1
+            out.append(role.name + (str(seen[role]) if seen[role] > 1 else ""))
+        return tuple(out)
+
+    def signing_modes(self) -> tuple[SigningMode, ...]:
+        """The signing mode of each link."""
+        if self.signing:
+            return tuple(SigningMode(m) for m in self.signing)
+        return (SigningMode.OFF,) * len(self.links)
 
     @classmethod
     def for_instance(cls, instance: int = 0, **overrides) -> VehicleEndpointConfig:
@@ -120,9 +232,22 @@ class VehicleEndpointConfig:
 
 
 class UdpLink:
-    """One UDP link with its own MAVLink framing (sequence numbers, parser)."""
+    """One UDP link with its own MAVLink framing (sequence numbers, parser, signing).
 
-    def __init__(self, url: str, *, system_id: int, component_id: int) -> None:
+    ``key`` signs every frame sent, with ``link_id`` in the signature block and the
+    timestamp ``ticks()`` (`bridge.signing.timestamp_from_unix` of the wall clock).
+    """
+
+    def __init__(
+        self,
+        url: str,
+        *,
+        system_id: int,
+        component_id: int,
+        key: bytes | None = None,
+        link_id: int = 0,
+        ticks: Callable[[], int] = lambda: 0,
+    ) -> None:
         try:
             kind, host, port_text = url.split(":")
             port = int(port_text)
@@ -142,7 +267,10 @@ class UdpLink:
             self.sock.bind((host, port))
             self.remote = None
             self._follow_sender = True
-        self.encoder = HilEncoder(system_id=system_id, component_id=component_id)
+        self.encoder = LinkEncoder(
+            system_id=system_id, component_id=component_id, key=key, link_id=link_id
+        )
+        self._ticks = ticks
         self.decoder = HilDecoder()
         self.tx_errors = 0
 
@@ -169,8 +297,9 @@ class UdpLink:
         if self.remote is None or not msgs:
             return
         datagram = b""
+        now_ticks = self._ticks() if self.encoder.signs else 0
         for m in msgs:
-            frame = self.encoder.pack(m)
+            frame = self.encoder.pack(m, now_ticks=now_ticks)
             if datagram and len(datagram) + len(frame) > MAX_DATAGRAM_BYTES:
                 self._sendto(datagram)
                 datagram = b""
@@ -196,7 +325,13 @@ class VehicleEndpoint:
     params : the parameter table (`bridge.params.vehicle_param_store`).
     validator : decodes and validates an uploaded item list (`mission.validation.
         mission_validator`).
-    clock : monotonic time [s] for the thread and :meth:`publish`.
+    clock : monotonic time [s] for the thread, :meth:`publish` and link loss.
+    wall_clock : Unix time [s], for signing timestamps only.
+
+    Raises
+    ------
+    VehicleConfigError
+        For a bad link URL or an unreadable or malformed signing key file.
     """
 
     def __init__(
@@ -206,15 +341,30 @@ class VehicleEndpoint:
         params: ParamStore,
         validator: Validator,
         clock: Callable[[], float] = time.monotonic,
+        wall_clock: Callable[[], float] = time.time,
     ) -> None:
         self.config = config
         self.params = params
         self._clock = clock
+        self._wall_clock = wall_clock
         self._boot_s = clock()
+        key = None
+        if config.signing_key_file is not None:
+            try:
+                key = load_key(config.signing_key_file)
+            except SigningKeyError as exc:
+                raise VehicleConfigError(str(exc)) from None
+        self.signing = SigningGate(key, config.signing_modes())
+        self._roles = config.roles()
+        # A hand-made parameter table without the COM_* values has no failsafe.
+        has_failsafe = all(
+            params.index(n) is not None for n in (*LOSS_TIME_PARAM.values(), HOLD_TIME_PARAM)
+        )
         self.commander = Commander(
             setting=params.get,
             origin_alt_msl_m=config.origin.alt_msl_m,
             state_timeout_s=config.state_timeout_s,
+            link_roles=self._roles if has_failsafe else (),
         )
         self.missions = MissionProtocol(
             validate=validator,
@@ -223,9 +373,17 @@ class VehicleEndpoint:
             max_items=config.max_mission_items,
         )
         self.links = [
-            UdpLink(url, system_id=config.system_id, component_id=config.component_id)
-            for url in config.links
+            UdpLink(
+                url,
+                system_id=config.system_id,
+                component_id=config.component_id,
+                key=key if self.signing.signs(i) else None,
+                link_id=i,
+                ticks=self._ticks,
+            )
+            for i, url in enumerate(config.links)
         ]
+        self._has_failsafe = has_failsafe
         self._schedulers = [TelemetryScheduler() for _ in self.links]
         self._events: queue.SimpleQueue[VehicleEvent] = queue.SimpleQueue()
         self._notes: queue.SimpleQueue[Note] = queue.SimpleQueue()
@@ -238,8 +396,20 @@ class VehicleEndpoint:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.on_event: Callable[[VehicleEvent], None] | None = None
-        self.counters: dict[str, int] = {"rx": 0, "commands": 0, "ignored": 0, "errors": 0}
+        self.counters: dict[str, int] = {
+            "rx": 0,
+            "commands": 0,
+            "ignored": 0,
+            "errors": 0,
+            "signing_unsigned": 0,
+            "signing_bad": 0,
+            "signing_replay": 0,
+            "setup_signing_refused": 0,
+        }
         self.last_error = ""
+        self._warned_s = [-math.inf for _ in self.links]
+        self._next_probe_s = -math.inf
+        self._ping_seq = 0
 
     # ------------------------------------------------------ controller interface
 
@@ -318,11 +488,22 @@ class VehicleEndpoint:
         for i, link in enumerate(self.links):
             for msg in link.receive():
                 self.counters["rx"] += 1
+                if self._own(msg):
+                    self.counters["ignored"] += 1  # our own frames echoed back
+                    continue
+                accepted, verdict = self._admit(msg, i)
+                if not accepted:
+                    continue
                 try:
-                    self._dispatch(msg, i, now)
+                    heartbeat = msg.get_type() == "HEARTBEAT"
+                    self._emit(self.commander.link_heard(i, now, heartbeat=heartbeat))
+                    self._dispatch(msg, i, now, verdict)
                 except Exception as exc:  # one bad message must not stop the vehicle
                     self.counters["errors"] += 1
                     self.last_error = f"{msg.get_type()}: {exc!r}"
+        self._emit(self.commander.tick(now))
+        self._warn_dropped(now)
+        self._probe(now)
         self._emit(self.missions.poll(now))
         self._status = self.commander.status()
         progress = (self.commander.reached, self.commander.mission_state)
@@ -338,7 +519,76 @@ class VehicleEndpoint:
             link.send(msgs)
 
     def _next_due_s(self) -> float:
-        return min(s.next_due_s() for s in self._schedulers) if self._schedulers else math.inf
+        due = min((s.next_due_s() for s in self._schedulers), default=math.inf)
+        return min(due, self._next_probe_s)
+
+    # ------------------------------------------------------------------ signing
+
+    def _ticks(self) -> int:
+        """Signing timestamp now: the wall clock, never behind a timestamp accepted."""
+        return max(timestamp_from_unix(self._wall_clock()), self.signing.timestamp)
+
+    def _own(self, msg: mavlink.MAVLink_message) -> bool:
+        return msg.get_srcSystem() == self.config.system_id and (
+            msg.get_srcComponent() == self.config.component_id
+        )
+
+    def _admit(self, msg: mavlink.MAVLink_message, link: int) -> tuple[bool, Verdict | None]:
+        """Whether the link's signing mode lets ``msg`` in, and the signature verdict."""
+        admission = self.signing.admit(msg.get_msgbuf(), link, now_ticks=self._ticks())
+        if not admission.accepted:
+            assert admission.verdict is not None
+            self.counters[_DROP_COUNTERS[admission.verdict]] += 1
+        return admission.accepted, admission.verdict
+
+    def _warn_dropped(self, now: float) -> None:
+        """One STATUSTEXT per link and interval about frames the signing check dropped."""
+        for i in range(len(self.links)):
+            if not self.signing.dropped[i]:
+                continue
+            if now - self._warned_s[i] < self.config.signing_warn_interval_s:
+                continue
+            dropped = self.signing.take_dropped(i)
+            what = ", ".join(f"{n} {v.value}" for v, n in dropped.items())
+            self._emit([Note(f"signing: dropped {what} on the {self.config.names()[i]} link")])
+            self._warned_s[i] = now
+
+    def _on_setup_signing(self, msg: mavlink.MAVLink_message, verdict: Verdict | None) -> None:
+        """SETUP_SIGNING: a new key, under the policy of `bridge.signing.SigningGate`."""
+        key = bytes(msg.secret_key)
+        why = self.signing.setup_refusal(
+            msg.get_msgbuf(),
+            verdict,
+            new_key=key,
+            armed=self.commander.armed,
+            now_ticks=self._ticks(),
+        )
+        if why:
+            self.counters["setup_signing_refused"] += 1
+            self._emit([Note(f"setup signing refused: {why}")])
+            return
+        self.signing.rekey(key, initial_timestamp=int(msg.initial_timestamp))
+        for i, link in enumerate(self.links):
+            if self.signing.signs(i):
+                link.encoder.set_key(key)
+        text = "signing key changed"
+        if self.config.signing_key_file is not None:
+            try:
+                save_key(self.config.signing_key_file, key)
+            except OSError as exc:  # the new key works until a restart; say so
+                text += f", not saved ({exc.strerror})"
+        self._emit([Note(text, mavlink.MAV_SEVERITY_NOTICE)])
+
+    def _probe(self, now: float) -> None:
+        """PING request on links with a short loss time (their peers answer it)."""
+        if not self._has_failsafe or now < self._next_probe_s:
+            return
+        self._next_probe_s = now + self.config.ping_interval_s
+        for link, role in zip(self.links, self._roles, strict=True):
+            if 0.0 < self.params.get(LOSS_TIME_PARAM[role]) < PROBE_BELOW_S:
+                self._ping_seq = (self._ping_seq + 1) % 2**32
+                t_us = int((now - self._boot_s) * 1e6)
+                link.send([mavlink.MAVLink_ping_message(t_us, self._ping_seq, 0, 0)])
 
     def _context(self, now: float) -> TelemetryContext:
         c = self.commander
@@ -360,10 +610,14 @@ class VehicleEndpoint:
         tc = getattr(msg, "target_component", 0)
         return ts in (0, self.config.system_id) and tc in (0, self.config.component_id)
 
-    def _dispatch(self, msg: mavlink.MAVLink_message, link: int, now: float) -> None:
-        if msg.get_srcSystem() == self.config.system_id and (
-            msg.get_srcComponent() == self.config.component_id
-        ):
+    def _dispatch(
+        self,
+        msg: mavlink.MAVLink_message,
+        link: int,
+        now: float,
+        verdict: Verdict | None = None,
+    ) -> None:
+        if self._own(msg):
             return  # our own frames echoed back
         kind = msg.get_type()
         if kind in ("HEARTBEAT", "TIMESYNC", "BAD_DATA") or not self._for_us(msg):
@@ -395,6 +649,18 @@ class VehicleEndpoint:
                 )
         elif kind == "PARAM_SET":
             self._on_param_set(msg, peer)
+        elif kind == "SETUP_SIGNING":
+            self._on_setup_signing(msg, verdict)
+        elif kind == "PING":
+            if msg.target_system == 0 and msg.target_component == 0:  # a request: answer it
+                self.links[link].send(
+                    [
+                        mavlink.MAVLink_ping_message(
+                            msg.time_usec, msg.seq, peer.system_id, peer.component_id
+                        )
+                    ]
+                )
+            # else the answer to our probe: it has kept the link alive, nothing more
         else:
             self.counters["ignored"] += 1
 

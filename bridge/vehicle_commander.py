@@ -32,13 +32,46 @@ the controller's ``mission_time_s`` drives the progress: each item passed is
 announced once with MISSION_ITEM_REACHED, and when the last one is reached the
 mission is COMPLETE (the mode stays MISSION, holding the final pose, as PX4's
 does); entering MISSION again restarts it.
+
+Link-loss failsafe (after PX4's commander and failsafe framework). Each link
+has a role, GCS or API. A link has a *peer* once a HEARTBEAT arrived on it (the
+MAVLink way of saying "I am connected"; PX4 likewise counts a ground station as
+connected from its heartbeat); from then on any accepted message (HEARTBEAT or
+other) keeps it alive. A link that never had a peer is never watched, so a
+script that only sends commands, or no client at all, never trips it. A *role*
+is lost once nothing arrived on any of its watched links for longer than its
+loss time: ``COM_DL_LOSS_T`` (default 10 s, PX4's value) for GCS,
+``COM_OF_LOSS_T`` (default 1 s, PX4's offboard-loss value) for API; 0 turns the
+check off. As in PX4, which takes the last heartbeat of *any* ground station,
+one ground station leaving (MAVProxy closed) while another one stays is no
+loss. Each loss and each return is announced by STATUSTEXT. When a role is lost
+while a mission flies:
+
+==========  =============================================================
+HOLD        at once: mode HOLD, mission PAUSED, ``HoldEvent(reason)``,
+            STATUSTEXT (critical) "failsafe: GCS link lost: hold, land in 5 s"
+LAND        ``COM_FAIL_ACT_T`` (default 5 s, PX4's hold delay) later, if a
+            lost link is still lost and nobody took over: mode LAND,
+            ``LandEvent(reason)``, STATUSTEXT
+link back   the failsafe ends (no LAND if it had not started yet), announced;
+            the vehicle *stays* in HOLD (or keeps landing) until the operator
+            sends a mode: resuming the mission continues it where it was held.
+            This is PX4's choice (its link-loss actions clear only on a mode
+            change or disarm): a link that flickers must not restart a
+            mission by itself.
+takeover    an accepted mode command or a disarm (over any link) ends the
+            failsafe too, as PX4's user takeover; a mission started or
+            resumed while a link is already lost does not trigger it (the
+            operator decided), only a loss during the flight does.
+==========  =============================================================
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from enum import Enum
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
@@ -65,6 +98,20 @@ from mission.validation import start_pose_error
 
 ARM_FORCE_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM p2 that forces (PX4, MAVSDK kill())
 TAKEOFF_DONE_M = 0.2
+
+
+class LinkRole(Enum):
+    """What a link carries; it decides which parameter holds its loss time."""
+
+    GCS = "gcs"
+    API = "api"
+
+
+#: Loss time parameter of each role [s] (`bridge.params.failsafe_param_specs`).
+LOSS_TIME_PARAM = {LinkRole.GCS: "COM_DL_LOSS_T", LinkRole.API: "COM_OF_LOSS_T"}
+#: Hold before the failsafe lands [s].
+HOLD_TIME_PARAM = "COM_FAIL_ACT_T"
+
 
 Output = Outgoing | Note | VehicleEvent
 
@@ -96,9 +143,12 @@ class Commander:
     Parameters
     ----------
     setting : ``name -> value`` of the vehicle parameters it uses
-        (MIS_TAKEOFF_ALT, MIS_START_TOL, MIS_START_ATOL), read when needed.
+        (MIS_TAKEOFF_ALT, MIS_START_TOL, MIS_START_ATOL, and COM_DL_LOSS_T,
+        COM_OF_LOSS_T, COM_FAIL_ACT_T when it has links), read when needed.
     origin_alt_msl_m : altitude of the world origin [m], to read takeoff p7.
     state_timeout_s : a vehicle state older than this is no state [s].
+    link_roles : the role of each link the endpoint serves, by link index, for
+        the link-loss failsafe (none: no failsafe).
     """
 
     def __init__(
@@ -107,6 +157,7 @@ class Commander:
         setting: Callable[[str], float],
         origin_alt_msl_m: float,
         state_timeout_s: float = 0.5,
+        link_roles: Sequence[LinkRole] = (),
     ) -> None:
         self.setting = setting
         self.origin_alt_msl_m = origin_alt_msl_m
@@ -120,6 +171,12 @@ class Commander:
         self.state: VehicleState | None = None
         self._state_time_s = -math.inf
         self._takeoff_z_m = math.nan
+        self._link_roles = tuple(link_roles)
+        self._heard_s: list[float | None] = [None] * len(self._link_roles)  # None: no peer
+        self._lost: set[LinkRole] = set()
+        self._failsafe = ""  # reason of the failsafe under way
+        self.link_losses = 0  # roles lost so far (all roles, all episodes)
+        self._failsafe_since_s = math.nan
 
     # ----------------------------------------------------------------- queries
 
@@ -131,6 +188,8 @@ class Commander:
             mission=self.mission,
             mission_state=self.mission_state,
             home_W_m=None if self.home_W_m is None else self.home_W_m.copy(),
+            failsafe=self._failsafe,
+            links_lost=tuple(role.name for role in LinkRole if role in self._lost),
         )
 
     @property
@@ -187,6 +246,7 @@ class Commander:
         if self.mode is FlightMode.LAND and self.armed and state.landed is LandedState.ON_GROUND:
             self.armed = False
             self.mode = FlightMode.HOLD
+            self._failsafe = ""
             out += [
                 ArmEvent(False, reason="landed"),
                 Note("landed: disarmed", mavlink.MAV_SEVERITY_INFO),
@@ -212,6 +272,93 @@ class Commander:
 
     def command(self, command: int, p: tuple[float, ...], now_s: float) -> CommandReply:
         """Handle one command; ``p`` holds params 1-7 (x, y of COMMAND_INT as floats)."""
+        reply = self._command(command, p, now_s)
+        arming = command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM and p[0] == 1
+        if self._failsafe and reply.result == mavlink.MAV_RESULT_ACCEPTED and not arming:
+            # PX4's user takeover: the operator's mode (or disarm) ends the failsafe.
+            reason, self._failsafe = self._failsafe, ""
+            reply.outputs.append(Note(f"failsafe ({reason}) ended: operator took over"))
+        return reply
+
+    # ------------------------------------------------------ link-loss failsafe
+
+    def link_heard(self, link: int, now_s: float, *, heartbeat: bool = True) -> list[Output]:
+        """An accepted message arrived on ``link`` (its index) from a peer.
+
+        Only a HEARTBEAT (``heartbeat`` True) makes a link that has no peer yet
+        one that is watched; afterwards any message keeps it alive.
+        """
+        if self._heard_s[link] is None and not heartbeat:
+            return []
+        self._heard_s[link] = now_s
+        role = self._link_roles[link]
+        if role not in self._lost:
+            return []
+        self._lost.discard(role)
+        out: list[Output] = [Note(f"{role.name} link regained", mavlink.MAV_SEVERITY_INFO)]
+        if self._failsafe and not self._lost:
+            self._failsafe = ""
+            if self.mode is FlightMode.LAND:
+                text = "failsafe over: still landing; send a mode to take over"
+            else:
+                text = "failsafe over: holding; resume the mission to continue"
+            out.append(Note(text))
+        return out
+
+    def tick(self, now_s: float) -> list[Output]:
+        """Detect lost roles and run the failsafe's timer (call it every endpoint pass)."""
+        out: list[Output] = []
+        for role in LinkRole:
+            heard = [
+                t
+                for r, t in zip(self._link_roles, self._heard_s, strict=True)
+                if r is role and t is not None
+            ]
+            if not heard or role in self._lost:
+                continue
+            timeout_s = self.setting(LOSS_TIME_PARAM[role])
+            silent_s = now_s - max(heard)
+            if timeout_s <= 0.0 or silent_s <= timeout_s:
+                continue
+            self._lost.add(role)
+            self.link_losses += 1
+            out.append(Note(f"{role.name} link lost: nothing for {silent_s:.1f} s"))
+            if self._flying_mission and not self._failsafe:
+                out += self._failsafe_hold(f"{role.name} link lost", now_s)
+        if (
+            self._failsafe
+            and self.mode is FlightMode.HOLD
+            and now_s - self._failsafe_since_s >= self.setting(HOLD_TIME_PARAM)
+        ):
+            self.mode = FlightMode.LAND
+            out += [
+                LandEvent(self._failsafe),
+                Note(f"failsafe: {self._failsafe}: landing", mavlink.MAV_SEVERITY_CRITICAL),
+            ]
+        return out
+
+    @property
+    def _flying_mission(self) -> bool:
+        return (
+            self.armed
+            and self.mode is FlightMode.MISSION
+            and self.mission_state is MissionState.ACTIVE
+        )
+
+    def _failsafe_hold(self, reason: str, now_s: float) -> list[Output]:
+        self.mode, self.mission_state = FlightMode.HOLD, MissionState.PAUSED
+        self._failsafe, self._failsafe_since_s = reason, now_s
+        hold_s = self.setting(HOLD_TIME_PARAM)
+        return [
+            HoldEvent(reason),
+            Note(
+                f"failsafe: {reason}: hold, land in {hold_s:.0f} s", mavlink.MAV_SEVERITY_CRITICAL
+            ),
+        ]
+
+    # --------------------------------------------------------------- internals
+
+    def _command(self, command: int, p: tuple[float, ...], now_s: float) -> CommandReply:
         if command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
             return self._arm_disarm(p, now_s)
         if command == mavlink.MAV_CMD_DO_SET_MODE:
@@ -234,8 +381,6 @@ class Commander:
         if command == mavlink.MAV_CMD_NAV_LAND:
             return self._enter(FlightMode.LAND, now_s, p)
         return CommandReply(mavlink.MAV_RESULT_UNSUPPORTED)
-
-    # --------------------------------------------------------------- internals
 
     def _arm_disarm(self, p: tuple[float, ...], now_s: float) -> CommandReply:
         forced = param_int(p[1]) == ARM_FORCE_MAGIC

@@ -108,6 +108,8 @@ class CommanderStatus:
     mission : the accepted mission (None if there is none).
     mission_state : where that mission is.
     home_W_m : (3,) home position (set at arming), None before.
+    failsafe : why a link-loss failsafe is under way ("" when none is).
+    links_lost : link roles whose peers have all gone silent (``("GCS",)``, ``("API",)``).
     """
 
     armed: bool
@@ -115,6 +117,8 @@ class CommanderStatus:
     mission: EndEffectorMission | None
     mission_state: MissionState
     home_W_m: Array | None
+    failsafe: str = ""
+    links_lost: tuple[str, ...] = ()
 
 
 # -------------------------------------------------------------------- events
@@ -139,7 +143,12 @@ class MissionStartEvent:
 
 @dataclass(frozen=True)
 class HoldEvent:
-    """Hold the current pose (a running mission is paused: its clock stops)."""
+    """Hold the current pose (a running mission is paused: its clock stops).
+
+    ``reason`` is empty for a commanded hold, else the failsafe's (e.g. "GCS link lost").
+    """
+
+    reason: str = ""
 
 
 @dataclass(frozen=True)
@@ -151,7 +160,12 @@ class TakeoffEvent:
 
 @dataclass(frozen=True)
 class LandEvent:
-    """Descend and land where the vehicle is."""
+    """Descend and land where the vehicle is.
+
+    ``reason`` is empty for a commanded land, else the failsafe's.
+    """
+
+    reason: str = ""
 
 
 @dataclass(frozen=True)

@@ -24,9 +24,33 @@ arrive within ``joint_state_timeout_s`` is counted and its sample skipped
 time does not advance is counted and ignored. The connection closing before
 ``duration_s`` is reached is an error (exit code 5, with the sim time).
 
-Disarmed (no ``--autostart``; arming commands come with the mission issue) the
-answers carry zero motors, the armed bit clear and zero torques, and the loop
-does not run.
+The vehicle (on by default, `bridge.vehicle`): a PX4-like MAVLink endpoint on
+UDP (GCS ``udpout:127.0.0.1:14550``, API ``udpout:127.0.0.1:14540+N``) in its
+own thread. Each control step publishes the state from the estimate; its events
+are applied before the frame's control step (`mission.flight.FlightPlan`):
+
+* arm / disarm: motors and arm torques are zero while disarmed and the loop
+  does not run; arming again restarts the estimator and the law at the next
+  sample, holding the end-effector where it is;
+* mission start: the decoded mission's trajectory, its clock starting at that
+  step (a resume continues it); hold: the current reference pose, the mission
+  clock stopped; takeoff / land: a straight end-effector move up / down to
+  0.1 m above the ground, then hold (the airframe has no landing gear, so it
+  never reports ON_GROUND: disarm with force after a land);
+* parameters: applied to the running law at once (`refresh_law`);
+* at the end of a mission, one STATUSTEXT with its tracking figures
+  (`mission.flight.figures_text`).
+
+The start gate (strict lockstep, on unless ``--autostart`` or ``--no-start-gate``):
+frame 0 is held unanswered, so the plant's world stays at its initial hover at
+t = 0, until the vehicle is armed and told to fly (mission, hold or takeoff).
+The case study's clocks (the helix and eq. 73's t) thus start with the mission
+and the run is the in-process run (`deploy.scenario.run_in_process`) of the
+uploaded trajectory. The plant's lockstep ``--timeout`` must cover the wait.
+
+``--autostart`` arms at start and flies the paper's helix from t = 0 on its own
+(the endpoint then serves telemetry and parameters; its arming and mode
+commands are not followed).
 """
 
 from __future__ import annotations
@@ -46,10 +70,12 @@ from pymavlink.dialects.v20 import common as mavlink
 from bridge.arm_messages import SEQ_MODULO, JointState, TorqueCmd
 from bridge.hil import HilDecoder, HilEncoder, Rejection, decode_odometry
 from bridge.hil import encode_hil_actuator_controls as _encode_actuators
+from controller.clik import orientation_error
 from controller.config import DEFAULT_PATH, ControllerConfig
-from controller.coordinates import ypr_from_rotation
+from controller.coordinates import body_rate_from_euler_rates, rotation_from_ypr, ypr_from_rotation
 from controller.loop import ControlLoop, LoopOutput, sim_time_s
 from controller.model import RobotModel
+from mission.flight import LAND_EE_HEIGHT_M, FlightPlan, figures_text
 
 BASE_PORT = 4560
 EXIT_OK = 0
@@ -61,6 +87,10 @@ AUTOPILOT_COMPONENT_ID = 1
 _WAIT_SLICE_S = 0.05
 _CONNECT_RETRY_S = 0.01
 LAWS = ("adaptive", "model_based", "pid")
+#: Consecutive invalid pose samples after which the state estimate is not valid.
+_MAX_BAD_SAMPLES = 20
+_NAN3 = np.full(3, math.nan)
+_NAN3.flags.writeable = False
 
 
 class ControllerConfigError(ValueError):
@@ -86,6 +116,19 @@ class ControllerNodeConfig:
     joint_state_timeout_s : wall time to wait for a frame's joint state [s].
     float32_motor_commands : model the float32 wire in the loop (always true on a real link).
     log_path : write the per-step log and counters (.npz) here at exit; None = no log.
+    vehicle : run the MAVLink vehicle endpoint (`bridge.vehicle`).
+    gcs_link, api_link : its links (``udpout:HOST:PORT`` / ``udpin:HOST:PORT``);
+        None = PX4 SITL's ``udpout:127.0.0.1:14550`` and ``udpout:127.0.0.1:14540+N``.
+    extra_links : more links of the same kinds (another ground station, a script).
+    start_gate : hold frame 0 until armed and told to fly (see the module notes);
+        ignored with ``autostart``.
+    linger_s : after a run that flew a mission, keep the endpoint up this long [s]
+        so that the last MISSION_CURRENT and STATUSTEXT reach the clients.
+    rerun : Rerun sink spec (`bridge.rerun_sink`) for the controller's share of the
+        run; None = off.
+    recording_id : Rerun recording id shared with the other processes of the run.
+    zenoh_config, zenoh_credentials : Zenoh JSON5 configuration and credentials files
+        (`bridge.zenoh_link.ArmLink.open`); None = the built-in peer configuration.
     """
 
     instance: int = 0
@@ -101,6 +144,16 @@ class ControllerNodeConfig:
     joint_state_timeout_s: float = 1.0
     float32_motor_commands: bool = True
     log_path: str | None = None
+    vehicle: bool = True
+    gcs_link: str | None = None
+    api_link: str | None = None
+    extra_links: tuple[str, ...] = ()
+    start_gate: bool = True
+    linger_s: float = 1.0
+    rerun: str | None = None
+    recording_id: str | None = None
+    zenoh_config: str | None = None
+    zenoh_credentials: str | None = None
 
     def __post_init__(self) -> None:
         if self.instance < 0:
@@ -113,6 +166,35 @@ class ControllerNodeConfig:
                 raise ControllerConfigError(f"{name} must be finite and > 0, got {value}")
         if self.duration_s is not None and not self.duration_s >= 0.0:
             raise ControllerConfigError(f"duration_s must be >= 0, got {self.duration_s}")
+        if not (math.isfinite(self.linger_s) and self.linger_s >= 0.0):
+            raise ControllerConfigError(f"linger_s must be finite and >= 0, got {self.linger_s}")
+        for link in self.vehicle_links:
+            kind, _, port = link.rpartition(":")
+            if kind.split(":")[0] not in ("udpout", "udpin") or not port.isdigit():
+                raise ControllerConfigError(
+                    f"vehicle link {link!r} is not udpout:HOST:PORT or udpin:HOST:PORT"
+                )
+        if self.rerun is not None:
+            from bridge.rerun_sink import RerunSinkError, parse_sink
+
+            try:
+                parse_sink(self.rerun)
+            except RerunSinkError as exc:
+                raise ControllerConfigError(f"--rerun: {exc}") from None
+
+    @property
+    def gated(self) -> bool:
+        """Frame 0 waits at the start gate."""
+        return self.start_gate and not self.autostart
+
+    @property
+    def vehicle_links(self) -> tuple[str, ...]:
+        """The endpoint's links: GCS, API, then the extra ones."""
+        from bridge.vehicle import API_PORT, GCS_PORT
+
+        gcs = self.gcs_link or f"udpout:127.0.0.1:{GCS_PORT}"
+        api = self.api_link or f"udpout:127.0.0.1:{API_PORT + self.instance}"
+        return (gcs, api, *self.extra_links)
 
     @property
     def tcp_port(self) -> int:
@@ -204,17 +286,60 @@ class ControllerCounters:
     guard_steps: int = 0  # law status other than OK
 
 
+# ---------------------------------------------------------------- live parameters
+
+
+def refresh_law(law, config: ControllerConfig) -> None:
+    """Make the running ``law`` use the gains of ``config``, keeping its state.
+
+    What takes effect at the next step: the model-based gains K_P, K_V (eq. 23-25,
+    31-32), the CLIK gains of the running law (eq. 19), the adaptive beta, rho and Q
+    (eq. 47, 56: the estimate chi_hat is kept, projected into the new ball if rho
+    shrank) and every PID gain (eq. 37-40: the integrators keep their values, so a
+    new K_I scales the integral at once). Parameters of the other law are stored in
+    the configuration and used only if that law is the one running.
+    """
+    from controller.adaptive import AdaptiveTerm
+    from controller.laws import ModelBasedLaw, PidLaw
+
+    law.config = config
+    if isinstance(law, ModelBasedLaw):
+        g = config.model_based
+        law.K_P = np.concatenate((g.K_pP, g.K_phiP, g.K_qP))
+        law.K_V = np.concatenate((g.K_pV, g.K_phiV, g.K_qV))
+        law.clik.gains = g.clik
+        a, old = config.adaptive, law.adaptive
+        q = np.concatenate((np.zeros(12), a.Q_velocity))
+        if (a.beta, a.rho) != (old.beta, old.rho) or not np.array_equal(np.diag(old.q), q):
+            new = AdaptiveTerm(
+                regressor=old.regressor, beta=a.beta, q=q, rho=a.rho, enabled=old.enabled
+            )
+            chi = np.array(old.chi_hat)
+            norm = float(np.linalg.norm(chi))
+            new.reset(chi if norm <= a.rho else chi * (a.rho / norm))
+            law.adaptive = new
+    elif isinstance(law, PidLaw):
+        law.gains = config.pid
+        law.clik.gains = config.pid.clik
+
+
+def _law_sections(law_name: str) -> tuple[str, ...]:
+    """The `controller.config.ControllerConfig` sections the law ``law_name`` reads."""
+    return ("pid",) if law_name == "pid" else ("model_based", "adaptive")
+
+
 # ---------------------------------------------------------------- the shell
 
 
 class ControllerNode:
-    """The controller process: owns the socket, the Zenoh link and the signals.
+    """The controller process: owns the socket, the Zenoh link, the vehicle and the signals.
 
     Parameters
     ----------
     config : the settings.
     desc : robot description (default: ``plant/robot.toml``; the controller's model of it).
-    trajectory : end-effector reference; None = the paper's helix (`controller.loop`).
+    trajectory : end-effector reference flown with ``autostart``; None = the paper's
+        helix (`controller.loop`).
     log : where messages go (stderr).
     """
 
@@ -230,17 +355,25 @@ class ControllerNode:
 
         self.config = config
         self.log = log or sys.stderr
-        gains = ControllerConfig.load(config.gains_path)
+        self.desc = desc or RobotDescription.load()
+        self.gains = ControllerConfig.load(config.gains_path)
         self.loop = ControlLoop(
             config.law,
-            robot=RobotModel(desc or RobotDescription.load()),
-            config=gains,
+            robot=RobotModel(self.desc),
+            config=self.gains,
             trajectory=trajectory,
             float32_motor_commands=config.float32_motor_commands,
         )
+        # Telemetry's own model: the loop's Pinocchio data are never touched from here.
+        self._model = RobotModel(self.desc)
+        self.plan = FlightPlan(self.loop.trajectory)
         self.counters = ControllerCounters()
         self.record = ControllerRecord() if config.log_path else None
         self.armed = config.autostart
+        self.gate_open = not config.gated
+        self.vehicle = None  # bridge.vehicle.VehicleEndpoint once running
+        self.recorder = None  # bridge.rerun_log.RunRecorder with --rerun
+        self.figures_sent = ""
         self.stop_reason = ""
         self._stop = False
         self._sock: socket.socket | None = None
@@ -248,6 +381,10 @@ class ControllerNode:
         self._decoder = HilDecoder()
         self._encoder = HilEncoder(component_id=AUTOPILOT_COMPONENT_ID)
         self._pending: dict[int, JointState] = {}
+        self._held: tuple[int, np.ndarray, JointState | None] | None = None
+        self._xi_meas = np.full(12, math.nan)
+        self._last_ref = None
+        self._bad_samples = 0
         self._last_t_us = -1
         self._next_control_us = 0
         self._seq: int | None = None
@@ -270,6 +407,7 @@ class ControllerNode:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(sig, lambda s, _f: self.request_stop(signal.Signals(s).name))
         try:
+            self._open_side_channels()
             code = self._connect()
             if code == EXIT_OK:
                 code = self._serve()
@@ -282,6 +420,33 @@ class ControllerNode:
                 counters = {**vars(self.counters), "cpu_loop_s": cpu}
                 self.record.save(self.config.log_path, counters)
 
+    def _open_side_channels(self) -> None:
+        """The vehicle endpoint (heartbeats from now on) and the Rerun recorder."""
+        cfg = self.config
+        if cfg.rerun:
+            from bridge.rerun_log import RunRecorder, new_recording_id
+            from bridge.rerun_sink import parse_sink
+
+            self.recorder = RunRecorder(
+                sink=parse_sink(cfg.rerun).for_process("controller"),
+                recording_id=cfg.recording_id or new_recording_id(),
+                desc=None,
+            )
+            if cfg.autostart:
+                self._log_path(self.loop.trajectory)
+        if cfg.vehicle:
+            from bridge.vehicle import VehicleEndpointConfig, make_vehicle_endpoint
+
+            self.vehicle = make_vehicle_endpoint(
+                VehicleEndpointConfig(links=cfg.vehicle_links),
+                controller_config=self.gains,
+                desc=self.desc,
+            )
+            self.vehicle.start()
+            gcs, api, *extra = cfg.vehicle_links
+            more = f", also {', '.join(extra)}" if extra else ""
+            self._say(f"vehicle endpoint: GCS {gcs}, API {api} (MAVSDK: udpin://{api[7:]}){more}")
+
     def _close(self) -> None:
         if self._sock is not None:
             self._sock.close()
@@ -289,6 +454,14 @@ class ControllerNode:
         if self._link is not None:
             self._link.close()
             self._link = None
+        if self.vehicle is not None:
+            if self._done and self.plan.mission is not None:
+                time.sleep(self.config.linger_s)  # the clients hear the end of the mission
+            self.vehicle.stop()
+            self.vehicle = None
+        if self.recorder is not None:
+            self.recorder.close()
+            self.recorder = None
 
     def _connect(self) -> int:
         from bridge.zenoh_link import ArmLink, Role
@@ -298,7 +471,11 @@ class ControllerNode:
         # Zenoh first: the plant publishes frame 0's joint state as soon as the TCP link
         # is up and its publisher matches, and a put before our subscription is lost.
         self._link = ArmLink.open(
-            instance=cfg.instance, role=Role.CONTROLLER, connect=[cfg.zenoh_endpoint]
+            instance=cfg.instance,
+            role=Role.CONTROLLER,
+            connect=[cfg.zenoh_endpoint],
+            config_file=cfg.zenoh_config,
+            credentials_file=cfg.zenoh_credentials,
         )
         while not self._stop:
             try:
@@ -325,9 +502,15 @@ class ControllerNode:
             return EXIT_NO_PLANT
         # PX4's greeting; the plant needs no reply and skips it.
         self._send(mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3))
+        if self.armed:
+            state = "armed (autostart)"
+        elif cfg.gated:
+            state = "disarmed; holding the plant at its first frame until armed and started"
+        else:
+            state = "disarmed"
         self._say(
-            f"connected to {cfg.host}:{cfg.tcp_port}, zenoh {cfg.zenoh_endpoint}; law {cfg.law}, "
-            f"{'armed (autostart)' if self.armed else 'disarmed (no --autostart)'}"
+            f"connected to {cfg.host}:{cfg.tcp_port}, zenoh {cfg.zenoh_endpoint}; "
+            f"law {cfg.law}, {state}"
         )
         return EXIT_OK
 
@@ -337,6 +520,9 @@ class ControllerNode:
         last_rx = time.monotonic()
         while not self._stop:
             readable, _, _ = select.select([sock], [], [], _WAIT_SLICE_S)
+            if self._held is not None:
+                self._wait_at_gate()
+                last_rx = time.monotonic()  # the plant waits for us, silently
             if not readable:
                 if time.monotonic() - last_rx > cfg.frame_timeout_s:
                     return self._plant_gone(f"no data from the plant for {cfg.frame_timeout_s} s")
@@ -382,23 +568,46 @@ class ControllerNode:
         joint_state = self._joint_state(t_us)
         if self._seq is None:
             self._seq = joint_state.seq if joint_state is not None else 0
+        q = np.full(6, math.nan) if joint_state is None else joint_state.q_rad
+        xi_meas = xi_from_pose_message(msg, q)
+        self._xi_meas = xi_meas
+        self._service_vehicle(t_us)
+        if not self.gate_open:
+            self._held = (t_us, xi_meas, joint_state)
+            self._publish_measured(xi_meas)
+            return
+        self._fly(t_us, xi_meas, joint_state)
+
+    def _wait_at_gate(self) -> None:
+        """One wait slice at the start gate: follow the vehicle, fly once it says so."""
+        assert self._held is not None
+        t_us, xi_meas, joint_state = self._held
+        self._service_vehicle(t_us)
+        if self.gate_open:
+            self._held = None
+            self._say(f"start gate open at sim t={t_us * 1e-6:.3f} s")
+            self._fly(t_us, xi_meas, joint_state)
+        else:
+            self._publish_measured(xi_meas)  # keeps the state fresh for arming
+
+    def _fly(self, t_us: int, xi_meas: np.ndarray, joint_state: JointState | None) -> None:
         if self.armed and t_us >= self._next_control_us:
-            self._control(t_us, msg, joint_state)
+            self._control(t_us, xi_meas, joint_state)
+        elif not self.armed:
+            self._publish_measured(xi_meas)
         self._answer(t_us)
 
-    def _control(self, t_us: int, msg, joint_state: JointState | None) -> None:
+    def _control(self, t_us: int, xi_meas: np.ndarray, joint_state: JointState | None) -> None:
         c = self.counters
         if joint_state is None:
             c.missing_joint_state += 1
-            q = np.full(6, math.nan)
-        else:
-            q = joint_state.q_rad
-        xi_meas = xi_from_pose_message(msg, q)
         if not np.all(np.isfinite(xi_meas[0:6])):
             c.invalid_pose += 1
+        self._bad_samples = 0 if np.all(np.isfinite(xi_meas)) else self._bad_samples + 1
         # Control instants on simulated time; not re-anchored, so the rate holds on average.
         self._next_control_us = max(self._next_control_us + self.loop.period_us, t_us + 1)
-        out = self.loop.step(sim_time_s(t_us), xi_meas)
+        t = sim_time_s(t_us)
+        out = self.loop.step(t, xi_meas)
         c.control_steps += 1
         if out is None:
             return
@@ -406,6 +615,8 @@ class ControllerNode:
         self._motors, self._tau = out.motor_commands, out.joint_torques_nm
         if self.record is not None:
             self.record.add(t_us, out)
+        self._last_ref = out.ref
+        self._report(t, out)
 
     def _answer(self, t_us: int) -> None:
         armed = self.armed and self.loop.started
@@ -438,6 +649,174 @@ class ControllerNode:
             self._sock.sendall(self._encoder.pack(msg))
         except OSError as exc:  # reset or a send blocked past the frame timeout
             self._send_error = self._send_error or f"send failed ({exc})"
+
+    # ------------------------------------------------------------- the vehicle
+    def _service_vehicle(self, t_us: int) -> None:
+        """Apply the endpoint's events (before this frame's control step)."""
+        if self.vehicle is None:
+            return
+        for event in self.vehicle.poll_events():
+            self._apply(event, sim_time_s(t_us))
+
+    def _apply(self, event, t: float) -> None:
+        from bridge.vehicle_state import (
+            ArmEvent,
+            HoldEvent,
+            LandEvent,
+            MissionAcceptedEvent,
+            MissionClearedEvent,
+            MissionStartEvent,
+            ParamEvent,
+            TakeoffEvent,
+        )
+
+        if isinstance(event, ParamEvent):
+            self._apply_param(event)
+        elif isinstance(event, MissionAcceptedEvent):
+            m = event.mission
+            self._say(
+                f"mission accepted: {m.kind.name.lower()}, {len(m.items)} items, "
+                f"{m.duration_s:.1f} s"
+            )
+        elif isinstance(event, MissionClearedEvent):
+            self._say("mission cleared")
+        elif self.config.autostart:
+            self._say(f"ignored {type(event).__name__}: --autostart flies on its own")
+        elif isinstance(event, ArmEvent):
+            self.armed = event.armed
+            if event.armed:
+                # Restart the estimator and the law at the next sample (no stale state),
+                # holding the end-effector where it is until told otherwise.
+                self.loop.started = False
+                self._last_ref = None
+                self._set_plan(self.plan.hold, t, self._pose_now())
+            self._say(f"{'armed' if event.armed else 'disarmed'} ({event.reason or 'command'})")
+        elif isinstance(event, MissionStartEvent):
+            self._set_plan(self.plan.start, event.mission, resume=event.resume, t_s=t)
+            self._log_path(self.plan.trajectory, t0=t)
+            self.gate_open = True
+            what = "resumed" if event.resume else "started"
+            self._say(
+                f"mission {what} at sim t={t:.3f} s "
+                f"(mission time {self.plan.mission_time_s(t):.3f} s)"
+            )
+        elif isinstance(event, HoldEvent):
+            self._set_plan(self.plan.hold, t, self._pose_now())
+            self.gate_open = self.gate_open or self.armed
+            held = self.plan.mission_time_s(t)
+            self._say(
+                f"hold at sim t={t:.3f} s"
+                + (f" (mission held at {held:.3f} s)" if math.isfinite(held) else "")
+            )
+        elif isinstance(event, TakeoffEvent | LandEvent):
+            p, R = self._pose_now()
+            if isinstance(event, TakeoffEvent):
+                target = p + np.array([0.0, 0.0, event.altitude_W_m - self._xi_meas[2]])
+            else:
+                target = np.array([p[0], p[1], LAND_EE_HEIGHT_M])
+            self._set_plan(self.plan.move, t, (p, R), target)
+            self.gate_open = self.gate_open or self.armed
+            self._say(f"{type(event).__name__[:-5].lower()}: end-effector to z={target[2]:.2f} m")
+
+    def _set_plan(self, change, *args, **kwargs) -> None:
+        change(*args, **kwargs)
+        self.loop.trajectory = self.plan.trajectory
+
+    def _pose_now(self) -> tuple[np.ndarray, np.ndarray]:
+        """The end-effector pose to hold: the current reference, else the measured pose."""
+        if self._last_ref is not None and self.loop.started:
+            return np.array(self._last_ref.p_W_m), np.array(self._last_ref.R_WE)
+        return self._model.end_effector_pose(self._xi_meas)
+
+    def _apply_param(self, event) -> None:
+        from bridge.params import apply_param
+
+        if event.path is None:
+            return  # the endpoint's own (MIS_*)
+        self.gains = apply_param(self.gains, event.path, event.value)
+        if event.path[0] in _law_sections(self.config.law):
+            refresh_law(self.loop.law, self.gains)
+            self._say(
+                f"parameter {event.name} = {event.value:g}: live in the {self.config.law} law"
+            )
+        else:
+            self._say(
+                f"parameter {event.name} = {event.value:g}: stored (not used by {self.config.law})"
+            )
+
+    def _report(self, t: float, out: LoopOutput) -> None:
+        """Publish the estimate, advance the mission's figures, log to Rerun."""
+        est = self.loop.estimator
+        if hasattr(est, "xi"):  # the model observer keeps its estimate
+            xi, xi_dot = np.array(est.xi), np.array(est.xi_dot)
+        else:  # the paper's filter: the measurement itself, rates not exposed
+            xi, xi_dot = np.array(self._xi_meas), np.zeros(12)
+        p_e, R_e = self._model.end_effector_pose(xi)
+        e_p = out.ref.p_W_m - p_e
+        e_o = float(np.linalg.norm(orientation_error(R_e, out.ref.R_WE)))
+        e_p_norm = float(np.linalg.norm(e_p))
+        figures = self.plan.record(t, e_p_norm, e_o)
+        if figures is not None:
+            self.figures_sent = figures_text(figures)
+            self._say(f"mission complete at sim t={t:.3f} s: {self.figures_sent}")
+            if self.vehicle is not None:
+                self.vehicle.notify(self.figures_sent, mavlink.MAV_SEVERITY_INFO)
+        if self.vehicle is not None:
+            from bridge.vehicle_state import VehicleState
+
+            ypr = xi[3:6]
+            self.vehicle.publish(
+                VehicleState(
+                    valid=bool(np.all(np.isfinite(xi)) and self._bad_samples < _MAX_BAD_SAMPLES),
+                    p_WB_W_m=xi[0:3],
+                    R_WB=rotation_from_ypr(ypr),
+                    v_WB_W_m_s=xi_dot[0:3],
+                    omega_B_rad_s=body_rate_from_euler_rates(ypr, xi_dot[3:6]),
+                    p_WE_W_m=p_e,
+                    R_WE=R_e,
+                    ee_position_error_W_m=e_p,
+                    ee_orientation_error_rad=2.0 * math.asin(min(1.0, e_o)),
+                    mission_time_s=self.plan.mission_time_s(t),
+                )
+            )
+        if self.recorder is not None:
+            self.recorder.log_step(
+                t_s=t,
+                p_e=_NAN3,  # the plant draws the end-effector; this row carries p_e_d
+                p_e_d=out.ref.p_W_m,
+                ee_pos_err_m=e_p_norm,
+                ee_ori_err_rad=e_o,
+                delta_hat_norm=out.delta_hat_norm,
+                status=int(out.status),
+                saturated=out.saturated,
+            )
+
+    def _publish_measured(self, xi: np.ndarray) -> None:
+        """The state while the loop does not run: the measured pose, at rest."""
+        if self.vehicle is None:
+            return
+        from bridge.vehicle_state import VehicleState
+
+        ok = bool(np.all(np.isfinite(xi)))
+        p_e, R_e = self._model.end_effector_pose(xi) if ok else (_NAN3, np.full((3, 3), math.nan))
+        self.vehicle.publish(
+            VehicleState(
+                valid=ok,
+                p_WB_W_m=np.array(xi[0:3]),
+                R_WB=rotation_from_ypr(xi[3:6]) if ok else np.full((3, 3), math.nan),
+                v_WB_W_m_s=np.zeros(3),
+                omega_B_rad_s=np.zeros(3),
+                p_WE_W_m=p_e,
+                R_WE=R_e,
+                mission_time_s=self.plan.mission_time_s(max(self._last_t_us, 0) * 1e-6),
+            )
+        )
+
+    def _log_path(self, trajectory, *, t0: float = 0.0) -> None:
+        if self.recorder is None:
+            return
+        ts = np.linspace(t0, trajectory.total_duration_s, 600)
+        self.recorder.log_desired_path(np.array([trajectory.at(float(s)).p_W_m for s in ts]))
 
     # ---------------------------------------------------------------- report
     def counters_line(self) -> str:

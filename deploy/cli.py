@@ -43,7 +43,10 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 
 
 def _cmd_plant(args: argparse.Namespace) -> int:
+    import math
+
     from bridge.lockstep import LockstepConfig, LockstepConfigError
+    from plant.failures import CrashConfig, CrashConfigError
     from plant.node import PlantConfigError, PlantNodeConfig, run_plant
 
     speed = args.speed_factor
@@ -62,6 +65,7 @@ def _cmd_plant(args: argparse.Namespace) -> int:
                 frame_period_us=round(args.frame_period_ms * 1000),
                 speed_factor=speed,
                 timeout_s=args.timeout,
+                start_timeout_s=args.start_timeout,
                 max_unanswered=args.max_unanswered,
                 require_torques=not args.no_arm_lockstep,
                 on_timeout=args.on_timeout,
@@ -77,8 +81,13 @@ def _cmd_plant(args: argparse.Namespace) -> int:
             rerun=args.rerun,
             recording_id=args.recording_id,
             record_path=args.record,
+            failure_injection=not args.no_failure_injection,
+            crash=CrashConfig(
+                max_impact_speed_m_s=args.crash_speed, max_tilt_rad=math.radians(args.crash_tilt)
+            ),
+            on_crash=args.on_crash,
         )
-    except (LockstepConfigError, PlantConfigError) as exc:
+    except (LockstepConfigError, PlantConfigError, CrashConfigError) as exc:
         print(f"amsitl plant: error: {exc}", file=sys.stderr)
         return 2
     return run_plant(config)
@@ -104,6 +113,12 @@ def _add_plant_parser(sub) -> None:
     p.add_argument("--frame-period-ms", type=float, default=5.0, help="frame period [ms]")
     p.add_argument("--duration", type=float, default=None, help="stop after S s of sim time")
     p.add_argument("--timeout", type=float, default=1.0, help="lockstep wall timeout [s]")
+    p.add_argument(
+        "--start-timeout",
+        type=float,
+        default=None,
+        help="strict: wall timeout for the first answer (a gated controller arms first) [s]",
+    )
     p.add_argument(
         "--on-timeout", choices=["exit", "failsafe"], default="exit", help="strict mode stall"
     )
@@ -131,6 +146,23 @@ def _add_plant_parser(sub) -> None:
     )
     p.add_argument("--recording-id", default=None, help="Rerun recording id shared by the run")
     p.add_argument("--record", default=None, help="write the per-frame truth (.npz) at exit")
+    p.add_argument(
+        "--no-failure-injection",
+        action="store_true",
+        help="answer MAV_CMD_INJECT_FAILURE with DENIED (default: accept; see plant/failures.py)",
+    )
+    p.add_argument(
+        "--crash-speed", type=float, default=2.0, help="floor impact above this is a crash [m/s]"
+    )
+    p.add_argument(
+        "--crash-tilt", type=float, default=90.0, help="tilt above this is a crash [deg]"
+    )
+    p.add_argument(
+        "--on-crash",
+        choices=["continue", "exit"],
+        default="continue",
+        help="after a crash: report and continue, or exit with code 7 (divergence always exits, 6)",
+    )
     p.set_defaults(func=_cmd_plant)
 
 
@@ -152,6 +184,15 @@ def _cmd_controller(args: argparse.Namespace) -> int:
             frame_timeout_s=args.frame_timeout,
             joint_state_timeout_s=args.joint_timeout,
             log_path=args.log,
+            vehicle=not args.no_vehicle,
+            gcs_link=args.gcs_link,
+            api_link=args.api_link,
+            extra_links=tuple(args.extra_link),
+            start_gate=not args.no_start_gate,
+            rerun=args.rerun,
+            recording_id=args.recording_id,
+            zenoh_config=args.zenoh_config,
+            zenoh_credentials=args.zenoh_credentials,
         )
         return run_controller(config)
     except (ControllerConfigError, GainsError, OSError) as exc:
@@ -174,9 +215,28 @@ def _add_controller_parser(sub) -> None:
     )
     p.add_argument("--law", choices=["adaptive", "model_based", "pid"], default="adaptive")
     p.add_argument("--config", default=None, help="gains TOML (default controller/gains.toml)")
-    p.add_argument("--autostart", action="store_true", help="arm at start (no mission link yet)")
+    p.add_argument(
+        "--autostart", action="store_true", help="arm at start and fly the paper's helix alone"
+    )
     p.add_argument("--duration", type=float, default=None, help="stop at this sim time [s]")
     p.add_argument("--connect-timeout", type=float, default=30.0, help="reach the plant [s]")
+    p.add_argument("--no-vehicle", action="store_true", help="no MAVLink vehicle endpoint")
+    p.add_argument("--gcs-link", default=None, help="GCS link (default udpout:127.0.0.1:14550)")
+    p.add_argument(
+        "--api-link", default=None, help="API/MAVSDK link (default udpout:127.0.0.1:14540+N)"
+    )
+    p.add_argument(
+        "--extra-link", action="append", default=[], help="another MAVLink link (repeatable)"
+    )
+    p.add_argument(
+        "--no-start-gate",
+        action="store_true",
+        help="answer frame 0 at once (default: hold the plant at t=0 until armed and started)",
+    )
+    p.add_argument("--rerun", default=None, help="Rerun sink: save=PATH.rrd, spawn, connect, web")
+    p.add_argument("--recording-id", default=None, help="Rerun recording id shared by the run")
+    p.add_argument("--zenoh-config", default=None, help="Zenoh JSON5 configuration file")
+    p.add_argument("--zenoh-credentials", default=None, help="Zenoh user/password file")
     p.add_argument(
         "--frame-timeout", type=float, default=10.0, help="plant silent this long = gone [s]"
     )
@@ -202,6 +262,15 @@ def _cmd_sitl(args: argparse.Namespace) -> int:
             instance=args.instance,
             gains_path=args.config,
             lockstep_timeout_s=args.timeout,
+            mission=_sitl_mission(args),
+            start_timeout_s=args.start_timeout,
+            api_port=args.api_port,
+            gcs_port=args.gcs_port,
+            rerun="" if args.no_rerun else args.rerun,
+            zenoh_config=args.zenoh_config,
+            zenoh_credentials=args.zenoh_credentials,
+            plant_zenoh_config=args.plant_zenoh_config,
+            plant_zenoh_credentials=args.plant_zenoh_credentials,
         )
     except SitlConfigError as exc:
         print(f"amsitl sitl: error: {exc}", file=sys.stderr)
@@ -209,9 +278,27 @@ def _cmd_sitl(args: argparse.Namespace) -> int:
     return run_sitl(config)
 
 
+def _sitl_mission(args: argparse.Namespace) -> tuple[str, ...] | None:
+    """The ``amsitl mission fly`` arguments of a ``sitl`` run (None: --no-mission)."""
+    if args.no_mission:
+        return None
+    if args.mission_file is not None:
+        return (args.mission_file,)
+    extra: list[str] = []
+    for flag, value in (
+        ("--turns", args.turns),
+        ("--duration", args.helix_duration),
+        ("--hover", args.hover),
+    ):
+        if value is not None:
+            extra += [flag, repr(value)]
+    return ("helix", *extra)
+
+
 def _add_sitl_parser(sub) -> None:
     p = sub.add_parser(
-        "sitl", help="plant and controller as two processes in strict lockstep: fly the helix"
+        "sitl",
+        help="plant, controller and mission client as processes: fly the paper's helix",
     )
     p.add_argument("--law", choices=["adaptive", "model_based", "pid"], default="adaptive")
     p.add_argument(
@@ -223,7 +310,122 @@ def _add_sitl_parser(sub) -> None:
     p.add_argument("--instance", type=int, default=0, help="vehicle instance N (ports 4560+N)")
     p.add_argument("--config", default=None, help="controller gains TOML")
     p.add_argument("--timeout", type=float, default=1.0, help="strict lockstep timeout [s]")
+    p.add_argument(
+        "--no-mission",
+        action="store_true",
+        help="no mission client: the controller --autostarts the helix (--duration applies)",
+    )
+    p.add_argument("--mission-file", default=None, help="fly this pose-waypoint CSV file")
+    p.add_argument("--turns", type=float, default=None, help="helix turns (default 3.25)")
+    p.add_argument("--helix-duration", type=float, default=None, help="helix motion time [s] (55)")
+    p.add_argument("--hover", type=float, default=None, help="helix final hover [s] (5)")
+    p.add_argument(
+        "--start-timeout", type=float, default=60.0, help="wall time for the mission to start [s]"
+    )
+    p.add_argument("--api-port", type=int, default=None, help="MAVLink API port (14540+N)")
+    p.add_argument("--gcs-port", type=int, default=None, help="MAVLink GCS port (14550)")
+    p.add_argument(
+        "--rerun", default=None, help="Rerun sink (default: save=OUT/run.rrd headless, spawn)"
+    )
+    p.add_argument("--no-rerun", action="store_true", help="no Rerun recording")
+    p.add_argument("--zenoh-config", default=None, help="the controller's Zenoh JSON5 file")
+    p.add_argument("--zenoh-credentials", default=None, help="the controller's credentials")
+    p.add_argument("--plant-zenoh-config", default=None, help="the plant's Zenoh JSON5 file")
+    p.add_argument("--plant-zenoh-credentials", default=None, help="the plant's credentials")
     p.set_defaults(func=_cmd_sitl)
+
+
+def _mission_items(args: argparse.Namespace):
+    """The items of ``mission fly helix`` / ``mission fly FILE``; raises ValueError on bad input."""
+    import math
+
+    from mission.client import case_study_start_pose, read_waypoint_file
+    from mission.encoding import encode
+    from mission.trajectory import HelixTrajectory
+
+    if args.what != "helix":
+        return encode(read_waypoint_file(args.what))
+    from controller.coordinates import rotation_from_ypr
+
+    p0, R0 = case_study_start_pose()
+    if args.start is not None:
+        p0 = args.start
+    if args.start_ypr_deg is not None:
+        R0 = rotation_from_ypr([math.radians(a) for a in args.start_ypr_deg])
+    helix = HelixTrajectory(
+        p0_W_m=p0,
+        R0_WE=R0,
+        radius_m=args.radius,
+        rise_per_turn_m=args.pitch,
+        turns=args.turns,
+        duration_s=args.duration,
+        hover_s=args.hover,
+        t_start_s=args.delay,
+        start_angle_rad=math.radians(args.start_angle_deg),
+        yaw_change_rad=math.radians(args.yaw_change_deg),
+        roll_change_rad=math.radians(args.roll_change_deg),
+    )
+    return encode(helix)
+
+
+def _cmd_mission(args: argparse.Namespace) -> int:
+    from mission.client import EXIT_USAGE, FlyOptions, fly
+
+    try:
+        items = _mission_items(args)
+    except ValueError as exc:  # TrajectoryError, EncodingError, MissionFileError
+        print(f"amsitl mission: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    options = FlyOptions(
+        url=args.connect,
+        connect_timeout_s=args.connect_timeout,
+        timeout_s=args.timeout,
+        progress=not args.no_progress,
+    )
+    return fly(items, options)
+
+
+def _add_mission_parser(sub) -> None:
+    import math
+
+    from mission.trajectory import HELIX_DURATION_S, HELIX_HOVER_S, HELIX_TURNS
+
+    m = sub.add_parser("mission", help="end-effector missions over MAVSDK")
+    msub = m.add_subparsers(dest="mission_command", required=True)
+    p = msub.add_parser(
+        "fly",
+        help="upload, verify, arm, start and watch a mission; print its tracking figures",
+        description="WHAT is 'helix' (the paper's, options below) or a pose-waypoint CSV "
+        "file with the header t_s,x_m,y_m,z_m,yaw_deg,pitch_deg,roll_deg (see README).",
+    )
+    p.add_argument("what", metavar="WHAT", help="helix | FILE")
+    p.add_argument("--connect", default="udpin://127.0.0.1:14540", help="MAVSDK connection URL")
+    p.add_argument("--connect-timeout", type=float, default=15.0, help="find the vehicle [s]")
+    p.add_argument(
+        "--timeout", type=float, default=None, help="wall time to completion [s] (3x + 30 s)"
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    h = p.add_argument_group("helix (WHAT = helix)")
+    h.add_argument("--radius", type=float, default=1.0, help="radius [m] (1)")
+    h.add_argument("--pitch", type=float, default=math.pi / 3, help="rise per turn [m] (pi/3)")
+    h.add_argument("--turns", type=float, default=HELIX_TURNS, help=f"turns ({HELIX_TURNS})")
+    h.add_argument("--duration", type=float, default=HELIX_DURATION_S, help="motion time [s] (55)")
+    h.add_argument("--hover", type=float, default=HELIX_HOVER_S, help="final hover [s] (5)")
+    h.add_argument("--delay", type=float, default=0.0, help="start delay [s] (0)")
+    h.add_argument("--yaw-change-deg", type=float, default=45.0, help="yaw change (45)")
+    h.add_argument("--roll-change-deg", type=float, default=45.0, help="roll change (45)")
+    h.add_argument(
+        "--start-angle-deg", type=float, default=180.0, help="start point about the axis (180)"
+    )
+    h.add_argument(
+        "--start", type=float, nargs=3, metavar=("X", "Y", "Z"), default=None,
+        help="start position [m] (default: the case study's initial end-effector pose)",
+    )  # fmt: skip
+    h.add_argument(
+        "--start-ypr-deg", type=float, nargs=3, metavar=("YAW", "PITCH", "ROLL"), default=None,
+        help="start orientation, ZYX [deg] (default: the case study's)",
+    )  # fmt: skip
+    p.set_defaults(func=_cmd_mission)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -258,6 +460,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_plant_parser(sub)
     _add_controller_parser(sub)
     _add_sitl_parser(sub)
+    _add_mission_parser(sub)
     return parser
 
 

@@ -1,23 +1,42 @@
-"""The SITL launcher (``amsitl sitl``): plant and controller as two supervised OS processes.
+"""The SITL launcher (``amsitl sitl``): plant, controller and mission client as processes.
 
-It starts ``amsitl plant`` (strict lockstep, ``--duration``, ``--record``) and
-``amsitl controller`` (``--autostart``, ``--duration``, ``--log``), each in its
-own session and process group, forwards their stderr, waits until the plant
-reports the autopilot connected, and supervises:
+By default it runs the whole chain, each child in its own session and process
+group, their stderr forwarded:
 
-* both exit 0 (the duration reached): the two records are merged into the
-  in-process run's log (`deploy.scenario.RunLog`), and ``DIR/results.json``
-  gets ``amsitl reproduce``'s layout for the one law (``{law: metrics,
-  "scenario": {...}}``) plus ``health`` (both processes' counters) and
-  ``sitl`` (lockstep, pace, wall time);
-* a process exits non-zero, or the plant ends while the controller does not
-  follow within a grace period, or nothing connects in time: a message naming
-  the process and its exit code, everything stopped, exit code 1;
-* SIGINT / SIGTERM: everything stopped, exit 128 + signal.
+* ``amsitl plant`` (strict lockstep, ``--record``),
+* ``amsitl controller`` (``--log``; its start gate holds the plant at t = 0
+  until the mission starts, see `controller.node`),
+* ``amsitl mission fly helix ...`` (`mission.client`: MAVSDK uploads the
+  mission, checks the download, arms, starts and waits for the figures), its
+  stdout forwarded to ours.
+
+The plant and the controller run for the mission's duration plus
+``MISSION_TAIL_S`` (the step at the mission's end must be flown for it to
+complete). With ``--no-mission`` (``mission = None``) it is the two-process run
+of the earlier issue: the controller ``--autostart``s and flies the paper's helix
+from t = 0 for ``--duration``, bit-identical to `deploy.scenario.run_in_process`
+(tests/system/test_sitl.py).
+
+Supervision: all children exit 0: the records are merged into the in-process
+run's log (`deploy.scenario.RunLog`, over the mission's window), and
+``DIR/results.json`` gets ``amsitl reproduce``'s layout for the one law
+(``{law: metrics, "scenario": {...}}``) plus ``health`` (the processes'
+counters), ``sitl`` (lockstep, wall times) and ``mission`` (the client's
+figures and the wall time from launch to completion). A child exits non-zero,
+one ends while another does not follow within a grace period, or nothing
+connects in time: a message naming the process and its exit code, everything
+stopped, exit code 1. SIGINT / SIGTERM: everything stopped, exit 128 + signal.
 
 Stopping is SIGTERM to the child's process group, then SIGKILL after a grace
 period, always in a ``finally``. Children also get PR_SET_PDEATHSIG (Linux),
 so even a launcher killed with SIGKILL leaves no orphan.
+
+Rerun: one recording id for the run (`bridge.rerun_log.new_recording_id`);
+``--rerun SPEC`` goes to the plant and the controller (`bridge.rerun_sink.
+SinkSpec.for_process`: ``save=DIR/run.rrd`` becomes ``run.plant.rrd`` and
+``run.controller.rrd``; for ``spawn`` / ``web`` the launcher opens the viewer
+and the children connect to it). Default: ``save=DIR/run.rrd`` when headless,
+``spawn`` with a display.
 
 Where the truth comes from: the plant records, per frame, the true xi, the
 controls it applied and the disturbance (`plant.node.TruthRecord`); the
@@ -31,12 +50,14 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import json
+import math
 import os
 import signal
 import subprocess
 import sys
 import threading
 import time
+import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TextIO
@@ -48,10 +69,13 @@ EXIT_CHILD_FAILED = 1
 EXIT_CONFIG = 2
 _POLL_S = 0.02
 _STOP_GRACE_S = 3.0
-#: Wall time the controller may take to follow a plant that ended normally [s].
+#: Wall time one process may take to follow another that ended normally [s].
 _FOLLOW_GRACE_S = 5.0
+#: Simulated time flown after the mission's end [s]: its last step must be flown.
+MISSION_TAIL_S = 0.5
 PLANT_RECORD = "plant_record.npz"
 CONTROLLER_LOG = "controller_log.npz"
+DEFAULT_MISSION = ("helix",)
 
 
 class SitlConfigError(ValueError):
@@ -65,14 +89,24 @@ class SitlConfig:
     Attributes
     ----------
     law : adaptive | model_based | pid.
-    duration_s : simulated time [s]; None = the helix's 60 s.
-    out_dir : where results.json and the two records go.
+    duration_s : simulated time [s] with ``mission = None``; None = the helix's 60 s.
+        A mission lasts as long as it says.
+    out_dir : where results.json, the records and the Rerun files go.
     seed : the plant's noise seed.
     speed_factor : sim/wall pace of the plant; None = as fast as lockstep allows.
-    instance : vehicle instance N (TCP 4560+N, Zenoh 7447+N).
+    instance : vehicle instance N (TCP 4560+N, Zenoh 7447+N, MAVLink API 14540+N).
     gains_path : the controller's gains TOML; None = the default.
     lockstep_timeout_s : the plant's strict-lockstep stall timeout [s].
-    connect_timeout_s : wall time for the two to connect [s].
+    connect_timeout_s : wall time for the processes to connect [s].
+    mission : arguments of ``amsitl mission fly`` (``("helix", "--turns", "1")``,
+        ``("path/waypoints.csv",)``); None = no mission client, the controller
+        ``--autostart``s.
+    start_timeout_s : with a mission, the plant's lockstep timeout while frame 0
+        waits at the controller's start gate (``amsitl plant --start-timeout``) [s].
+    api_port, gcs_port : the controller's MAVLink UDP ports; None = 14540 + N, 14550.
+    rerun : Rerun sink spec; None = the default (module notes); "" = off.
+    zenoh_config, zenoh_credentials : the controller's Zenoh files.
+    plant_zenoh_config, plant_zenoh_credentials : the plant's.
     python : interpreter for the children.
     """
 
@@ -85,7 +119,18 @@ class SitlConfig:
     gains_path: str | None = None
     lockstep_timeout_s: float = 1.0
     connect_timeout_s: float = 30.0
+    mission: tuple[str, ...] | None = DEFAULT_MISSION
+    start_timeout_s: float = 60.0
+    api_port: int | None = None
+    gcs_port: int | None = None
+    rerun: str | None = None
+    zenoh_config: str | None = None
+    zenoh_credentials: str | None = None
+    plant_zenoh_config: str | None = None
+    plant_zenoh_credentials: str | None = None
     python: str = sys.executable
+    recording_id: str = field(default_factory=lambda: str(uuid.uuid4()))
+    _mission_s: float = field(init=False, default=float("nan"), repr=False)
 
     def __post_init__(self) -> None:
         from deploy.scenario import LAWS
@@ -94,41 +139,133 @@ class SitlConfig:
             raise SitlConfigError(f"law must be one of {LAWS}, got {self.law!r}")
         if self.duration_s is not None and not self.duration_s > 0.0:
             raise SitlConfigError(f"duration must be > 0 s, got {self.duration_s}")
+        if self.mission is not None and self.duration_s is not None:
+            raise SitlConfigError(
+                "--duration is for --no-mission: a mission lasts as long as it says "
+                "(shorten the helix with --turns / --helix-duration / --hover)"
+            )
         if self.speed_factor is not None and not self.speed_factor > 0.0:
             raise SitlConfigError(f"speed factor must be > 0, got {self.speed_factor}")
         if self.instance < 0:
             raise SitlConfigError(f"instance must be >= 0, got {self.instance}")
+        if not self.start_timeout_s > 0.0:
+            raise SitlConfigError(f"start timeout must be > 0 s, got {self.start_timeout_s}")
+        if self.rerun:
+            from bridge.rerun_sink import RerunSinkError, parse_sink
+
+            try:
+                parse_sink(self.rerun)
+            except RerunSinkError as exc:
+                raise SitlConfigError(f"--rerun: {exc}") from None
+        if self.mission is not None:
+            object.__setattr__(self, "_mission_s", mission_duration_s(self.mission))
 
     @property
-    def sim_duration_s(self) -> float:
-        """The simulated duration [s] (the helix's when not given)."""
+    def mission_window_s(self) -> float:
+        """Simulated time [s] the results cover: the mission's, or the fixed duration."""
         from mission.trajectory import HELIX_DURATION_S, HELIX_HOVER_S
 
+        if self.mission is not None:
+            return self._mission_s
         if self.duration_s is not None:
             return self.duration_s
         return HELIX_DURATION_S + HELIX_HOVER_S
 
+    @property
+    def sim_duration_s(self) -> float:
+        """The simulated duration of the plant and the controller [s]."""
+        tail = MISSION_TAIL_S if self.mission is not None else 0.0
+        return self.mission_window_s + tail
+
+    @property
+    def api_udp_port(self) -> int:
+        """The controller's API (MAVSDK) port."""
+        return 14540 + self.instance if self.api_port is None else self.api_port
+
+    def rerun_sink(self):
+        """The parsed sink of the run, or None when off."""
+        from bridge.rerun_sink import default_sink, parse_sink
+
+        if self.rerun == "":
+            return None
+        if self.rerun is None:
+            return default_sink(self.out_dir / "run.rrd")
+        return parse_sink(self.rerun)
+
+    def _rerun_args(self) -> list[str]:
+        # The spec as is: each child derives its own sink from it (`SinkSpec.for_process`).
+        sink = self.rerun_sink()
+        if sink is None:
+            return []
+        return ["--rerun", str(sink), "--recording-id", self.recording_id]
+
     def plant_command(self) -> list[str]:
         """The plant's command line."""
+        # With a mission, frame 0 waits at the controller's start gate for the client's
+        # connect, upload, download, arm and start: the plant's start timeout covers that,
+        # and every later stall gets the ordinary lockstep timeout.
         cmd = [self.python, "-m", "deploy.cli", "plant", "--instance", str(self.instance)]
         cmd += ["--lockstep", "strict", "--duration", repr(self.sim_duration_s)]
         cmd += ["--seed", str(self.seed), "--timeout", repr(self.lockstep_timeout_s)]
+        if self.mission is not None:
+            cmd += ["--start-timeout", repr(self.start_timeout_s)]
         cmd += ["--connect-timeout", repr(self.connect_timeout_s)]
         cmd += ["--record", str(self.out_dir / PLANT_RECORD)]
         if self.speed_factor is not None:
             cmd += ["--speed-factor", repr(self.speed_factor)]
-        return cmd
+        if self.plant_zenoh_config:
+            cmd += ["--zenoh-config", self.plant_zenoh_config]
+        if self.plant_zenoh_credentials:
+            cmd += ["--zenoh-credentials", self.plant_zenoh_credentials]
+        return cmd + self._rerun_args()
 
     def controller_command(self) -> list[str]:
         """The controller's command line."""
         cmd = [self.python, "-m", "deploy.cli", "controller", "--instance", str(self.instance)]
-        cmd += ["--law", self.law, "--autostart", "--duration", repr(self.sim_duration_s)]
+        cmd += ["--law", self.law, "--duration", repr(self.sim_duration_s)]
+        if self.mission is None:
+            cmd += ["--autostart"]
         cmd += ["--connect-timeout", repr(self.connect_timeout_s)]
         cmd += ["--joint-timeout", repr(self.lockstep_timeout_s)]  # the plant's stall bound
         cmd += ["--log", str(self.out_dir / CONTROLLER_LOG)]
+        cmd += ["--api-link", f"udpout:127.0.0.1:{self.api_udp_port}"]
+        if self.gcs_port is not None:
+            cmd += ["--gcs-link", f"udpout:127.0.0.1:{self.gcs_port}"]
         if self.gains_path is not None:
             cmd += ["--config", self.gains_path]
-        return cmd
+        if self.zenoh_config:
+            cmd += ["--zenoh-config", self.zenoh_config]
+        if self.zenoh_credentials:
+            cmd += ["--zenoh-credentials", self.zenoh_credentials]
+        return cmd + self._rerun_args()
+
+    def mission_command(self) -> list[str] | None:
+        """The mission client's command line (None without a mission)."""
+        if self.mission is None:
+            return None
+        url = f"udpin://127.0.0.1:{self.api_udp_port}"
+        return [self.python, "-m", "deploy.cli", "mission", "fly", *self.mission, "--connect", url]
+
+
+def mission_duration_s(args: tuple[str, ...]) -> float:
+    """Mission time [s] of ``amsitl mission fly ARGS`` (built as the client builds it).
+
+    Raises
+    ------
+    SitlConfigError
+        If the arguments or the mission are invalid.
+    """
+    from deploy.cli import _mission_items, build_parser
+    from mission.encoding import decode
+
+    try:
+        ns = build_parser().parse_args(["mission", "fly", *args])
+    except SystemExit:
+        raise SitlConfigError(f"bad mission arguments: {' '.join(args)}") from None
+    try:
+        return decode(_mission_items(ns)).duration_s
+    except ValueError as exc:
+        raise SitlConfigError(f"mission: {exc}") from None
 
 
 # ------------------------------------------------------------ child processes
@@ -197,13 +334,13 @@ class Child:
         self.proc.wait()
 
 
-def start_child(name: str, cmd: list[str], *, cwd: Path) -> Child:
-    """Start ``cmd`` in its own session (own process group), stderr piped."""
+def start_child(name: str, cmd: list[str], *, cwd: Path, stdout: bool = False) -> Child:
+    """Start ``cmd`` in its own session (own process group), stderr (and stdout) piped."""
     proc = subprocess.Popen(
         cmd,
         cwd=cwd,
         stdin=subprocess.DEVNULL,
-        stdout=subprocess.DEVNULL,
+        stdout=subprocess.PIPE if stdout else subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         env={**os.environ, "PYTHONUNBUFFERED": "1"},
         start_new_session=True,
@@ -221,14 +358,23 @@ def _forward(child: Child, sink: TextIO, connected: threading.Event) -> None:
         print(line, file=sink, flush=True)
 
 
+def _forward_stdout(child: Child, sink: TextIO, out: list[tuple[float, str]]) -> None:
+    """The mission client's results: to our stdout, each line with its wall time."""
+    for raw in child.proc.stdout:
+        line = raw.decode(errors="replace").rstrip("\n")
+        out.append((time.monotonic(), line))
+        print(line, file=sink, flush=True)
+
+
 # ------------------------------------------------------------------ results
 
 
-def merge_records(plant_path: Path, controller_path: Path, robot):
+def merge_records(plant_path: Path, controller_path: Path, robot, *, t_end_s: float = math.inf):
     """The run's `deploy.scenario.RunLog` from the plant's truth and the controller's log.
 
-    One entry per control step; each is paired with the plant frame of the same
-    time_usec (the truth at that instant and the controls applied over it).
+    One entry per control step before ``t_end_s`` [s]; each is paired with the plant
+    frame of the same time_usec (the truth at that instant and the controls applied
+    over it).
     """
     from deploy.scenario import RunLog
 
@@ -243,6 +389,8 @@ def merge_records(plant_path: Path, controller_path: Path, robot):
         i = row_of.get(int(t_us))
         if i is None:  # a step the plant did not simulate (the last frame's answer)
             continue
+        if int(t_us) * 1e-6 >= t_end_s:  # the tail after a mission's end
+            break
         log.record(
             robot,
             t_s=float(int(t_us) * 1e-6),
@@ -290,23 +438,30 @@ class SitlOutcome:
     log: object = None
     wall_s: float = 0.0
     connect_wall_s: float = float("nan")
+    mission_wall_s: float = float("nan")  # launch to the client's "mission complete"
     pids: list[int] = field(default_factory=list)
+    client_lines: list[tuple[float, str]] = field(default_factory=list)
 
 
 class Launcher:
-    """Starts, supervises and stops the two processes of one run (see the module notes).
+    """Starts, supervises and stops the processes of one run (see the module notes).
 
     Parameters
     ----------
     config : the run.
     log : where messages and the children's stderr go.
+    out : where the mission client's stdout goes.
     """
 
-    def __init__(self, config: SitlConfig, *, log: TextIO | None = None) -> None:
+    def __init__(
+        self, config: SitlConfig, *, log: TextIO | None = None, out: TextIO | None = None
+    ) -> None:
         self.config = config
         self.log = log or sys.stderr
+        self.out = out or sys.stdout
         self.children: list[Child] = []
         self._signal: int | None = None
+        self._viewer = None  # the launcher's Rerun stream for spawn / web
 
     def _say(self, text: str) -> None:
         print(f"amsitl sitl: {text}", file=self.log, flush=True)
@@ -318,7 +473,7 @@ class Launcher:
     def launch(self, *, on_start=None) -> SitlOutcome:
         """Run to completion; never leaves a child behind.
 
-        ``on_start`` (tests) is called with the children once both are started.
+        ``on_start`` (tests) is called with the children once all are started.
         """
         cfg = self.config
         cfg.out_dir.mkdir(parents=True, exist_ok=True)
@@ -329,35 +484,65 @@ class Launcher:
         t0 = time.monotonic()
         outcome = SitlOutcome(code=EXIT_CHILD_FAILED)
         try:
+            self._open_viewer()
             self.children = [
                 start_child("plant", cfg.plant_command(), cwd=repo),
                 start_child("controller", cfg.controller_command(), cwd=repo),
             ]
+            mission_cmd = cfg.mission_command()
+            if mission_cmd is not None:
+                self.children.append(
+                    start_child("mission client", mission_cmd, cwd=repo, stdout=True)
+                )
             outcome.pids = [c.pid for c in self.children]
             self._say(
                 f"started the plant (pid {outcome.pids[0]}) and the controller "
-                f"(pid {outcome.pids[1]}), instance {cfg.instance}, law {cfg.law}"
+                f"(pid {outcome.pids[1]})"
+                + (f" and the mission client (pid {outcome.pids[2]})" if mission_cmd else "")
+                + f", instance {cfg.instance}, law {cfg.law}"
             )
             connected = threading.Event()
             for c in self.children:
                 threading.Thread(
                     target=_forward, args=(c, self.log, connected), daemon=True
                 ).start()
+                if c.proc.stdout is not None:
+                    threading.Thread(
+                        target=_forward_stdout, args=(c, self.out, outcome.client_lines),
+                        daemon=True,
+                    ).start()  # fmt: skip
             if on_start is not None:
                 on_start(self.children)
             outcome.code = self._supervise(connected, t0, outcome)
         finally:
             for c in self.children:
                 c.stop()
+            if self._viewer is not None:
+                self._viewer.disconnect()
         outcome.wall_s = time.monotonic() - t0
+        done = [t for t, line in outcome.client_lines if line.startswith("mission complete")]
+        if done:
+            outcome.mission_wall_s = done[0] - t0
         if outcome.code == EXIT_OK:
             self._results(outcome)
         return outcome
 
+    def _open_viewer(self) -> None:
+        """For ``spawn`` / ``web`` the launcher opens the viewer; the children connect to it."""
+        sink = self.config.rerun_sink()
+        if sink is not None and sink.kind in ("spawn", "web"):
+            from bridge.rerun_sink import open_stream
+
+            self._viewer, address = open_stream(sink, recording_id=self.config.recording_id)
+            if address:
+                self._say(f"rerun web viewer: {address}")
+
     def _supervise(self, connected: threading.Event, t0: float, outcome: SitlOutcome) -> int:
         cfg = self.config
-        plant, controller = self.children
-        plant_done_at = ctrl_done_at = None
+        first_done_at = None
+        # Whoever ends first, the others follow within this (the controller lingers ~1 s
+        # after a mission so that its last messages reach the client).
+        follow_s = _FOLLOW_GRACE_S + cfg.lockstep_timeout_s + 1.0
         announced = False
         while True:
             if self._signal is not None:
@@ -382,26 +567,25 @@ class Launcher:
                         f"its last message: {last}"
                     )
                     return EXIT_CHILD_FAILED
-            if codes["plant"] == 0 and codes["controller"] == 0:
+            if all(code == 0 for code in codes.values()):
                 return EXIT_OK
-            if codes["plant"] == 0 and plant_done_at is None:
-                plant_done_at = time.monotonic()
-            if plant_done_at is not None and time.monotonic() - plant_done_at > _FOLLOW_GRACE_S:
-                self._say(
-                    f"error: the controller (pid {controller.pid}) did not stop after the plant"
-                )
-                return EXIT_CHILD_FAILED
-            if codes["controller"] == 0 and ctrl_done_at is None:
-                ctrl_done_at = time.monotonic()  # the plant must follow (or time out, non-zero)
-            follow_s = _FOLLOW_GRACE_S + cfg.lockstep_timeout_s
-            if ctrl_done_at is not None and time.monotonic() - ctrl_done_at > follow_s:
-                self._say(f"error: the plant (pid {plant.pid}) did not stop after the controller")
+            if first_done_at is None and any(code == 0 for code in codes.values()):
+                first_done_at = time.monotonic()
+            if first_done_at is not None and time.monotonic() - first_done_at > follow_s:
+                late = [c for c in self.children if codes[c.name] is None]
+                ended = [c.name for c in self.children if codes[c.name] == 0]
+                for c in late:
+                    self._say(
+                        f"error: the {c.name} (pid {c.pid}) did not stop after the "
+                        f"{' and the '.join(ended)}"
+                    )
                 return EXIT_CHILD_FAILED
             time.sleep(_POLL_S)
 
     def _results(self, outcome: SitlOutcome) -> None:
         from controller.model import RobotModel
         from deploy.scenario import metrics
+        from mission.flight import parse_figures
         from plant.description import RobotDescription
 
         cfg = self.config
@@ -409,12 +593,13 @@ class Launcher:
             cfg.out_dir / PLANT_RECORD,
             cfg.out_dir / CONTROLLER_LOG,
             RobotModel(RobotDescription.load()),
+            t_end_s=cfg.mission_window_s,
         )
         m = metrics(log)
         m["ee_pos_err_max_m"] = float(np.max(log.ee_pos_err_m))  # as `amsitl reproduce` adds
         results = {
             cfg.law: m,  # the layout of `amsitl reproduce`'s results.json, one law
-            "scenario": {"seed": cfg.seed, "duration_s": cfg.sim_duration_s},
+            "scenario": {"seed": cfg.seed, "duration_s": cfg.mission_window_s},
             "health": health,
             "sitl": {
                 "lockstep": "strict",
@@ -423,6 +608,16 @@ class Launcher:
                 "wall_s": outcome.wall_s,
             },
         }
+        if cfg.mission is not None:
+            figures = None
+            for _, line in outcome.client_lines:
+                if line.startswith("figures: "):
+                    figures = parse_figures(line.removeprefix("figures: "))
+            results["scenario"]["mission"] = list(cfg.mission)
+            results["mission"] = {
+                "figures_from_vehicle": None if figures is None else vars(figures),
+                "wall_s_to_completion": outcome.mission_wall_s,
+            }
         (cfg.out_dir / "results.json").write_text(json.dumps(results, indent=2) + "\n")
         outcome.results, outcome.log = results, log
         p = health["plant"]
@@ -431,6 +626,9 @@ class Launcher:
             f"({p['sim_wall_ratio']:.1f}x real time), {p['frames']} frames, "
             f"timeouts {p['timeouts']}, stale arm {p['stale_arm']}"
         )
+        if cfg.mission is not None:
+            self._say(f"mission complete {outcome.mission_wall_s:.1f} s after launch")
+        self._say("truth over the mission (plant record):")
         for line in tracking_lines(m):
             self._say(line)
         self._say(f"wrote {cfg.out_dir / 'results.json'}")

@@ -13,6 +13,7 @@ import contextlib
 import json
 import math
 import os
+import random
 import signal
 import socket
 import subprocess
@@ -85,6 +86,50 @@ def test_the_loop_starts_on_its_first_finite_sample(robot) -> None:
     # at rest at the sample, under the input balancing gravity there: estimate = sample
     assert np.array_equal(loop.estimator.xi, xi0)
     assert np.array_equal(loop.estimator.xi_dot, np.zeros(12))
+
+
+@pytest.mark.parametrize(
+    ("law", "path", "value"),
+    [
+        ("adaptive", ("model_based", "K_pP", 0), 24.0),
+        ("adaptive", ("model_based", "clik", "K_p", 0), 18.0),
+        ("adaptive", ("adaptive", "beta", ), 2.5),
+        ("pid", ("pid", "K_pP", 0), 30.0),
+    ],
+)  # fmt: skip
+def test_a_live_parameter_changes_the_running_law_and_setting_it_back_restores_it(
+    robot, law, path, value
+) -> None:
+    from bridge.params import apply_param
+    from controller.node import refresh_law
+
+    config = ControllerConfig.load()
+    xi0 = robot.desc.initial_xi()
+    xi1 = xi0 + np.r_[0.02, -0.01, 0.03, 0.0, 0.01, 0.0, 0.02, 0.0, 0.0, 0.0, 0.0, 0.0]
+
+    def forces(change: bool, restore: bool) -> np.ndarray:
+        loop = ControlLoop(law, robot=robot, config=config)
+        loop.step(0.0, xi0)
+        loop.step(0.005, xi1)  # some state in the integrators, filters and the estimate
+        if change:
+            refresh_law(loop.law, apply_param(config, path, value))
+        if restore:
+            refresh_law(loop.law, apply_param(config, path, float(_value_at(config, path))))
+        for k in range(2, 6):
+            out = loop.step(0.005 * k, xi1)
+        return out.rotor_forces_n
+
+    base = forces(False, False)
+    # the new value is used at the next step, and the old one again once restored
+    assert not np.array_equal(forces(True, False), base)
+    np.testing.assert_array_equal(forces(True, True), base)
+
+
+def _value_at(config, path):
+    obj = config
+    for key in path:
+        obj = obj[key] if isinstance(key, int) else getattr(obj, key)
+    return obj
 
 
 def test_the_shared_loop_imports_no_protocol_library() -> None:
@@ -253,12 +298,49 @@ def test_controller_flies_frames_skips_bad_poses_and_reports_a_dead_plant(run, t
 
 
 def test_a_disarmed_controller_answers_with_motors_off(run) -> None:
-    _proc, plant, _ = run()
+    _proc, plant, _ = run("--no-start-gate")
     plant.accept()
     for k in range(3):
         cmd, tau = plant.answer(plant.send_frame(k))
         assert not cmd.armed and np.all(cmd.motors == 0.0)
         assert np.all(tau.tau_arm_nm == 0.0)
+
+
+def test_the_start_gate_holds_frame_0_until_armed_and_told_to_fly(run) -> None:
+    # Given a controller (gate on, the default) with its GCS link on a port we listen on
+    from pymavlink import mavutil
+
+    from tests.support.vehicle_rig import free_udp_ports, gcs_recv
+
+    (port,) = free_udp_ports(1, start=random.randrange(20000, 40000))
+    gcs = mavutil.mavlink_connection(
+        f"udpin:127.0.0.1:{port}", source_system=255, source_component=190, dialect="common"
+    )
+    try:
+        _proc, plant, _ = run("--gcs-link", f"udpout:127.0.0.1:{port}")
+        plant.accept()
+        t0 = plant.send_frame(0)
+        # When frame 0 arrives, it is not answered: the plant's world waits at t = 0
+        with pytest.raises(TimeoutError):
+            plant.answer(t0, timeout_s=0.5)
+        # and the vehicle reports the state of that frame: arming is accepted
+        assert gcs.wait_heartbeat(timeout=10.0) is not None  # (we answer its sender)
+        gcs.mav.command_long_send(
+            1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0
+        )
+        ack = gcs_recv(gcs, "COMMAND_ACK", lambda m: m.command == 400)
+        assert ack.result == mavlink.MAV_RESULT_ACCEPTED
+        with pytest.raises(TimeoutError):  # armed alone does not fly
+            plant.answer(t0, timeout_s=0.3)
+        # When it is told to hold (AUTO.LOITER)
+        gcs.mav.command_long_send(1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, 129, 4, 3, 0, 0, 0, 0)
+        # Then frame 0 is answered, armed, and the next frames follow
+        cmd, _ = plant.answer(t0)
+        assert cmd.armed and np.all((cmd.motors > 0.5) & (cmd.motors < 0.9)), cmd.motors
+        cmd, _ = plant.answer(plant.send_frame(1))
+        assert cmd.armed
+    finally:
+        gcs.close()
 
 
 def test_no_plant_is_a_clear_error(run) -> None:

@@ -1,6 +1,8 @@
 """System tests of ``amsitl sitl``: plant and controller as real processes on 127.0.0.1.
 
-* Equivalence: the scenario through the two processes in strict lockstep gives
+* The whole chain: ``amsitl sitl`` with the mission client flies a short helix
+  end to end, prints the vehicle's figures and writes them with the truth's.
+* Equivalence (``--no-mission``): the scenario through the two processes in strict lockstep gives
   the in-process run's series (same seed) to 1e-9 — in fact bit for bit — and
   two SITL runs are identical.
 * Supervision: killing the controller mid-run makes the launcher exit non-zero
@@ -17,6 +19,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import random
 import re
 import signal
 import subprocess
@@ -32,6 +35,7 @@ import pytest
 from controller.node import EXIT_PLANT_GONE
 from deploy.scenario import Scenario, metrics, run_in_process
 from deploy.sitl import Launcher, SitlConfig, free_instance
+from tests.support.vehicle_rig import free_udp_ports
 
 REPO = Path(__file__).resolve().parents[2]
 SIM_S = 2.5  # simulated seconds of the equivalence runs
@@ -59,12 +63,12 @@ class Procs:
         self.started: list[subprocess.Popen] = []
         self.pids: list[int] = []  # grandchildren the launcher reported
 
-    def start(self, *args: str) -> subprocess.Popen:
+    def start(self, *args: str, stdout: bool = False) -> subprocess.Popen:
         proc = subprocess.Popen(
             [sys.executable, "-m", "deploy.cli", *args],
             cwd=REPO,
             stdin=subprocess.DEVNULL,
-            stdout=subprocess.DEVNULL,
+            stdout=subprocess.PIPE if stdout else subprocess.DEVNULL,
             stderr=subprocess.PIPE,
             env={**os.environ, "PYTHONUNBUFFERED": "1"},
             start_new_session=True,
@@ -137,6 +141,8 @@ def _launch(tmp_path: Path, name: str, seed: int) -> tuple[dict, dict]:
         seed=seed,
         instance=free_instance(),
         lockstep_timeout_s=10.0,  # a loaded CI machine must not turn a slow frame into a failure
+        mission=None,  # --no-mission: the controller --autostarts the helix at t = 0
+        rerun="",
     )
     sink = io.StringIO()
     outcome = Launcher(config, log=sink).launch()
@@ -174,13 +180,59 @@ def test_sitl_equals_the_in_process_run_and_repeats_itself(tmp_path) -> None:
     assert second["health"]["plant"]["answers"] == plant["answers"]
 
 
+# ------------------------------------------------------------------ the chain
+
+
+def test_sitl_flies_a_short_helix_end_to_end_and_prints_its_figures(procs, tmp_path) -> None:
+    # Given the whole chain with a short helix (half a turn in 10 s, 2 s of hover)
+    n = free_instance()
+    (gcs_port,) = free_udp_ports(1, start=random.randrange(20000, 40000))
+    t0 = time.monotonic()
+    launcher = procs.start(
+        "sitl", "--instance", str(n), "--gcs-port", str(gcs_port), "--out", str(tmp_path),
+        "--turns", "0.5", "--helix-duration", "10", "--hover", "2",
+        stdout=True,
+    )  # fmt: skip
+    lines = Lines(launcher)
+    m = lines.wait_for(r"started the plant \(pid (\d+)\) and the controller \(pid (\d+)\) "
+                       r"and the mission client \(pid (\d+)\)")  # fmt: skip
+    procs.pids += [int(g) for g in m.groups()]
+    stdout: list[bytes] = []
+    reader = threading.Thread(target=lambda: stdout.append(launcher.stdout.read()), daemon=True)
+    reader.start()
+    # When it runs to the end
+    code = launcher.wait(timeout=80.0)
+    wall_s = time.monotonic() - t0
+    reader.join(5.0)
+    # Then it exits 0, the mission client printed the vehicle's figures on stdout
+    assert code == 0, lines.text()
+    text = b"".join(stdout).decode()
+    assert "mission complete: 5/5 items" in text, text
+    assert re.search(r"end-effector position error: peak \d+\.\d+ cm, RMS \d+\.\d+ cm", text)
+    # and results.json holds them beside the truth over the 12 s mission
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert results["scenario"]["duration_s"] == 12.0
+    assert results["adaptive"]["control_steps"] == 2400
+    vehicle = results["mission"]["figures_from_vehicle"]
+    truth = results["adaptive"]
+    assert vehicle["pos_rms_m"] == pytest.approx(truth["ee_pos_err_rms_m"], rel=0.15)
+    assert results["mission"]["wall_s_to_completion"] < wall_s
+    # and the children are gone, and the Rerun recordings were written
+    assert not any(_alive(pid) for pid in procs.pids)
+    assert (tmp_path / "run.plant.rrd").stat().st_size > 0
+    assert (tmp_path / "run.controller.rrd").stat().st_size > 0
+
+
 # --------------------------------------------------------------- supervision
 
 
 def test_killing_the_controller_stops_the_launcher_with_no_orphan(procs, tmp_path) -> None:
     # Given a long SITL run that has started flying
     n = free_instance()
-    launcher = procs.start("sitl", "--duration", "60", "--instance", str(n), "--out", str(tmp_path))
+    launcher = procs.start(
+        "sitl", "--no-mission", "--no-rerun", "--duration", "60", "--instance", str(n),
+        "--out", str(tmp_path),
+    )  # fmt: skip
     lines = Lines(launcher)
     m = lines.wait_for(r"started the plant \(pid (\d+)\) and the controller \(pid (\d+)\)")
     plant_pid, ctrl_pid = int(m.group(1)), int(m.group(2))
@@ -203,7 +255,10 @@ def test_killing_the_controller_stops_the_launcher_with_no_orphan(procs, tmp_pat
 def test_ctrl_c_stops_the_launcher_and_both_children(procs, tmp_path) -> None:
     # Given a SITL run that has started flying
     n = free_instance()
-    launcher = procs.start("sitl", "--duration", "60", "--instance", str(n), "--out", str(tmp_path))
+    launcher = procs.start(
+        "sitl", "--no-mission", "--no-rerun", "--duration", "60", "--instance", str(n),
+        "--out", str(tmp_path),
+    )  # fmt: skip
     lines = Lines(launcher)
     m = lines.wait_for(r"started the plant \(pid (\d+)\) and the controller \(pid (\d+)\)")
     pids = [int(m.group(1)), int(m.group(2))]

@@ -19,11 +19,9 @@ even when a test fails.
 from __future__ import annotations
 
 import math
-import socket
-import threading
 import time
-from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from collections.abc import Iterator
+from dataclasses import dataclass
 
 import numpy as np
 import pytest
@@ -38,93 +36,27 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from bridge.mission_protocol import message_from_item
 from bridge.vehicle import VehicleEndpoint, VehicleEndpointConfig, make_vehicle_endpoint
-from bridge.vehicle_state import (
-    ArmEvent,
-    HoldEvent,
-    MissionStartEvent,
-    ParamEvent,
-    Peer,
-    VehicleState,
-)
+from bridge.vehicle_state import HoldEvent, LandEvent, MissionStartEvent, ParamEvent, Peer
 from controller.config import ControllerConfig
 from controller.model import RobotModel
 from mission.encoding import MissionItem, encode, from_mavsdk, to_mavsdk
 from mission.trajectory import HelixTrajectory, PoseWaypointTrajectory
 from plant.description import RobotDescription
+from tests.support.vehicle_rig import (
+    TIMEOUT_S,
+    FakeController,
+    free_udp_ports,
+    gcs_drain,
+    gcs_recv,
+    statustext,
+    wait_until,
+)
 
-TIMEOUT_S = 10.0
 MISSION_SPEEDUP = 20.0  # the paper's 60 s helix flies in 3 s
 ITEM_TIMEOUT_S = 0.3  # vehicle re-requests a missing item after this, twice, then gives up
 
 
 # ----------------------------------------------------------------- fixtures
-
-
-def _free_udp_ports(n: int, start: int = 14640) -> list[int]:
-    """``n`` consecutive-ish free loopback UDP ports from ``start`` up."""
-    ports: list[int] = []
-    port = start
-    while len(ports) < n and port < start + 200:
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-            try:
-                s.bind(("127.0.0.1", port))
-                ports.append(port)
-            except OSError:
-                pass
-        port += 1
-    assert len(ports) == n, "no free UDP ports in 14640..14839"
-    return ports
-
-
-@dataclass
-class FakeController:
-    """Publishes a hovering vehicle, applies the endpoint's events, runs the mission clock."""
-
-    endpoint: VehicleEndpoint
-    p_WE_W_m: np.ndarray
-    R_WE: np.ndarray
-    valid: bool = True
-    armed: bool = False
-    mission_time_s: float = math.nan
-    running: bool = False
-    events: list = field(default_factory=list)
-    _stop: threading.Event = field(default_factory=threading.Event)
-
-    def run(self) -> None:
-        last = time.monotonic()
-        while not self._stop.is_set():
-            now = time.monotonic()
-            for e in self.endpoint.poll_events():
-                self.events.append(e)
-                if isinstance(e, ArmEvent):
-                    self.armed = e.armed
-                elif isinstance(e, MissionStartEvent):
-                    self.running = True
-                    if not e.resume:
-                        self.mission_time_s = 0.0
-                elif isinstance(e, HoldEvent):
-                    self.running = False
-            if self.running:
-                self.mission_time_s += MISSION_SPEEDUP * (now - last)
-            last = now
-            self.endpoint.publish(
-                VehicleState(
-                    valid=self.valid,
-                    p_WB_W_m=np.array([0.0, 0.0, 2.0]),
-                    R_WB=np.eye(3),
-                    v_WB_W_m_s=np.zeros(3),
-                    omega_B_rad_s=np.zeros(3),
-                    p_WE_W_m=self.p_WE_W_m,
-                    R_WE=self.R_WE,
-                    ee_position_error_W_m=np.array([0.004, -0.002, 0.001]),
-                    ee_orientation_error_rad=0.003,
-                    mission_time_s=self.mission_time_s,
-                )
-            )
-            self._stop.wait(0.02)
-
-    def stop(self) -> None:
-        self._stop.set()
 
 
 @dataclass
@@ -144,15 +76,18 @@ class Rig:
 def rig() -> Iterator[Rig]:
     desc = RobotDescription.load()
     p_e, R_e = RobotModel(desc).end_effector_pose(desc.initial_xi())
-    api_port, gcs_port = _free_udp_ports(2)
+    api_port, gcs_port = free_udp_ports(2)
     config = VehicleEndpointConfig(
         links=(f"udpout:127.0.0.1:{api_port}", f"udpout:127.0.0.1:{gcs_port}"),
+        link_roles=("api", "gcs"),
         mission_item_timeout_s=ITEM_TIMEOUT_S,
         mission_retries=2,
     )
     endpoint = make_vehicle_endpoint(config, controller_config=ControllerConfig.load(), desc=desc)
-    fake = FakeController(endpoint=endpoint, p_WE_W_m=p_e, R_WE=R_e)
-    fake_thread = threading.Thread(target=fake.run, name="fake-controller", daemon=True)
+    # Link-loss defaults: the raw ground station below sends no HEARTBEAT, so its link
+    # is never watched; MAVSDK's API link (1 s) is, and answering the endpoint's PING
+    # probes keeps it alive through the flights (see the last test).
+    fake = FakeController(endpoint=endpoint, p_WE_W_m=p_e, R_WE=R_e, speedup=MISSION_SPEEDUP)
     log: list[str] = []
 
     def keep_log(level, message, _file, _line) -> bool:
@@ -164,7 +99,7 @@ def rig() -> Iterator[Rig]:
     gcs = core = None
     try:
         endpoint.start()
-        fake_thread.start()
+        fake.start()
         gcs = mavutil.mavlink_connection(
             f"udpin:127.0.0.1:{gcs_port}", source_system=255, source_component=190, dialect="common"
         )
@@ -192,55 +127,11 @@ def rig() -> Iterator[Rig]:
         if gcs is not None:
             gcs.close()
         fake.stop()
-        fake_thread.join(2.0)
         endpoint.stop()
         assert endpoint.counters["errors"] == 0, endpoint.last_error
 
 
 # ------------------------------------------------------------------ helpers
-
-
-def wait_until(predicate: Callable[[], bool], timeout_s: float = TIMEOUT_S) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.01)
-    return True
-
-
-def gcs_recv(gcs, kind: str, predicate=lambda m: True, timeout_s: float = TIMEOUT_S):
-    """The next ``kind`` message on the raw GCS link matching ``predicate``; fails on timeout."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        msg = gcs.recv_match(type=kind, blocking=True, timeout=0.1)
-        if msg is not None and predicate(msg):
-            return msg
-    pytest.fail(f"no {kind} within {timeout_s} s")
-
-
-def gcs_drain(gcs) -> None:
-    while gcs.recv_match(blocking=False) is not None:
-        pass
-
-
-def statustext(gcs, contains: str, timeout_s: float = TIMEOUT_S) -> str:
-    """The next STATUSTEXT containing ``contains``, its MAVLink 2 chunks joined."""
-    deadline = time.monotonic() + timeout_s
-    chunks: dict[int, list[str]] = {}
-    while time.monotonic() < deadline:
-        m = gcs.recv_match(type="STATUSTEXT", blocking=True, timeout=0.1)
-        if m is None:
-            continue
-        text = m.text
-        if m.id != 0:  # a chunk: collect until the short one that ends the text
-            chunks.setdefault(m.id, []).append(text)
-            if len(text.encode()) == 50:
-                continue
-            text = "".join(chunks.pop(m.id))
-        if contains in text:
-            return text
-    pytest.fail(f"no STATUSTEXT containing {contains!r} within {timeout_s} s")
 
 
 def same_items(a, b) -> bool:
@@ -397,3 +288,10 @@ def test_500_waypoint_mission_upload_time(rig, record_property) -> None:
     assert upload_s < 20.0
     assert rig.endpoint.commander.mission is not None
     assert len(rig.endpoint.commander.mission.items) == 501
+
+
+def test_the_api_link_never_counted_as_lost(rig) -> None:
+    # MAVSDK heartbeats at 1 Hz only; its answers to the endpoint's PING probes kept
+    # the 1 s loss time (COM_OF_LOSS_T) from firing during every flight above.
+    assert rig.endpoint.status().links_lost == ()
+    assert not [e for e in rig.fake.events if isinstance(e, HoldEvent | LandEvent) and e.reason]

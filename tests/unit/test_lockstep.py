@@ -139,6 +139,18 @@ def test_strict_times_out_once_then_the_shell_decides() -> None:
     assert lock.stats.timeouts == 1
 
 
+def test_strict_start_timeout_covers_only_the_wait_for_the_first_answer() -> None:
+    # Given a controller that holds frame 0 back until it is armed (the start gate)
+    lock = strict(timeout_s=1.0, start_timeout_s=60.0)
+    lock.frame_sent(t_us=0, wall_s=0.0)
+    assert lock.poll(30.0) == Decision(Action.WAIT, Reason.ANSWERS, 60.0)
+    answer(lock, 0)
+    assert lock.poll(30.0).action is Action.STEP
+    # then every later stall gets the ordinary timeout
+    lock.frame_sent(t_us=DT_US, wall_s=30.0)
+    assert lock.poll(31.0) == Decision(Action.TIMEOUT, Reason.STALL)
+
+
 def test_strict_failsafe_free_runs_at_real_time_until_answered() -> None:
     lock = strict(on_timeout=OnTimeout.FAILSAFE, timeout_s=1.0)
     lock.frame_sent(t_us=0, wall_s=0.0)

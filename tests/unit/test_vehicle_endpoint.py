@@ -19,10 +19,25 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from bridge.hil import HilDecoder, HilEncoder
 from bridge.params import vehicle_param_store
-from bridge.vehicle import LinkError, UdpLink, VehicleEndpoint, VehicleEndpointConfig
-from bridge.vehicle_state import ArmEvent, ParamEvent, VehicleState
+from bridge.signing import LinkEncoder, is_signed, timestamp_from_unix
+from bridge.vehicle import (
+    LinkError,
+    UdpLink,
+    VehicleConfigError,
+    VehicleEndpoint,
+    VehicleEndpointConfig,
+)
+from bridge.vehicle_modes import FlightMode
+from bridge.vehicle_state import (
+    ArmEvent,
+    HoldEvent,
+    MissionAcceptedEvent,
+    ParamEvent,
+    VehicleState,
+)
 from controller.config import ControllerConfig
 from mission.validation import MissionLimits, mission_validator
+from tests.unit.test_vehicle_commander import MISSION, P_E, R_E
 
 
 class Clock:
@@ -186,3 +201,168 @@ def test_set_message_interval_then_the_stream_runs(rig) -> None:
 def test_command_for_another_component_is_ignored(rig) -> None:
     cmd = mavlink.MAVLink_command_long_message(1, 100, 400, 0, 1, *(math.nan,) * 6)
     assert of(exchange(rig, cmd), "COMMAND_ACK") == []
+
+
+# ------------------------------------------------- PING, probes and link loss
+
+
+def two_link_rig(tmp_path=None, *, signing=()):
+    """Endpoint with a GCS and an API link (each to its own raw socket), fake clocks."""
+    gcs, api, clock = Gcs(), Gcs(), Clock()
+    key_file = None
+    if signing:
+        key_file = tmp_path / "vehicle.key"
+        key_file.write_text(KEY.hex())
+    endpoint = VehicleEndpoint(
+        VehicleEndpointConfig(
+            links=(f"udpout:127.0.0.1:{gcs.port}", f"udpout:127.0.0.1:{api.port}"),
+            signing=signing,
+            signing_key_file=None if key_file is None else str(key_file),
+        ),
+        params=vehicle_param_store(ControllerConfig.load()),
+        validator=mission_validator(limits=MissionLimits()),
+        clock=clock,
+        wall_clock=lambda: WALL_S + clock.t,
+    )
+    endpoint.step()
+    gcs.recv_all()
+    api.recv_all()
+    return endpoint, gcs, api, clock
+
+
+KEY = bytes(range(1, 33))
+WALL_S = 1.7e9  # a Unix time in 2023
+
+
+@pytest.fixture
+def links() -> Iterator[tuple[VehicleEndpoint, Gcs, Gcs, Clock]]:
+    rig = two_link_rig()
+    yield rig
+    rig[0].stop()
+    rig[1].sock.close()
+    rig[2].sock.close()
+
+
+def test_ping_request_is_answered_to_its_sender(links) -> None:
+    endpoint, gcs, _, clock = links
+    gcs.send(mavlink.MAVLink_ping_message(123456, 7, 0, 0))
+    clock.t += 0.001
+    endpoint.step()
+    (pong,) = of(gcs.recv_all(), "PING")
+    assert (pong.time_usec, pong.seq, pong.target_system, pong.target_component) == (
+        123456,
+        7,
+        255,
+        190,
+    )
+
+
+def test_only_links_with_a_short_loss_time_are_probed(links) -> None:
+    endpoint, gcs, api, clock = links
+    pings = {"gcs": 0, "api": 0}
+    for _ in range(8):  # 2 s at 0.25 s
+        clock.t += 0.25
+        endpoint.step()
+        pings["gcs"] += len(of(gcs.recv_all(), "PING"))
+        pings["api"] += len(of(api.recv_all(), "PING"))
+    assert pings == {"gcs": 0, "api": 8}  # COM_DL_LOSS_T 10 s: the heartbeat is enough
+
+
+def test_api_link_loss_during_a_mission_holds_through_the_endpoint(links) -> None:
+    endpoint, gcs, api, clock = links
+    endpoint.publish(
+        VehicleState(
+            valid=True,
+            p_WB_W_m=np.array([0, 0, 2.0]),
+            R_WB=np.eye(3),
+            v_WB_W_m_s=np.zeros(3),
+            omega_B_rad_s=np.zeros(3),
+            p_WE_W_m=P_E,
+            R_WE=R_E,
+        )
+    )
+    endpoint.step()
+    endpoint.commander.on_mission(MissionAcceptedEvent(MISSION))
+    api.send(mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3))
+    for cmd in (
+        mavlink.MAVLink_command_long_message(1, 1, 400, 0, 1, *(math.nan,) * 6),
+        mavlink.MAVLink_command_long_message(1, 1, 300, 0, 0, 0, *(math.nan,) * 5),
+    ):
+        gcs.send(cmd)
+        clock.t += 0.01
+        endpoint.step()
+    assert endpoint.status().mode is FlightMode.MISSION
+    clock.t += 1.2  # the API peer has gone silent for > COM_OF_LOSS_T
+    endpoint.step()
+    assert HoldEvent("API link lost") in endpoint.poll_events()
+    texts = [m.text for m in of(gcs.recv_all(), "STATUSTEXT")]
+    assert "failsafe: API link lost: hold, land in 5 s" in texts
+    assert endpoint.status().failsafe == "API link lost"
+
+
+def test_required_link_drops_unsigned_frames_and_warns_once_per_interval(tmp_path) -> None:
+    endpoint, gcs, api, clock = two_link_rig(tmp_path, signing=("required", "off"))
+    try:
+        arm_cmd = mavlink.MAVLink_command_long_message(1, 1, 400, 0, 1, *(math.nan,) * 6)
+        gcs.send(arm_cmd)
+        clock.t += 0.01
+        endpoint.step()
+        assert of(gcs.recv_all(), "COMMAND_ACK") == []  # not even refused: not read
+        assert [m.text for m in of(api.recv_all(), "STATUSTEXT")] == [
+            "signing: dropped 1 unsigned on the GCS link"
+        ]
+        for _ in range(3):  # within the 5 s interval: counted, not announced
+            gcs.send(arm_cmd)
+            clock.t += 0.5
+            endpoint.step()
+        assert of(api.recv_all(), "STATUSTEXT") == []
+        clock.t += 5.0
+        endpoint.step()
+        assert [m.text for m in of(api.recv_all(), "STATUSTEXT")] == [
+            "signing: dropped 3 unsigned on the GCS link"
+        ]
+        assert endpoint.counters["signing_unsigned"] == 4 and endpoint.counters["commands"] == 0
+        # The same command signed with the key is answered, and the answer is signed.
+        gcs.encoder = LinkEncoder(system_id=255, component_id=190, key=KEY)
+        gcs.sock.sendto(
+            gcs.encoder.pack(arm_cmd, now_ticks=timestamp_from_unix(WALL_S + clock.t)),
+            gcs.vehicle,
+        )
+        clock.t += 0.01
+        endpoint.step()
+        data, _ = gcs.sock.recvfrom(65535)
+        assert is_signed(data)
+        (ack,) = of(gcs.decoder.feed(data) + gcs.recv_all(), "COMMAND_ACK")
+        assert ack.result == mavlink.MAV_RESULT_DENIED  # read and answered (no state yet)
+    finally:
+        endpoint.stop()
+        gcs.sock.close()
+        api.sock.close()
+
+
+def test_signing_config_is_checked(tmp_path) -> None:
+    links2 = ("udpout:127.0.0.1:1", "udpout:127.0.0.1:2")
+    with pytest.raises(VehicleConfigError, match="no signing_key_file"):
+        VehicleEndpointConfig(links=links2, signing=("required", "off"))
+    with pytest.raises(VehicleConfigError, match="1 entries for 2 links"):
+        VehicleEndpointConfig(links=links2, signing=("off",))
+    with pytest.raises(VehicleConfigError, match="'sometimes'"):
+        VehicleEndpointConfig(links=links2, signing=("sometimes", "off"), signing_key_file="k")
+    with pytest.raises(VehicleConfigError, match="'radio'"):
+        VehicleEndpointConfig(links=links2, link_roles=("gcs", "radio"))
+    bad = tmp_path / "bad.key"
+    bad.write_bytes(b"short")
+    with pytest.raises(VehicleConfigError, match="32 raw bytes"):
+        VehicleEndpoint(
+            VehicleEndpointConfig(
+                links=links2, signing=("required", "off"), signing_key_file=str(bad)
+            ),
+            params=vehicle_param_store(ControllerConfig.load()),
+            validator=mission_validator(limits=MissionLimits()),
+        )
+    assert VehicleEndpointConfig.for_instance(2).names() == ("GCS", "API")
+    three = VehicleEndpointConfig(links=(*links2, "udpout:127.0.0.1:3"))
+    assert three.names() == ("GCS", "API", "GCS2")  # an extra link: the longer loss time
+    assert VehicleEndpointConfig(
+        links=(*links2, "udpout:127.0.0.1:3"), link_roles=("api",) * 3
+    ).names() == ("API", "API2", "API3")

@@ -33,7 +33,8 @@ def test_every_gain_of_tables_iii_and_iv_is_a_parameter_with_its_toml_value(conf
     specs = {s.name: s for s in store.specs}
     assert specs["MB_KPP_X"].default == 12.0 and specs["MB_KPP_X"].unit == "1/s^2"
     assert specs["MB_KTHE_P"].default == 400.0
-    assert specs["MB_CLIK_KV_4"].default == 7.0
+    # CLIK K_v: gains.toml departs from Table III on purpose (docs/assumptions.md).
+    assert specs["MB_CLIK_KV_4"].default == float(config.model_based.clik.K_v[3])
     assert specs["PID_KPP_Z"].default == 200.0
     assert specs["PID_KQP_6"].default == pytest.approx(0.2)
     assert specs["AD_Q_7"].default == 100.0 and specs["AD_Q_7"].min == 0.0

@@ -1,0 +1,1 @@
+"""Test helpers shared by several test modules (not collected: no test_ prefix)."""
