@@ -86,6 +86,7 @@ def _cmd_plant(args: argparse.Namespace) -> int:
                 max_impact_speed_m_s=args.crash_speed, max_tilt_rad=math.radians(args.crash_tilt)
             ),
             on_crash=args.on_crash,
+            **_plant_file_tables(args.plant_file),
         )
     except (LockstepConfigError, PlantConfigError, CrashConfigError) as exc:
         print(f"amsitl plant: error: {exc}", file=sys.stderr)
@@ -93,7 +94,23 @@ def _cmd_plant(args: argparse.Namespace) -> int:
     return run_plant(config)
 
 
-def _add_plant_parser(sub) -> None:
+def _plant_file_tables(plant_file) -> dict:
+    """PlantNodeConfig fields set by the tables of ``--config`` (none without a file)."""
+    if plant_file is None:
+        return {}
+    from plant.sensors import SensorConfig
+
+    out: dict = {}
+    if plant_file.pose_noise is not None:
+        out["noise"] = plant_file.pose_noise
+    if plant_file.sensor_noise is not None:
+        out["sensors"] = SensorConfig(noise=plant_file.sensor_noise)
+    if plant_file.disturbances is not None:
+        out["disturbances"] = plant_file.disturbances
+    return out
+
+
+def _add_plant_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser(
         "plant", help="the MuJoCo plant process (PX4 simulator protocol on TCP 4560+N, Zenoh arm)"
     )
@@ -163,7 +180,14 @@ def _add_plant_parser(sub) -> None:
         default="continue",
         help="after a crash: report and continue, or exit with code 7 (divergence always exits, 6)",
     )
-    p.set_defaults(func=_cmd_plant)
+    p.add_argument(
+        "--config",
+        default=None,
+        help="TOML file: option defaults (long names without dashes) and the tables "
+        "[pose_noise], [sensor_noise], [disturbances] (plant/config_file.py)",
+    )
+    p.set_defaults(func=_cmd_plant, plant_file=None)
+    return p
 
 
 def _cmd_controller(args: argparse.Namespace) -> int:
@@ -454,10 +478,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--duration", type=float, default=None, help="simulated seconds (default: the helix, 60)"
     )
     rep.add_argument("--jobs", type=int, default=0, help="parallel runs (default: one per core)")
-    rep.add_argument("--no-rerun", action="store_true", help="do not write the <law>.rrd recordings")
+    rep.add_argument(
+        "--no-rerun", action="store_true", help="do not write the <law>.rrd recordings"
+    )
     rep.set_defaults(func=_cmd_reproduce)
 
-    _add_plant_parser(sub)
+    parser.plant_parser = _add_plant_parser(sub)
     _add_controller_parser(sub)
     _add_sitl_parser(sub)
     _add_mission_parser(sub)
@@ -465,7 +491,23 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command == "plant" and args.config:
+        # The file replaces the plant options' defaults; the command line still wins.
+        from plant.config_file import PlantFileError, load_plant_file
+
+        plant_parser = parser.plant_parser
+        types = {a.dest: a.type for a in plant_parser._actions if a.dest != "help"}
+        try:
+            args.plant_file = load_plant_file(args.config, option_types=types)
+        except PlantFileError as exc:
+            print(f"amsitl plant: error: --config: {exc}", file=sys.stderr)
+            return 2
+        plant_parser.set_defaults(**args.plant_file.option_defaults)
+        plant_file = args.plant_file
+        args = parser.parse_args(argv)
+        args.plant_file = plant_file
     return int(args.func(args))
 
 

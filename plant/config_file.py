@@ -1,0 +1,105 @@
+"""`amsitl plant --config FILE`: the plant's settings from a TOML file.
+
+Top-level keys are the long options of ``amsitl plant`` without the leading
+dashes (``lockstep = "px4"``, ``frame-period-ms = 4``, ``stale-action = "limp"``):
+they replace the options' defaults, and options given on the command line still
+win. Three tables set what has no option:
+
+``[pose_noise]``     `plant.physics.MeasurementNoise` (the ODOMETRY feed, paper Sec. 6)
+``[sensor_noise]``   `plant.sensors.SensorNoise` (IMU, magnetometer, barometer, GPS)
+``[disturbances]``   `plant.disturbances.DisturbanceConfig` (eq. 73-74)
+
+Unknown keys, wrong types and out-of-range values are errors naming the key.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+from plant.disturbances import DisturbanceConfig, DisturbanceConfigError
+from plant.physics import MeasurementNoise
+from plant.sensors import SensorConfigError, SensorNoise
+
+TABLES = {
+    "pose_noise": MeasurementNoise,
+    "sensor_noise": SensorNoise,
+    "disturbances": DisturbanceConfig,
+}
+
+
+class PlantFileError(ValueError):
+    """The plant's config file cannot be used (the message names the key)."""
+
+
+@dataclass(frozen=True)
+class PlantFile:
+    """A parsed plant config file.
+
+    Attributes
+    ----------
+    option_defaults : {argparse dest: value} for the plant parser's options.
+    pose_noise, sensor_noise, disturbances : the tables' settings, None when absent.
+    """
+
+    option_defaults: dict[str, Any]
+    pose_noise: MeasurementNoise | None = None
+    sensor_noise: SensorNoise | None = None
+    disturbances: DisturbanceConfig | None = None
+
+
+def _table(name: str, raw: Any) -> Any:
+    cls = TABLES[name]
+    if not isinstance(raw, dict):
+        raise PlantFileError(f"[{name}] must be a table")
+    known = [f.name for f in fields(cls)]
+    defaults = cls()
+    for key, value in raw.items():
+        if key not in known:
+            raise PlantFileError(f"[{name}] {key}: unknown (known: {', '.join(known)})")
+        if isinstance(getattr(defaults, key), bool):
+            ok, what = isinstance(value, bool), "true or false"
+        else:
+            ok, what = isinstance(value, int | float) and not isinstance(value, bool), "a number"
+        if not ok:
+            raise PlantFileError(f"[{name}] {key}: expected {what}, got {value!r}")
+    try:
+        return cls(**raw)
+    except (DisturbanceConfigError, SensorConfigError, ValueError, TypeError) as exc:
+        raise PlantFileError(f"[{name}]: {exc}") from None
+
+
+def load_plant_file(path: str | Path, *, option_types: dict[str, type | None]) -> PlantFile:
+    """Read and check a plant config file.
+
+    Parameters
+    ----------
+    path : the TOML file.
+    option_types : {argparse dest: type} of the plant parser's options (None: a flag
+        or a string option), so that values are checked before argparse sees them.
+    """
+    try:
+        with open(path, "rb") as f:
+            raw = tomllib.load(f)
+    except OSError as exc:
+        raise PlantFileError(f"cannot read {path}: {exc.strerror}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise PlantFileError(f"{path}: {exc}") from None
+    tables: dict[str, Any] = {}
+    options: dict[str, Any] = {}
+    for key, value in raw.items():
+        if key in TABLES:
+            tables[key] = _table(key, value)
+            continue
+        dest = key.replace("-", "_")
+        if dest not in option_types or dest == "config":
+            raise PlantFileError(f"{key}: not an option of amsitl plant (see amsitl plant --help)")
+        kind = option_types[dest]
+        if kind in (int, float) and (isinstance(value, bool) or not isinstance(value, int | float)):
+            raise PlantFileError(f"{key}: expected a number, got {value!r}")
+        if kind is int and not isinstance(value, int):
+            raise PlantFileError(f"{key}: expected an integer, got {value!r}")
+        options[dest] = float(value) if kind is float else value
+    return PlantFile(option_defaults=options, **tables)

@@ -1,0 +1,65 @@
+"""`amsitl plant --config FILE`: option defaults and tables from TOML, the command line wins."""
+
+from __future__ import annotations
+
+import re
+
+import pytest
+
+import deploy.cli as cli
+import plant.node
+
+
+@pytest.fixture
+def captured(monkeypatch) -> dict:
+    """Run `amsitl plant` up to the point where it would serve; keep its config."""
+    out: dict = {}
+
+    def fake_run(config) -> int:
+        out["config"] = config
+        return 0
+
+    monkeypatch.setattr(plant.node, "run_plant", fake_run)
+    return out
+
+
+def test_file_sets_defaults_and_the_command_line_wins(tmp_path, captured, capsys) -> None:
+    path = tmp_path / "plant.toml"
+    path.write_text(
+        'lockstep = "px4"\nspeed-factor = 2.0\nstale-action = "limp"\nseed = 7\n'
+        "[pose_noise]\nvehicle_position_m = 0.002\n"
+        "[sensor_noise]\nbaro_pressure_std_pa = 3\n"
+        "[disturbances]\naerodynamic_enabled = false\n"
+    )
+    assert cli.main(["plant", "--config", str(path), "--speed-factor", "3"]) == 0
+    cfg = captured["config"]
+    assert cfg.lockstep.mode.value == "px4" and cfg.lockstep.speed_factor == 3.0
+    assert cfg.stale_action.value == "limp" and cfg.seed == 7
+    assert cfg.noise.vehicle_position_m == 0.002 and cfg.noise.joint_rad == 5e-4
+    assert cfg.sensors.noise.baro_pressure_std_pa == 3.0
+    assert cfg.disturbances.aerodynamic_enabled is False
+
+
+@pytest.mark.parametrize(
+    ("text", "match"),
+    [
+        ("bogus-option = 1\n", "bogus-option: not an option"),
+        ('timeout = "soon"\n', "timeout: expected a number"),
+        ("instance = 1.5\n", "instance: expected an integer"),
+        ("[pose_noise]\nfoo = 1\n", r"\[pose_noise\] foo: unknown"),
+        ("[disturbances]\naerodynamic_enabled = 1\n", "expected true or false"),
+        ("[sensor_noise]\nbaro_pressure_std_pa = -1\n", "must be finite and >= 0"),
+        ("lockstep = \n", "plant.toml"),
+    ],
+)
+def test_bad_files_are_clear_errors(tmp_path, captured, capsys, text: str, match: str) -> None:
+    path = tmp_path / "plant.toml"
+    path.write_text(text)
+    assert cli.main(["plant", "--config", str(path)]) == 2
+    assert "config" not in captured
+    assert re.search(match, capsys.readouterr().err)
+
+
+def test_a_missing_file_is_a_clear_error(tmp_path, captured, capsys) -> None:
+    assert cli.main(["plant", "--config", str(tmp_path / "nope.toml")]) == 2
+    assert "cannot read" in capsys.readouterr().err
