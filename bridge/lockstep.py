@@ -283,8 +283,10 @@ class Lockstep:
             # failsafe free run: at least real time when unpaced
             return self._pace(wall_s, fallback_period_s=self.config.frame_period_us * 1e-6)
         limit = self.config.timeout_s
-        if self._f.actuators_t_us < 0 and self.config.start_timeout_s is not None:
-            limit = self.config.start_timeout_s  # nothing answered yet: the start gate's wait
+        f = self._f
+        first = f.actuators_t_us < 0 or (self.config.require_torques and f.torques_t_us < 0)
+        if first and self.config.start_timeout_s is not None:
+            limit = self.config.start_timeout_s  # no frame answered yet: the start gate's wait
         deadline = self._f.sent_wall_s + limit
         if wall_s >= deadline and not self._stall_reported:
             return self._timeout()

@@ -144,6 +144,8 @@ def test_strict_start_timeout_covers_only_the_wait_for_the_first_answer() -> Non
     lock = strict(timeout_s=1.0, start_timeout_s=60.0)
     lock.frame_sent(t_us=0, wall_s=0.0)
     assert lock.poll(30.0) == Decision(Action.WAIT, Reason.ANSWERS, 60.0)
+    lock.actuators_received(0)  # a gated controller may answer the motors (off) first
+    assert lock.poll(30.0) == Decision(Action.WAIT, Reason.TORQUES, 60.0)
     answer(lock, 0)
     assert lock.poll(30.0).action is Action.STEP
     # then every later stall gets the ordinary timeout
