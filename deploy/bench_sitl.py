@@ -32,13 +32,25 @@ def bench_sitl(*, duration_s: float = 10.0, law: str = "adaptive", seed: int = 0
     t0 = time.perf_counter()
     log = run_in_process(law, Scenario(seed=seed, duration_s=duration_s))
     wall_in = time.perf_counter() - t0
-    with tempfile.TemporaryDirectory() as tmp:
-        config = SitlConfig(
-            law=law, duration_s=duration_s, out_dir=Path(tmp), seed=seed, instance=free_instance()
-        )
-        outcome = Launcher(config, log=io.StringIO()).launch()  # the children's lines: not shown
-    if outcome.code != 0:
-        raise RuntimeError(f"the SITL run failed (exit {outcome.code})")
+
+    def launch(rerun: bool):
+        with tempfile.TemporaryDirectory() as tmp:
+            config = SitlConfig(
+                law=law,
+                duration_s=duration_s,
+                mission=None,  # the controller arms itself: the run equals the in-process one
+                rerun=f"save={Path(tmp) / 'run.rrd'}" if rerun else "",
+                out_dir=Path(tmp),
+                seed=seed,
+                instance=free_instance(),
+            )
+            outcome = Launcher(config, log=io.StringIO()).launch()  # children's lines: not shown
+        if outcome.code != 0:
+            raise RuntimeError(f"the SITL run failed (exit {outcome.code})")
+        return outcome
+
+    outcome = launch(False)
+    with_rerun = launch(True)  # each process saves its share
     plant = outcome.results["health"]["plant"]
     ctrl = outcome.results["health"]["controller"]
     frames = max(plant["frames"], 1)
@@ -53,6 +65,7 @@ def bench_sitl(*, duration_s: float = 10.0, law: str = "adaptive", seed: int = 0
         "sitl_total_wall_s": outcome.wall_s,
         "sitl_startup_wall_s": outcome.connect_wall_s,
         "process_overhead": plant["wall_s"] / wall_in,
+        "sitl_ratio_with_rerun": with_rerun.results["health"]["plant"]["sim_wall_ratio"],
         "plant_cpu_us_per_frame": plant["cpu_loop_s"] / frames * 1e6,
         "controller_cpu_us_per_frame": ctrl["cpu_loop_s"] / max(ctrl["frames"], 1) * 1e6,
         "in_process_us_per_step": wall_in / len(ee_in) * 1e6,
@@ -71,6 +84,11 @@ def bench_sitl(*, duration_s: float = 10.0, law: str = "adaptive", seed: int = 0
         f"  (start-up {f['sitl_startup_wall_s']:.2f} s, whole launch {f['sitl_total_wall_s']:.2f} s)"
     )
     print(f"overhead   : processes / in-process wall = {f['process_overhead']:.2f}")
+    slower = f["sitl_ratio"] / f["sitl_ratio_with_rerun"] - 1.0
+    print(
+        f"Rerun      : {f['sitl_ratio_with_rerun']:6.2f}x real time saving both shares "
+        f"({100 * slower:+.1f} % wall against Rerun off, same run)"
+    )
     print(
         f"CPU/frame  : plant {f['plant_cpu_us_per_frame']:.0f} us, "
         f"controller {f['controller_cpu_us_per_frame']:.0f} us (all threads)"
