@@ -25,6 +25,12 @@ Embedding in the controller process (narrow interface, never blocks the caller):
                                           # failsafe, links_lost
     endpoint.stop()
 
+Commands the controller answers itself (MAV_CMD_INJECT_FAILURE, forwarded to the
+plant): put their ids in ``forward_commands``; each one received becomes a
+`CommandRequest` event and gets no COMMAND_ACK from the endpoint. The controller
+answers it later with :meth:`VehicleEndpoint.answer` (thread-safe; the ACK goes out
+at the next pass, on the requester's link, to the requester).
+
 ``step(now_s)`` does one non-blocking pass instead of the thread, for a caller that
 polls from its own loop (or a test with a fake clock).
 
@@ -132,6 +138,22 @@ _DROP_COUNTERS = {
     Verdict.BAD_SIGNATURE: "signing_bad",
     Verdict.REPLAY: "signing_replay",
 }
+
+
+@dataclass(frozen=True)
+class CommandRequest:
+    """A command in ``forward_commands``: the controller answers it (`VehicleEndpoint.answer`).
+
+    Attributes
+    ----------
+    command : MAV_CMD id.
+    params : params 1-7 (COMMAND_INT's x, y as floats), as received (NaN possible).
+    peer : who sent it (the ACK goes back to it).
+    """
+
+    command: int
+    params: tuple[float, ...]
+    peer: Peer
 
 
 class VehicleConfigError(ValueError):
@@ -386,7 +408,8 @@ class VehicleEndpoint:
         self._has_failsafe = has_failsafe
         self._schedulers = [TelemetryScheduler() for _ in self.links]
         self._events: queue.SimpleQueue[VehicleEvent] = queue.SimpleQueue()
-        self._notes: queue.SimpleQueue[Note] = queue.SimpleQueue()
+        # STATUSTEXTs and deferred COMMAND_ACKs from the controller's thread.
+        self._notes: queue.SimpleQueue[Note | Outgoing] = queue.SimpleQueue()
         self._state_lock = threading.Lock()
         self._pending: tuple[VehicleState, float] | None = None
         self._status = self.commander.status()
@@ -396,6 +419,8 @@ class VehicleEndpoint:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.on_event: Callable[[VehicleEvent], None] | None = None
+        #: Commands answered by the controller (`CommandRequest`), not by the endpoint.
+        self.forward_commands: frozenset[int] = frozenset()
         self.counters: dict[str, int] = {
             "rx": 0,
             "commands": 0,
@@ -434,6 +459,14 @@ class VehicleEndpoint:
     def notify(self, text: str, severity: int = mavlink.MAV_SEVERITY_INFO) -> None:
         """Send a STATUSTEXT from the controller (e.g. a failsafe) on every link."""
         self._notes.put(Note(text, severity))
+
+    def answer(self, request: CommandRequest, result: int) -> None:
+        """COMMAND_ACK ``result`` for a `CommandRequest` (thread-safe, sent at the next pass)."""
+        peer = request.peer
+        ack = mavlink.MAVLink_command_ack_message(
+            request.command, result, 0, 0, peer.system_id, peer.component_id
+        )
+        self._notes.put(Outgoing(ack, to=peer))
 
     # --------------------------------------------------------------- lifecycle
 
@@ -678,6 +711,9 @@ class VehicleEndpoint:
                 home = self.commander.home_W_m
                 base = self.config.origin.alt_msl_m + (float(home[2]) if home is not None else 0.0)
                 p = (*p[:6], base + float(msg.z))
+        if command in self.forward_commands:
+            self._emit([CommandRequest(command, p, peer)])  # no ACK now: `answer` sends it
+            return
         sched = self._schedulers[peer.link]
         after: list[mavlink.MAVLink_message] = []
         if command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:

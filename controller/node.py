@@ -39,7 +39,12 @@ are applied before the frame's control step (`mission.flight.FlightPlan`):
   never reports ON_GROUND: disarm with force after a land);
 * parameters: applied to the running law at once (`refresh_law`);
 * at the end of a mission, one STATUSTEXT with its tracking figures
-  (`mission.flight.figures_text`).
+  (`mission.flight.figures_text`);
+* failure injection (MAV_CMD_INJECT_FAILURE, 420, e.g. MAVSDK's
+  ``failure.inject``): forwarded to the plant on the TCP link before this
+  frame's answer, the plant's COMMAND_ACK relayed to the requester, FAILED
+  after 1 s without one; DENIED with ``failure_injection`` off
+  (`controller.vehicle_glue`).
 
 The start gate (strict lockstep, on unless ``--autostart`` or ``--no-start-gate``):
 frame 0 is held unanswered, so the plant's world stays at its initial hover at
@@ -115,7 +120,10 @@ class ControllerNodeConfig:
     frame_timeout_s : wall time without any byte from the plant before giving up [s].
     joint_state_timeout_s : wall time to wait for a frame's joint state [s].
     float32_motor_commands : model the float32 wire in the loop (always true on a real link).
-    log_path : write the per-step log and counters (.npz) here at exit; None = no log.
+    log_path : write the per-step log and counters (.npz) here, at exit and every
+        ``checkpoint_s`` of wall time while flying (atomically: a reader, or a run whose
+        controller was SIGKILLed, finds the last complete checkpoint); None = no log.
+    checkpoint_s : wall time between checkpoints of the log [s]; 0 = only at exit.
     vehicle : run the MAVLink vehicle endpoint (`bridge.vehicle`).
     gcs_link, api_link : its links (``udpout:HOST:PORT`` / ``udpin:HOST:PORT``);
         None = PX4 SITL's ``udpout:127.0.0.1:14550`` and ``udpout:127.0.0.1:14540+N``.
@@ -129,6 +137,8 @@ class ControllerNodeConfig:
     recording_id : Rerun recording id shared with the other processes of the run.
     zenoh_config, zenoh_credentials : Zenoh JSON5 configuration and credentials files
         (`bridge.zenoh_link.ArmLink.open`); None = the built-in peer configuration.
+    failure_injection : forward MAV_CMD_INJECT_FAILURE to the plant (False: answer
+        DENIED, as PX4 with ``SYS_FAILURE_EN = 0``).
     """
 
     instance: int = 0
@@ -144,6 +154,7 @@ class ControllerNodeConfig:
     joint_state_timeout_s: float = 1.0
     float32_motor_commands: bool = True
     log_path: str | None = None
+    checkpoint_s: float = 1.0
     vehicle: bool = True
     gcs_link: str | None = None
     api_link: str | None = None
@@ -154,6 +165,7 @@ class ControllerNodeConfig:
     recording_id: str | None = None
     zenoh_config: str | None = None
     zenoh_credentials: str | None = None
+    failure_injection: bool = True
 
     def __post_init__(self) -> None:
         if self.instance < 0:
@@ -166,6 +178,10 @@ class ControllerNodeConfig:
                 raise ControllerConfigError(f"{name} must be finite and > 0, got {value}")
         if self.duration_s is not None and not self.duration_s >= 0.0:
             raise ControllerConfigError(f"duration_s must be >= 0, got {self.duration_s}")
+        if not (math.isfinite(self.checkpoint_s) and self.checkpoint_s >= 0.0):
+            raise ControllerConfigError(
+                f"checkpoint_s must be finite and >= 0, got {self.checkpoint_s}"
+            )
         if not (math.isfinite(self.linger_s) and self.linger_s >= 0.0):
             raise ControllerConfigError(f"linger_s must be finite and >= 0, got {self.linger_s}")
         for link in self.vehicle_links:
@@ -284,6 +300,7 @@ class ControllerCounters:
     missing_joint_state: int = 0
     stale_frames: int = 0  # time_usec not after the previous frame's
     guard_steps: int = 0  # law status other than OK
+    reanchors: int = 0  # estimate restarted from the pose after an outage
 
 
 # ---------------------------------------------------------------- live parameters
@@ -372,6 +389,7 @@ class ControllerNode:
         self.armed = config.autostart
         self.gate_open = not config.gated
         self.vehicle = None  # bridge.vehicle.VehicleEndpoint once running
+        self.failures = None  # controller.vehicle_glue.FailureForwarder with the vehicle
         self.recorder = None  # bridge.rerun_log.RunRecorder with --rerun
         self.figures_sent = ""
         self.stop_reason = ""
@@ -394,6 +412,7 @@ class ControllerNode:
         self._done = False
         self._cpu0 = math.nan  # process CPU time [s] at the first frame
         self._send_error = ""
+        self._next_checkpoint_s = -math.inf  # the first step writes one: the file exists early
 
     # -------------------------------------------------------------- lifecycle
     def request_stop(self, reason: str = "stop requested") -> None:
@@ -416,9 +435,13 @@ class ControllerNode:
             self._close()
             self._say("final " + self.counters_line())
             if self.record is not None:
-                cpu = time.process_time() - self._cpu0 if math.isfinite(self._cpu0) else 0.0
-                counters = {**vars(self.counters), "cpu_loop_s": cpu}
-                self.record.save(self.config.log_path, counters)
+                self._save_log()
+
+    def _save_log(self) -> None:
+        """Write the per-step log and the counters so far (atomic replace)."""
+        cpu = time.process_time() - self._cpu0 if math.isfinite(self._cpu0) else 0.0
+        counters = {**self.all_counters(), "cpu_loop_s": cpu}
+        self.record.save(self.config.log_path, counters)
 
     def _open_side_channels(self) -> None:
         """The vehicle endpoint (heartbeats from now on) and the Rerun recorder."""
@@ -442,10 +465,28 @@ class ControllerNode:
                 controller_config=self.gains,
                 desc=self.desc,
             )
+            self._open_failure_forwarder()
             self.vehicle.start()
             gcs, api, *extra = cfg.vehicle_links
             more = f", also {', '.join(extra)}" if extra else ""
             self._say(f"vehicle endpoint: GCS {gcs}, API {api} (MAVSDK: udpin://{api[7:]}){more}")
+
+    def _open_failure_forwarder(self) -> None:
+        """Let the controller answer MAV_CMD_INJECT_FAILURE: it goes to the plant."""
+        from controller.vehicle_glue import MAV_CMD_INJECT_FAILURE, FailureForwarder
+
+        vehicle = self.vehicle
+        if not hasattr(vehicle, "forward_commands"):  # an endpoint without the hook
+            self._say("warning: the vehicle endpoint cannot forward commands: no failure injection")
+            return
+        self.failures = FailureForwarder(
+            enabled=self.config.failure_injection,
+            send=self._send,
+            answer=vehicle.answer,
+            notify=vehicle.notify,
+            say=self._say,
+        )
+        vehicle.forward_commands = vehicle.forward_commands | {MAV_CMD_INJECT_FAILURE}
 
     def _close(self) -> None:
         if self._sock is not None:
@@ -520,6 +561,8 @@ class ControllerNode:
         last_rx = time.monotonic()
         while not self._stop:
             readable, _, _ = select.select([sock], [], [], _WAIT_SLICE_S)
+            if self.failures is not None:
+                self.failures.poll(time.monotonic())  # overdue ACKs: FAILED, even while stalled
             if self._held is not None:
                 self._wait_at_gate()
                 last_rx = time.monotonic()  # the plant waits for us, silently
@@ -537,8 +580,11 @@ class ControllerNode:
                 return self._plant_gone("the plant closed the connection")
             last_rx = time.monotonic()
             for msg in self._decoder.feed(data):
-                if msg.get_type() == "ODOMETRY":
+                kind = msg.get_type()
+                if kind == "ODOMETRY":
                     self._on_frame(msg)
+                elif kind == "COMMAND_ACK" and self.failures is not None:
+                    self.failures.on_ack(msg)
                 if self._done:
                     self.request_stop("duration reached")
                     break
@@ -603,7 +649,10 @@ class ControllerNode:
             c.missing_joint_state += 1
         if not np.all(np.isfinite(xi_meas[0:6])):
             c.invalid_pose += 1
-        self._bad_samples = 0 if np.all(np.isfinite(xi_meas)) else self._bad_samples + 1
+        valid = bool(np.all(np.isfinite(xi_meas)))
+        if valid and self._bad_samples >= _MAX_BAD_SAMPLES and self.loop.started:
+            self._reanchor(xi_meas)
+        self._bad_samples = 0 if valid else self._bad_samples + 1
         # Control instants on simulated time; not re-anchored, so the rate holds on average.
         self._next_control_us = max(self._next_control_us + self.loop.period_us, t_us + 1)
         t = sim_time_s(t_us)
@@ -615,8 +664,29 @@ class ControllerNode:
         self._motors, self._tau = out.motor_commands, out.joint_torques_nm
         if self.record is not None:
             self.record.add(t_us, out)
+            now = time.monotonic()
+            if self.config.checkpoint_s > 0.0 and now >= self._next_checkpoint_s:
+                # Flushed as the run goes: a killed process loses at most checkpoint_s.
+                # Rewriting the whole log is O(n), ~1 ms per 1000 steps: negligible at 1 s.
+                self._next_checkpoint_s = now + self.config.checkpoint_s
+                self._save_log()
         self._last_ref = out.ref
         self._report(t, out)
+
+    def _reanchor(self, xi_meas: np.ndarray) -> None:
+        """The pose feed is back after an outage: restart the estimate's position from it.
+
+        After ``_MAX_BAD_SAMPLES`` predicted-only steps the observer's estimate has
+        drifted; its correction gains are tuned for one sample's noise, and a whole
+        outage's innovation at once kicks the rate and unmodelled-acceleration states,
+        which the law turns into saturated rotors (measured: 0.5 s without a pose,
+        then 30 cm of error and a diverged plant). The position restarts at the
+        sample; the rates are kept (prediction kept them plausible).
+        """
+        est = self.loop.estimator
+        est.reset(np.array(xi_meas, dtype=float), self.loop.robot.gravity(xi_meas))
+        self.counters.reanchors += 1
+        self._say(f"pose feed back after {self._bad_samples} invalid samples: estimate re-anchored")
 
     def _answer(self, t_us: int) -> None:
         armed = self.armed and self.loop.started
@@ -659,6 +729,7 @@ class ControllerNode:
             self._apply(event, sim_time_s(t_us))
 
     def _apply(self, event, t: float) -> None:
+        from bridge.vehicle import CommandRequest
         from bridge.vehicle_state import (
             ArmEvent,
             HoldEvent,
@@ -670,7 +741,10 @@ class ControllerNode:
             TakeoffEvent,
         )
 
-        if isinstance(event, ParamEvent):
+        if self.failures is not None and isinstance(event, CommandRequest):
+            # the only command the endpoint forwards to us (420)
+            self.failures.request(event, now_s=time.monotonic(), t_sim_s=t)
+        elif isinstance(event, ParamEvent):
             self._apply_param(event)
         elif isinstance(event, MissionAcceptedEvent):
             m = event.mission
@@ -819,9 +893,14 @@ class ControllerNode:
         self.recorder.log_desired_path(np.array([trajectory.at(float(s)).p_W_m for s in ts]))
 
     # ---------------------------------------------------------------- report
+    def all_counters(self) -> dict[str, int]:
+        """The process's counters, failure injection's included."""
+        more = vars(self.failures.counters) if self.failures is not None else {}
+        return {**vars(self.counters), **more}
+
     def counters_line(self) -> str:
         """One line of the counters."""
-        return "counters " + " ".join(f"{k}={v}" for k, v in vars(self.counters).items())
+        return "counters " + " ".join(f"{k}={v}" for k, v in self.all_counters().items())
 
     def _say(self, text: str) -> None:
         print(f"amsitl controller[{self.config.instance}]: {text}", file=self.log, flush=True)

@@ -217,6 +217,7 @@ def _cmd_controller(args: argparse.Namespace) -> int:
             recording_id=args.recording_id,
             zenoh_config=args.zenoh_config,
             zenoh_credentials=args.zenoh_credentials,
+            failure_injection=args.failure_injection,
         )
         return run_controller(config)
     except (ControllerConfigError, GainsError, OSError) as exc:
@@ -268,6 +269,13 @@ def _add_controller_parser(sub) -> None:
         "--joint-timeout", type=float, default=1.0, help="wait for a frame's joint state [s]"
     )
     p.add_argument("--log", default=None, help="write the per-step log (.npz) here at exit")
+    p.add_argument(
+        "--failure-injection",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="forward MAV_CMD_INJECT_FAILURE (MAVSDK failure.inject) to the plant; "
+        "--no-failure-injection answers DENIED, as PX4 with SYS_FAILURE_EN=0 (default: on)",
+    )
     p.set_defaults(func=_cmd_controller)
 
 

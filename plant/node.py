@@ -38,7 +38,9 @@ unit mapping and the effects are in `plant.failures`.
 
 A reconnecting autopilot is sent the last frame again, and its joint state
 (published before the new peer subscribed). With ``record_path`` the plant
-writes the truth of each frame at exit (`TruthRecord`, used by ``amsitl sitl``).
+writes the truth of each frame (`TruthRecord`, used by ``amsitl sitl``) at exit
+and, atomically, every ``RECORD_CHECKPOINT_S`` of wall time while it runs, so a
+SIGKILLed plant leaves the record of all but its last second.
 
 The shell owns sockets, clocks, signals and the health line; the pure parts
 (frame contents, the receive path `PeerInput`, lockstep, watchdog, actuator
@@ -343,6 +345,10 @@ class FrameBuilder:
         return sensors + pose, joint_state
 
 
+#: Wall time between checkpoints of the truth record [s].
+RECORD_CHECKPOINT_S = 1.0
+
+
 class TruthRecord:
     """The ground truth of each simulated frame, for the launcher's results (no I/O but `save`).
 
@@ -569,6 +575,7 @@ class PlantNode:
         self.diverged = ""  # why the physics stopped being trustworthy, if it did
         self._last_joint_state: JointState | None = None
         self.record = TruthRecord() if config.record_path else None
+        self._next_record_s = -math.inf  # the first frame writes one: the file exists early
         self.recorder = None  # bridge.rerun_log.RunRecorder when config.rerun is set
 
     # -------------------------------------------------------------- lifecycle
@@ -667,6 +674,10 @@ class PlantNode:
             self._send_frame()
             if time.monotonic() >= self._next_health:
                 self._health()
+            if self.record is not None and time.monotonic() >= self._next_record_s:
+                # Flushed as the run goes (O(n) rewrite, ~1 ms per 1000 frames, each 1 s).
+                self._next_record_s = time.monotonic() + RECORD_CHECKPOINT_S
+                self.record.save(self.config.record_path, self.health_counters())
         self._say(f"stopping: {self.stop_reason}")
         return EXIT_OK
 

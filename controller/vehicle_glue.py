@@ -1,0 +1,218 @@
+"""Vehicle glue of the controller process: failure injection forwarded to the plant.
+
+MAV_CMD_INJECT_FAILURE (420) is what MAVSDK's failure plugin
+(``drone.failure.inject(unit, type, instance)``) and PX4's ``failure`` shell
+command send to the autopilot. PX4 applies it in its own simulated drivers; our
+"hardware" is the plant, so the controller passes it on, as an autopilot
+talking to a HIL simulator would:
+
+1. the vehicle endpoint (`bridge.vehicle`, ``forward_commands``) hands the
+   request over as a `bridge.vehicle.CommandRequest` instead of answering it;
+2. `FailureForwarder.request` sends ``COMMAND_LONG(target 1:200, 420, param1-3
+   copied, param4-7 = 0)`` on the plant's TCP link at once. The controller polls
+   the endpoint's events before it answers a frame, so the command goes out
+   *before* that frame's HIL_ACTUATOR_CONTROLS and the plant applies it from
+   that frame's controls on (`plant.failures`): deterministic in strict lockstep;
+3. the plant's COMMAND_ACK (command 420) comes back on the same link; the
+   receive loop hands it to `FailureForwarder.on_ack`, which relays its result
+   to the requester as the COMMAND_ACK of its command (and a STATUSTEXT);
+4. no ACK within ``timeout_s`` (1 s of wall time, `poll`): FAILED to the requester.
+
+Nothing here blocks: the request, the ACK and the timeout are three calls from
+the controller's loop. The plant answers in order on one TCP stream, so ACKs
+are matched to requests first in, first out; a request that timed out stays in
+the queue (marked) until its late ACK arrives, so that ACK is not taken for the
+next request's.
+
+PX4 refuses injection unless ``SYS_FAILURE_EN`` = 1; the equivalent here is the
+controller's ``--failure-injection`` (default on: this is a simulator). Off,
+every request is answered DENIED with a STATUSTEXT saying why. A client that
+retries a command while the first one is in flight (MAVSDK resends after
+0.5 s) is not forwarded twice: the pending ACK answers it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from pymavlink.dialects.v20 import common as mavlink
+
+MAV_CMD_INJECT_FAILURE = 420
+#: The plant's MAVLink address on the HIL link (`plant.node`: system 1, component 200).
+PLANT_SYSTEM_ID = 1
+PLANT_COMPONENT_ID = 200
+#: Wall time to wait for the plant's COMMAND_ACK before answering FAILED [s].
+ACK_TIMEOUT_S = 1.0
+#: Requests kept waiting for an ACK (late ones included); more are refused TEMPORARILY_REJECTED.
+MAX_PENDING = 16
+_RESULT_NAMES = {
+    mavlink.MAV_RESULT_ACCEPTED: "ACCEPTED",
+    mavlink.MAV_RESULT_TEMPORARILY_REJECTED: "TEMPORARILY_REJECTED",
+    mavlink.MAV_RESULT_DENIED: "DENIED",
+    mavlink.MAV_RESULT_UNSUPPORTED: "UNSUPPORTED",
+    mavlink.MAV_RESULT_FAILED: "FAILED",
+}
+
+
+def result_name(result: int) -> str:
+    """MAV_RESULT as text (``"ACCEPTED"``; unknown values as their number)."""
+    return _RESULT_NAMES.get(result, str(result))
+
+
+def describe(params: tuple[float, ...]) -> str:
+    """``unit 101 type 1 instance 3`` for params 1-3 (non-integers as given)."""
+
+    def show(x: float) -> str:
+        return str(int(x)) if math.isfinite(x) and x == int(x) else repr(x)
+
+    unit, kind, instance = params[0:3]
+    return f"unit {show(unit)} type {show(kind)} instance {show(instance)}"
+
+
+def plant_command(params: tuple[float, ...]) -> mavlink.MAVLink_command_long_message:
+    """The COMMAND_LONG sent to the plant: params 1-3 copied, 4-7 zero, confirmation 0."""
+    p1, p2, p3 = (float(x) for x in params[0:3])
+    return mavlink.MAVLink_command_long_message(
+        PLANT_SYSTEM_ID,
+        PLANT_COMPONENT_ID,
+        MAV_CMD_INJECT_FAILURE,
+        0,
+        p1,
+        p2,
+        p3,
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+    )
+
+
+@dataclass
+class _Pending:
+    """A request forwarded to the plant and not ACKed yet."""
+
+    request: object  # bridge.vehicle.CommandRequest
+    deadline_s: float
+    expired: bool = False  # answered FAILED already; its late ACK is only consumed
+
+
+@dataclass
+class ForwarderCounters:
+    """Counters of failure injection (monotonic; part of the controller's counters)."""
+
+    failure_requests: int = 0  # 420 received from clients
+    failure_forwarded: int = 0  # sent to the plant
+    failure_acks: int = 0  # ACKs from the plant relayed to a requester
+    failure_timeouts: int = 0  # answered FAILED for want of an ACK
+    failure_denied: int = 0  # refused by the controller (disabled, retries beyond MAX_PENDING)
+
+
+class FailureForwarder:
+    """Forwards MAV_CMD_INJECT_FAILURE to the plant and relays its ACK (module notes).
+
+    Parameters
+    ----------
+    enabled : False answers every request DENIED (PX4's ``SYS_FAILURE_EN = 0``).
+    send : puts a message on the plant link (never blocks for long: the shell's send).
+    answer : ``(request, result)``: the COMMAND_ACK to the requester (`VehicleEndpoint.answer`).
+    notify : ``(text, severity)``: a STATUSTEXT to every link (`VehicleEndpoint.notify`).
+    say : a line for the controller's log.
+    timeout_s : wall time for the plant's ACK [s].
+    """
+
+    def __init__(
+        self,
+        *,
+        enabled: bool,
+        send: Callable[[mavlink.MAVLink_message], None],
+        answer: Callable[[object, int], None],
+        notify: Callable[[str, int], None],
+        say: Callable[[str], None],
+        timeout_s: float = ACK_TIMEOUT_S,
+    ) -> None:
+        self.enabled = enabled
+        self._send = send
+        self._answer = answer
+        self._notify = notify
+        self._say = say
+        self.timeout_s = timeout_s
+        self._pending: deque[_Pending] = deque()
+        self.counters = ForwarderCounters()
+
+    @property
+    def waiting(self) -> int:
+        """Requests in flight (not answered yet)."""
+        return sum(not p.expired for p in self._pending)
+
+    def request(self, request, *, now_s: float, t_sim_s: float) -> None:
+        """A client's MAV_CMD_INJECT_FAILURE (a `bridge.vehicle.CommandRequest`).
+
+        Forwarded at once (call it before answering the frame of ``t_sim_s``), or
+        refused DENIED when injection is disabled.
+        """
+        c = self.counters
+        c.failure_requests += 1
+        what = describe(request.params)
+        peer = request.peer
+        who = f"{peer.system_id}:{peer.component_id}"
+        if not self.enabled:
+            c.failure_denied += 1
+            self._answer(request, mavlink.MAV_RESULT_DENIED)
+            self._notify(
+                "failure injection refused: disabled (--no-failure-injection)",
+                mavlink.MAV_SEVERITY_WARNING,
+            )
+            self._say(f"failure injection {what} from {who}: DENIED (disabled)")
+            return
+        for p in self._pending:
+            if not p.expired and p.request == request:
+                return  # a retry of a request in flight: its ACK will answer both
+        if len(self._pending) >= MAX_PENDING:
+            c.failure_denied += 1
+            self._answer(request, mavlink.MAV_RESULT_TEMPORARILY_REJECTED)
+            self._say(f"failure injection {what} from {who}: too many in flight, rejected")
+            return
+        self._send(plant_command(request.params))
+        c.failure_forwarded += 1
+        self._pending.append(_Pending(request, now_s + self.timeout_s))
+        self._say(f"failure injection {what} from {who}: forwarded at sim t={t_sim_s:.3f} s")
+
+    def on_ack(self, msg: mavlink.MAVLink_message) -> bool:
+        """A message from the plant: True if it was an injection ACK (relayed or consumed)."""
+        if msg.get_type() != "COMMAND_ACK" or int(msg.command) != MAV_CMD_INJECT_FAILURE:
+            return False
+        if msg.get_srcComponent() != PLANT_COMPONENT_ID or not self._pending:
+            return False
+        p = self._pending.popleft()
+        result = int(msg.result)
+        what = describe(p.request.params)
+        if p.expired:
+            self._say(f"failure injection {what}: late ACK {result_name(result)} (answered FAILED)")
+            return True
+        self.counters.failure_acks += 1
+        self._answer(p.request, result)
+        severity = (
+            mavlink.MAV_SEVERITY_WARNING
+            if result == mavlink.MAV_RESULT_ACCEPTED
+            else mavlink.MAV_SEVERITY_NOTICE
+        )
+        self._notify(f"failure injection {what}: {result_name(result)}", severity)
+        self._say(f"failure injection {what}: plant answered {result_name(result)}")
+        return True
+
+    def poll(self, now_s: float) -> None:
+        """Answer FAILED for requests whose ACK is overdue (call it every loop pass)."""
+        for p in self._pending:
+            if p.expired or now_s < p.deadline_s:
+                continue
+            p.expired = True
+            self.counters.failure_timeouts += 1
+            self._answer(p.request, mavlink.MAV_RESULT_FAILED)
+            what = describe(p.request.params)
+            self._notify(
+                f"failure injection {what}: no answer from the plant", mavlink.MAV_SEVERITY_WARNING
+            )
+            self._say(f"failure injection {what}: no ACK within {self.timeout_s} s: FAILED")

@@ -1,0 +1,147 @@
+"""Chaos: SIGKILL one process of an ``amsitl sitl`` run at a random (seeded) point.
+
+Four cases, the victim and the moment drawn from ``random.Random(SEED)``:
+
+* the plant or the controller of a ``--no-mission`` run (the controller
+  ``--autostart``s), killed 0.2-1.5 s after they connected;
+* the mission client of a mission run (a short helix), killed 0.5-4 s after
+  launch: while it connects, uploads, arms, or flies;
+* the plant of a mission run, 0.2-1.5 s after the mission started.
+
+Each time: the launcher notices, names the dead child and its signal, exits 1
+within a few seconds; every PID of the run (launcher and children) is gone;
+and what was written so far is readable: the controller's log is checkpointed
+as the run goes (`controller.node`, ``checkpoint_s``), so it exists even when
+the controller is the victim; the survivors write theirs on the launcher's
+SIGTERM. The plant's truth record is written only at exit (`plant.node`), so a
+SIGKILLed plant loses it: the test records that as lost (and accepts a
+readable record, should the plant flush as it goes). ``results.json`` is not
+written by a failed run. The table of what happened is printed at the end.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import re
+import signal
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from deploy.sitl import CONTROLLER_LOG, PLANT_RECORD, free_instance
+from tests.support.vehicle_rig import free_udp_ports
+from tests.system.test_sitl import Lines, Procs, _alive
+
+SEED = 20240611
+_rng = random.Random(SEED)
+CASES = [
+    ("plant", None, round(_rng.uniform(0.2, 1.5), 2)),
+    ("controller", None, round(_rng.uniform(0.2, 1.5), 2)),
+    ("mission client", "mission", round(_rng.uniform(0.5, 4.0), 2)),
+    ("plant", "flying mission", round(_rng.uniform(0.2, 1.5), 2)),
+]
+TABLE: list[str] = []
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _print_table() -> Iterator[None]:
+    yield
+    if TABLE:
+        print(f"\nchaos (seed {SEED}): victim, kill point, detection, exit, records")
+        for row in TABLE:
+            print("  " + row)
+
+
+@pytest.fixture
+def procs() -> Iterator[Procs]:
+    p = Procs()
+    try:
+        yield p
+    finally:
+        p.cleanup()
+
+
+def _readable(path: Path) -> int | None:
+    """Rows in an .npz record (its ``t_us``), or None when there is no file."""
+    if not path.exists():
+        return None
+    with np.load(path) as f:
+        return len(f["t_us"])
+
+
+@pytest.mark.parametrize(("victim", "kind", "delay_s"), CASES)
+def test_a_sigkilled_process_stops_the_run_cleanly(procs, tmp_path, victim, kind, delay_s):
+    # Given an `amsitl sitl` run
+    n = free_instance()
+    (gcs_port,) = free_udp_ports(1, start=random.randrange(20000, 40000))
+    args = ["sitl", "--instance", str(n), "--gcs-port", str(gcs_port), "--out", str(tmp_path)]
+    args += ["--no-rerun"]
+    if kind is None:
+        args += ["--no-mission", "--duration", "30"]
+    else:
+        args += ["--turns", "0.5", "--helix-duration", "10", "--hover", "2"]
+    t_launch = time.monotonic()
+    launcher = procs.start(*args)
+    lines = Lines(launcher)
+    m = lines.wait_for(
+        r"started the plant \(pid (\d+)\) and the controller \(pid (\d+)\)"
+        r"(?: and the mission client \(pid (\d+)\))?"
+    )
+    pids = {"plant": int(m.group(1)), "controller": int(m.group(2))}
+    if m.group(3):
+        pids["mission client"] = int(m.group(3))
+    procs.pids += list(pids.values())
+    # When the victim is SIGKILLed at the drawn point
+    if kind is None:
+        lines.wait_for(r"plant and controller connected", timeout_s=30.0)
+        time.sleep(delay_s)
+    elif kind == "flying mission":
+        lines.wait_for(r"start gate open", timeout_s=40.0)
+        time.sleep(delay_s)
+    else:
+        time.sleep(max(0.0, t_launch + delay_s - time.monotonic()))
+    flew = kind is None or "start gate open" in lines.text()
+    phase = "flying" if flew else "before flight"
+    t_kill = time.monotonic()
+    try:
+        os.kill(pids[victim], signal.SIGKILL)
+    except ProcessLookupError:
+        pytest.fail(f"the {victim} ended before it was killed:\n{lines.text()}")
+    # Then the launcher exits 1 within a few seconds, naming the victim and its signal
+    code = launcher.wait(timeout=15.0)
+    detect_s = time.monotonic() - t_kill
+    text = lines.text()
+    assert code == 1, text
+    assert detect_s < 5.0, (detect_s, text)
+    assert re.search(rf"the {victim} \(pid {pids[victim]}\) exited with code -9 "
+                     r"\(killed by SIGKILL\)", text), text  # fmt: skip
+    # and no process of the run is left (each PID checked)
+    deadline = time.monotonic() + 5.0
+    while any(_alive(p) for p in pids.values()) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not [name for name, p in pids.items() if _alive(p)], text
+    assert not _alive(launcher.pid)
+    # and what was written so far is readable
+    ctrl_rows = _readable(tmp_path / CONTROLLER_LOG)
+    plant_rows = _readable(tmp_path / PLANT_RECORD)
+    lost = []
+    if re.search(r"amsitl controller\[\d+\]: connected to", text):
+        # (a controller stopped while still importing has no log: it never started)
+        assert ctrl_rows is not None, "the controller's log must exist (checkpointed as it goes)"
+        assert ctrl_rows > 0 or not flew
+    if victim == "plant":
+        if plant_rows is None:
+            lost.append("plant truth record (written only at exit)")
+    else:
+        assert plant_rows is not None, "a plant stopped by SIGTERM writes its record"
+    assert not (tmp_path / "results.json").exists()
+    TABLE.append(
+        f"{victim:14s} {kind or 'no-mission':10s} +{delay_s:.2f} s ({phase}): detected in "
+        f"{detect_s:.2f} s, exit {code}; controller log {ctrl_rows} steps, plant record "
+        f"{'lost' if plant_rows is None else f'{plant_rows} frames'}"
+        + (f"; lost: {', '.join(lost)}" if lost else "")
+    )

@@ -1,0 +1,406 @@
+"""What the controller does under each injected failure: real processes, real clients.
+
+MAV_CMD_INJECT_FAILURE (420) goes from a client to the vehicle endpoint of
+``amsitl controller``, which forwards it to ``amsitl plant`` on the HIL TCP link
+before the frame's answer and relays the plant's COMMAND_ACK
+(`controller.vehicle_glue`). Each scenario runs a fresh plant (strict lockstep,
+paced at real time by ``--speed-factor 1`` so that a wall-clock delay is a
+simulated one, seed 0, truth record) and a controller (adaptive law,
+``--autostart``: the paper's helix from t = 0, per-step log), injects at about
+1 s of simulated time, and measures the end-effector error from the truth
+(`deploy.sitl.merge_records`) against the same run before the failure:
+
+============================  ===================================================
+failure                       the behaviour asserted (figures printed at the end)
+============================  ===================================================
+rotor 0 OFF                   not survivable: the coaxial partner saturates,
+                              the error passes 10 cm within 0.5 s, the run ends
+                              (the plant stops on a physics divergence or a crash)
+rotor 0 STUCK (MAVSDK)        survived: error stays < 6 cm
+pose feed OFF 0.5 s, then OK  prediction only: every sample of the outage counted
+                              invalid, error grows but stays < 5 cm, recovers
+arm torque stream OFF 1 s     the plant's watchdog holds the arm: error grows
+                              (the helix moves on) < 10 cm, recovers after OK
+============================  ===================================================
+
+The forwarder's own cases (DENIED when disabled, FAILED after 1 s without an
+ACK, retries, late ACKs) are tested without processes at the end. Every process
+is killed by PID (process group) in a finally; every wait is bounded.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mavlink
+
+from controller.model import RobotModel
+from controller.vehicle_glue import ACK_TIMEOUT_S, FailureForwarder, plant_command
+from deploy.sitl import free_instance, merge_records
+from plant.description import RobotDescription
+from tests.support.vehicle_rig import free_udp_ports
+from tests.system.test_sitl import Lines, Procs
+
+MOTOR, SERVO, VIO = 101, 102, 6
+OK, OFF, STUCK = 0, 1, 2
+T_FAIL_S = 1.0  # wall (= simulated, paced) time after connection of the first injection
+FIGURES: list[tuple[str, str]] = []  # (scenario, figures) printed at the end of the module
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _print_figures() -> Iterator[None]:
+    yield
+    if FIGURES:
+        print("\nfailure injection, measured (truth, end-effector position error):")
+        for name, text in FIGURES:
+            print(f"  {name}: {text}")
+
+
+@pytest.fixture
+def procs() -> Iterator[Procs]:
+    p = Procs()
+    try:
+        yield p
+    finally:
+        p.cleanup()
+
+
+@pytest.fixture(scope="module")
+def robot() -> RobotModel:
+    return RobotModel(RobotDescription.load())
+
+
+@dataclass
+class Run:
+    """What one scenario produced."""
+
+    plant_code: int | None
+    controller_code: int | None
+    plant_text: str
+    controller_text: str
+    acks: list[int]  # COMMAND_ACK results of 420, in order
+    texts: list[str]  # STATUSTEXTs received
+    inject_t_s: list[float]  # simulated times the controller forwarded each command
+    t_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    err_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    applied: np.ndarray = field(default_factory=lambda: np.zeros((0, 14)))  # plant, per frame
+    plant_t_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    counters: dict = field(default_factory=dict)
+
+    def peak_cm(self, t0: float, t1: float) -> float:
+        """Peak error over [t0, t1) [cm]."""
+        window = (self.t_s >= t0) & (self.t_s < t1)
+        return 100.0 * float(np.max(self.err_m[window])) if np.any(window) else math.nan
+
+
+def _ack(gcs, timeout_s: float = 5.0) -> int:
+    """The next COMMAND_ACK of command 420 on the ground station; fails on timeout."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        m = gcs.recv_match(type="COMMAND_ACK", blocking=True, timeout=0.1)
+        if m is not None and m.command == 420:
+            return int(m.result)
+    pytest.fail(f"no COMMAND_ACK of 420 within {timeout_s} s")
+
+
+def run_scenario(
+    procs: Procs,
+    tmp_path: Path,
+    robot: RobotModel,
+    *,
+    duration_s: float,
+    schedule: list[tuple[float, int, int, int]],
+    extra: Callable[[int], Callable[[int, int, int], int]] | None = None,
+) -> Run:
+    """Fly the helix from t = 0 and inject ``schedule`` = [(t after connect [s], unit, type, inst)].
+
+    With ``extra`` (api port -> inject function) the commands go through that client
+    (MAVSDK) instead of the raw ground station; its return values are the results.
+    """
+    n = free_instance()
+    gcs_port, api_port = free_udp_ports(2, start=20000 + (n * 7) % 20000)
+    plant = procs.start(
+        "plant", "--instance", str(n), "--lockstep", "strict", "--duration", repr(duration_s),
+        "--seed", "0", "--timeout", "10", "--speed-factor", "1", "--health-period", "0.5",
+        "--record", str(tmp_path / "plant.npz"),
+    )  # fmt: skip
+    controller = procs.start(
+        "controller", "--instance", str(n), "--autostart", "--duration", repr(duration_s),
+        "--gcs-link", f"udpout:127.0.0.1:{gcs_port}", "--api-link", f"udpout:127.0.0.1:{api_port}",
+        "--log", str(tmp_path / "controller.npz"), "--joint-timeout", "10",
+    )  # fmt: skip
+    plant_lines, ctrl_lines = Lines(plant), Lines(controller)
+    gcs = mavutil.mavlink_connection(
+        f"udpin:127.0.0.1:{gcs_port}", source_system=255, source_component=190, dialect="common"
+    )
+    texts: list[str] = []
+    acks: list[int] = []
+    try:
+        inject = extra(api_port) if extra is not None else None
+        assert gcs.wait_heartbeat(timeout=20.0) is not None
+        plant_lines.wait_for(r"autopilot connected", timeout_s=30.0)
+        t0 = time.monotonic()
+        for at_s, unit, kind, instance in schedule:
+            time.sleep(max(0.0, t0 + at_s - time.monotonic()))
+            if inject is not None:
+                acks.append(inject(unit, kind, instance))
+            else:
+                gcs.mav.command_long_send(1, 1, 420, 0, unit, kind, instance, 0, 0, 0, 0)
+                acks.append(_ack(gcs))
+        deadline = time.monotonic() + duration_s + 15.0
+        while (plant.poll() is None or controller.poll() is None) and time.monotonic() < deadline:
+            m = gcs.recv_match(type="STATUSTEXT", blocking=True, timeout=0.1)
+            if m is not None:
+                texts.append(m.text)
+        plant_code, ctrl_code = plant.wait(5.0), controller.wait(5.0)
+        while (m := gcs.recv_match(type="STATUSTEXT", blocking=False)) is not None:
+            texts.append(m.text)
+    finally:
+        gcs.close()
+    ctrl_text = ctrl_lines.text()
+    run = Run(
+        plant_code=plant_code,
+        controller_code=ctrl_code,
+        plant_text=plant_lines.text(),
+        controller_text=ctrl_text,
+        acks=acks,
+        texts=texts,
+        inject_t_s=[float(t) for t in re.findall(r"forwarded at sim t=(\d+\.\d+) s", ctrl_text)],
+    )
+    log, health = merge_records(tmp_path / "plant.npz", tmp_path / "controller.npz", robot)
+    a = log.arrays()
+    run.t_s, run.err_m = a["t_s"], a["ee_pos_err_m"]
+    with np.load(tmp_path / "plant.npz") as f:
+        run.applied, run.plant_t_s = f["applied"], f["t_us"] * 1e-6
+    run.counters = {**health["controller"], **{f"plant_{k}": v for k, v in health["plant"].items()}}
+    return run
+
+
+# ------------------------------------------------------------------ scenarios
+
+
+def test_one_rotor_off_mid_helix_is_lost_control_and_the_run_stops(procs, tmp_path, robot):
+    # Given the adaptive law flying the helix
+    # When rotor 0 (the upper rotor of arm 0) is switched off at about 1 s
+    run = run_scenario(procs, tmp_path, robot, duration_s=3.0, schedule=[(T_FAIL_S, MOTOR, OFF, 1)])
+    # Then the plant accepted it through the controller, and said so to the client
+    assert run.acks == [mavlink.MAV_RESULT_ACCEPTED], run.controller_text
+    assert "unit 101 type 1 instance 1: ACCEPTED" in "".join(run.texts), run.texts  # 2 chunks
+    (t_fail,) = run.inject_t_s
+    # and rotor 0 produced no thrust from the frame the command preceded
+    after = run.plant_t_s >= t_fail + 0.005
+    assert np.all(run.applied[after, 0] == 0.0)
+    assert np.all(run.applied[(run.plant_t_s < t_fail) & (run.plant_t_s > 0.1), 0] > 0.0)
+    # and the error, under 1 cm before, passes 10 cm within 0.5 s: one rotor of eight
+    # lost is not survivable with this allocation (its coaxial partner saturates at f_max)
+    before, peak = run.peak_cm(0.1, t_fail), run.peak_cm(t_fail, t_fail + 0.5)
+    assert before < 1.0 and peak > 10.0, (before, peak)
+    f_max = float(np.max(run.applied[:, 0:8]))
+    assert np.mean(run.applied[after, 1] >= 0.99 * f_max) > 0.5  # rotor 1 mostly at f_max
+    # and nothing hangs: the plant stops (duration, physics divergence 6 or crash 7),
+    # the controller ends with it (0 or 5: plant gone)
+    assert run.plant_code in (0, 6, 7) and run.controller_code in (0, 5)
+    end = float(run.plant_t_s[-1])
+    FIGURES.append(
+        ("rotor 0 OFF", f"before {before:.2f} cm; peak {peak:.1f} cm within 0.5 s, "
+         f"{run.peak_cm(t_fail, 99):.1f} cm overall; injected t={t_fail:.2f} s, plant exit "
+         f"{run.plant_code} at t={end:.2f} s")
+    )  # fmt: skip
+
+
+def test_one_rotor_stuck_through_mavsdk_is_survived(procs, tmp_path, robot):
+    # Given MAVSDK's failure plugin on the API link
+    from mavsdk import ComponentType, Configuration, Mavsdk, log_subscribe
+    from mavsdk.plugins.failure import Failure, FailureError
+
+    log_subscribe(lambda *_: True)
+    cores = []
+
+    def client(api_port: int):
+        core = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
+        cores.append(core)
+        core.add_any_connection(f"udpin://127.0.0.1:{api_port}")
+        system = core.first_autopilot(20.0)
+        assert system is not None, "MAVSDK found no autopilot"
+        failure = Failure(system)
+
+        def inject(unit: int, kind: int, instance: int) -> int:
+            try:
+                failure.inject(unit, kind, instance)
+            except FailureError as exc:
+                return -int(exc.result)
+            return mavlink.MAV_RESULT_ACCEPTED
+
+        return inject
+
+    # When it sticks rotor 0 at about 1 s
+    try:
+        run = run_scenario(
+            procs, tmp_path, robot, duration_s=3.0, schedule=[(T_FAIL_S, MOTOR, STUCK, 1)],
+            extra=client,
+        )  # fmt: skip
+    finally:
+        for core in cores:  # explicitly: the C++ core must not go down in the collector
+            core.destroy()
+    # Then MAVSDK got SUCCESS (the plant's ACCEPTED, relayed)
+    assert run.acks == [mavlink.MAV_RESULT_ACCEPTED], run.controller_text
+    (t_fail,) = run.inject_t_s
+    # and rotor 0 held one thrust from then on, whatever was commanded
+    after = run.plant_t_s >= t_fail + 0.005
+    held = run.applied[after, 0]
+    assert np.all(held == held[0]) and held[0] > 0.0
+    # and the law kept the end-effector within 6 cm to the end (how far depends on the
+    # thrust it stuck at: the rotor commands swing 2-10 N frame to frame; 0.9-3.8 cm measured)
+    before, peak = run.peak_cm(0.1, t_fail), run.peak_cm(t_fail, 99.0)
+    assert run.plant_code == 0 and run.controller_code == 0, run.plant_text
+    assert peak < 6.0, (before, peak)
+    FIGURES.append(
+        ("rotor 0 STUCK", f"before {before:.2f} cm; after {peak:.2f} cm peak; stuck at "
+         f"{held[0]:.2f} N from t={t_fail:.2f} s")
+    )  # fmt: skip
+
+
+def test_pose_feed_off_for_half_a_second_is_flown_on_prediction(procs, tmp_path, robot):
+    # When the pose feed (unit 6) is off from about 1 s to 1.5 s
+    run = run_scenario(
+        procs, tmp_path, robot, duration_s=3.0,
+        schedule=[(T_FAIL_S, VIO, OFF, 0), (T_FAIL_S + 0.5, VIO, OK, 0)],
+    )  # fmt: skip
+    assert run.acks == [mavlink.MAV_RESULT_ACCEPTED] * 2, run.controller_text
+    t_off, t_ok = run.inject_t_s
+    assert run.plant_code == 0 and run.controller_code == 0, run.controller_text
+    # Then every control step of the outage saw an invalid pose (prediction only)
+    steps = round((t_ok - t_off) / 0.005)
+    assert abs(run.counters["invalid_pose"] - steps) <= 2, (run.counters, steps)
+    # and the estimate was re-anchored once when the feed came back
+    assert run.counters["reanchors"] == 1 and "estimate re-anchored" in run.controller_text
+    # and the error grows over the outage (1.6 cm measured), the return kicks it to 5-8 cm
+    # (a 2 cm step to the two-loop law, which rings at ~2 Hz) and it settles
+    before = run.peak_cm(0.1, t_off)
+    outage = run.peak_cm(t_off, t_ok)
+    during = run.peak_cm(t_off, t_ok + 1.0)
+    last = run.peak_cm(t_ok + 1.0, 99.0)
+    assert outage < 3.0 and during < 12.0 and last < 5.0, (before, outage, during, last)
+    FIGURES.append(
+        ("pose feed OFF", f"{t_ok - t_off:.2f} s outage: before {before:.2f} cm, outage "
+         f"{outage:.2f} cm, 1 s after OK {during:.2f} cm peak, later {last:.2f} cm; invalid samples "
+         f"{run.counters['invalid_pose']}")
+    )  # fmt: skip
+
+
+def test_arm_torque_stream_off_is_held_by_the_watchdog(procs, tmp_path, robot):
+    # When the arm torque stream (unit 102) is off from about 1 s to 2 s
+    run = run_scenario(
+        procs, tmp_path, robot, duration_s=3.5,
+        schedule=[(T_FAIL_S, SERVO, OFF, 0), (T_FAIL_S + 1.0, SERVO, OK, 0)],
+    )  # fmt: skip
+    assert run.acks == [mavlink.MAV_RESULT_ACCEPTED] * 2, run.controller_text
+    t_off, t_ok = run.inject_t_s
+    assert run.plant_code == 0 and run.controller_code == 0, run.plant_text
+    # Then the plant's watchdog went stale once and held the arm
+    assert run.counters["plant_stale_arm"] >= 1
+    assert "arm torque command stale" in run.plant_text
+    # and the error grows while the arm is held (the helix moves on), < 10 cm, then recovers
+    before = run.peak_cm(0.1, t_off)
+    during = run.peak_cm(t_off, t_ok + 0.1)
+    last = run.peak_cm(t_ok + 1.0, 99.0)
+    assert during < 10.0 and last < 4.0, (before, during, last)
+    FIGURES.append(
+        ("arm stream OFF", f"{t_ok - t_off:.2f} s: before {before:.2f} cm, during "
+         f"{during:.2f} cm peak, 1 s after OK {last:.2f} cm; stale episodes "
+         f"{run.counters['plant_stale_arm']}")
+    )  # fmt: skip
+
+
+# ------------------------------------------------------- the forwarder alone
+
+
+@dataclass
+class _Wire:
+    sent: list = field(default_factory=list)
+    answers: list = field(default_factory=list)
+    notes: list = field(default_factory=list)
+
+    def forwarder(self, *, enabled: bool = True) -> FailureForwarder:
+        return FailureForwarder(
+            enabled=enabled,
+            send=self.sent.append,
+            answer=lambda req, result: self.answers.append((req, result)),
+            notify=lambda text, _sev: self.notes.append(text),
+            say=lambda _text: None,
+        )
+
+
+def _req(p1: float = 101.0, p2: float = 1.0, p3: float = 1.0, link: int = 0):
+    from bridge.vehicle import CommandRequest
+    from bridge.vehicle_state import Peer
+
+    return CommandRequest(420, (p1, p2, p3, 9.0, 9.0, 9.0, 9.0), Peer(link, 255, 190))
+
+
+def _plant_ack(result: int) -> mavlink.MAVLink_command_ack_message:
+    from bridge.hil import HilDecoder, HilEncoder
+
+    data = HilEncoder(component_id=200).pack(
+        mavlink.MAVLink_command_ack_message(420, result, 0, 0, 1, 1)
+    )
+    (msg,) = HilDecoder().feed(data)
+    return msg
+
+
+def test_forwarded_command_copies_params_1_to_3_and_zeroes_the_rest() -> None:
+    wire = _Wire()
+    fwd = wire.forwarder()
+    fwd.request(_req(101.0, 2.0, 3.0), now_s=0.0, t_sim_s=1.0)
+    (cmd,) = wire.sent
+    assert (cmd.target_system, cmd.target_component, cmd.command) == (1, 200, 420)
+    assert (cmd.param1, cmd.param2, cmd.param3) == (101.0, 2.0, 3.0)
+    assert (cmd.param4, cmd.param5, cmd.param6, cmd.param7, cmd.confirmation) == (0, 0, 0, 0, 0)
+    assert plant_command((6.0, 1.0, 0.0)).param1 == 6.0
+    # and the plant's answer goes to the requester, with a STATUSTEXT
+    assert fwd.on_ack(_plant_ack(mavlink.MAV_RESULT_UNSUPPORTED))
+    assert wire.answers == [(_req(101.0, 2.0, 3.0), mavlink.MAV_RESULT_UNSUPPORTED)]
+    assert wire.notes == ["failure injection unit 101 type 2 instance 3: UNSUPPORTED"]
+
+
+def test_disabled_injection_is_denied_with_a_reason_and_never_forwarded() -> None:
+    wire = _Wire()
+    wire.forwarder(enabled=False).request(_req(), now_s=0.0, t_sim_s=0.0)
+    assert wire.sent == [] and wire.answers == [(_req(), mavlink.MAV_RESULT_DENIED)]
+    assert "disabled" in wire.notes[0]
+
+
+def test_no_ack_within_the_timeout_is_failed_and_the_late_ack_is_not_misrouted() -> None:
+    wire = _Wire()
+    fwd = wire.forwarder()
+    fwd.request(_req(p3=1.0), now_s=10.0, t_sim_s=0.0)
+    fwd.poll(10.0 + ACK_TIMEOUT_S - 0.01)
+    assert wire.answers == []  # not yet
+    fwd.poll(10.0 + ACK_TIMEOUT_S)
+    assert wire.answers == [(_req(p3=1.0), mavlink.MAV_RESULT_FAILED)]
+    assert fwd.counters.failure_timeouts == 1 and fwd.waiting == 0
+    # a second request; the first one's late ACK arrives first and is only consumed
+    fwd.request(_req(p3=2.0), now_s=12.0, t_sim_s=0.0)
+    assert fwd.on_ack(_plant_ack(mavlink.MAV_RESULT_ACCEPTED))
+    assert len(wire.answers) == 1
+    assert fwd.on_ack(_plant_ack(mavlink.MAV_RESULT_DENIED))
+    assert wire.answers[-1] == (_req(p3=2.0), mavlink.MAV_RESULT_DENIED)
+    # an ACK nobody waits for, or from someone else, is not ours
+    assert not fwd.on_ack(_plant_ack(mavlink.MAV_RESULT_ACCEPTED))
+
+
+def test_a_retry_in_flight_is_not_forwarded_twice() -> None:
+    wire = _Wire()
+    fwd = wire.forwarder()
+    fwd.request(_req(), now_s=0.0, t_sim_s=0.0)
+    fwd.request(_req(), now_s=0.5, t_sim_s=0.0)  # MAVSDK resends after 0.5 s
+    fwd.request(_req(link=1), now_s=0.5, t_sim_s=0.0)  # another client: its own
+    assert len(wire.sent) == 2 and fwd.waiting == 2
