@@ -31,6 +31,7 @@ from __future__ import annotations
 import collections
 import enum
 import json
+import random
 import socket
 import threading
 import time
@@ -328,10 +329,21 @@ def open_session(
 
 
 def free_local_port(host: str = DEFAULT_HOST) -> int:
-    """A TCP port on ``host`` that was free a moment ago (for tests and benchmarks)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind((host, 0))
-        return s.getsockname()[1]
+    """A TCP port on ``host`` that was free a moment ago (for tests and benchmarks).
+
+    Drawn below the kernel's ephemeral range (Linux: 32768-60999), so that an
+    outgoing connection made between this check and the bind cannot take it.
+    """
+    rng = random.Random()
+    for _ in range(200):
+        port = rng.randrange(20000, 32000)
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            try:
+                s.bind((host, port))
+            except OSError:
+                continue
+            return port
+    raise OSError("no free TCP port in 20000-31999")
 
 
 def wait_for_peers(session: zenoh.Session, *, count: int = 1, timeout_s: float = 5.0) -> bool:

@@ -77,7 +77,7 @@ def _readable(path: Path) -> int | None:
 def test_a_sigkilled_process_stops_the_run_cleanly(procs, tmp_path, victim, kind, delay_s):
     # Given an `amsitl sitl` run
     n = free_instance()
-    (gcs_port,) = free_udp_ports(1, start=random.randrange(20000, 40000))
+    (gcs_port,) = free_udp_ports(1, start=random.randrange(20000, 32000))
     args = ["sitl", "--instance", str(n), "--gcs-port", str(gcs_port), "--out", str(tmp_path)]
     args += ["--no-rerun"]
     if kind is None:

@@ -312,7 +312,7 @@ def test_the_start_gate_holds_frame_0_until_armed_and_told_to_fly(run) -> None:
 
     from tests.support.vehicle_rig import free_udp_ports, gcs_recv
 
-    (port,) = free_udp_ports(1, start=random.randrange(20000, 40000))
+    (port,) = free_udp_ports(1, start=random.randrange(20000, 32000))
     gcs = mavutil.mavlink_connection(
         f"udpin:127.0.0.1:{port}", source_system=255, source_component=190, dialect="common"
     )

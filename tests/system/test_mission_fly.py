@@ -93,7 +93,7 @@ print(json.dumps({"truth": m, "estimate": figures_text(Loop.acc.figures())}))
 def _random_port() -> int:
     # Another run of this suite may be on the machine: a random range keeps the two apart
     # (a port is only seen as taken once its receiver binds it, some bind late).
-    return random.randrange(20000, 40000)
+    return random.randrange(20000, 32000)
 
 
 def same_items(a, b) -> bool:

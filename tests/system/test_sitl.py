@@ -186,7 +186,7 @@ def test_sitl_equals_the_in_process_run_and_repeats_itself(tmp_path) -> None:
 def test_sitl_flies_a_short_helix_end_to_end_and_prints_its_figures(procs, tmp_path) -> None:
     # Given the whole chain with a short helix (half a turn in 10 s, 2 s of hover)
     n = free_instance()
-    (gcs_port,) = free_udp_ports(1, start=random.randrange(20000, 40000))
+    (gcs_port,) = free_udp_ports(1, start=random.randrange(20000, 32000))
     t0 = time.monotonic()
     launcher = procs.start(
         "sitl", "--instance", str(n), "--gcs-port", str(gcs_port), "--out", str(tmp_path),

@@ -7,7 +7,6 @@ import io
 import json
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import textwrap
@@ -354,9 +353,9 @@ def test_recorder_arguments_are_checked() -> None:
 
 # ----------------------------------------------------------------------- web viewer
 def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    from bridge.zenoh_link import free_local_port  # below the ephemeral range
+
+    return free_local_port()
 
 
 def _colourful_fraction(png: bytes) -> float:
