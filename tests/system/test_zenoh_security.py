@@ -330,7 +330,8 @@ def test_an_observer_cannot_publish_to_the_plant(zdir: Path, endpoint: str, acl:
         _put_forged(pubs)
         if acl:
             _assert_nothing_forged_arrives(arm)
-            assert watch.seen(CONTROL_T_US), "the observer role may read joint_state"
+            # (the plant's control message may reach this third session a moment later)
+            assert _poll(lambda: watch.seen(CONTROL_T_US)), "the observer role may read joint_state"
             assert arm.plant.latest().t_us == CONTROL_T_US  # the inbox never saw the forgery
         else:
             assert _poll(lambda: arm.plant_tap.seen(INTRUDER_T_US), WINDOW_S)
@@ -450,7 +451,7 @@ def test_through_the_tls_router_only_each_role_publishes_its_key(
         _put_forged(pubs)
         if acl:
             _assert_nothing_forged_arrives(arm)
-            assert all(tap.seen(CONTROL_T_US) for tap in seen_by_observer)
+            assert _poll(lambda: all(tap.seen(CONTROL_T_US) for tap in seen_by_observer))
         else:
             assert _poll(lambda: arm.plant_tap.seen(INTRUDER_T_US), WINDOW_S)
             assert _poll(lambda: arm.controller_tap.seen(INTRUDER_T_US), WINDOW_S)
