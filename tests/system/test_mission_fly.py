@@ -61,7 +61,7 @@ from tests.system.test_sitl import Lines
 REPO = Path(__file__).resolve().parents[2]
 TIMEOUT_S = 10.0
 MISSION_S = 60.0  # the paper's helix: 55 s of motion, 5 s of hover
-MAVPROXY = Path(sys.executable).with_name("mavproxy.py")
+MAVPROXY = Path(sys.executable).with_name("mavproxy.py")  # a test dependency (pyproject)
 REFERENCE = """
 import json
 import numpy as np
@@ -296,7 +296,6 @@ def test_the_paper_helix_uploads_and_downloads_identical(rig) -> None:
     rig.controller_lines.wait_for("mission accepted: helix, 5 items, 60.0 s")
 
 
-@pytest.mark.skipif(not MAVPROXY.exists(), reason="mavproxy is not installed (test extras)")
 def test_mavproxy_sees_the_vehicle_sets_a_live_parameter_and_lists_the_mission(rig) -> None:
     # Given MAVProxy, a real ground station, headless with its commands on stdin
     script = [

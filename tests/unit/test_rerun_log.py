@@ -368,7 +368,8 @@ def _colourful_fraction(png: bytes) -> float:
 
 def _screenshot_when_drawn(url: str, *, profile: Path, timeout_s: float) -> tuple[bytes, float]:
     """Open ``url`` in headless Chromium and poll screenshots (CDP) until it is drawn."""
-    websockets = pytest.importorskip("websockets.sync.client")
+    from websockets.sync import client as websockets  # a test dependency (pyproject)
+
     port = _free_port()
     browser = subprocess.Popen(
         ["chromium", "--headless=new", "--no-sandbox", f"--remote-debugging-port={port}",
