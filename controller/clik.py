@@ -38,7 +38,7 @@ class ClikGains:
     # v_e, dJ dzeta and the null-space terms on dzeta_r (see `Clik.acceleration`).
     rates_from_reference: bool = False
     # > 0: the arm's references absorb the end-effector motion of the measured roll/pitch
-    # (`tilt_compensation`), with this damping of the least-squares inverse of J_q; 0: off.
+    # (dq = -P J_sigma dsigma, P = `arm_inverse`), with this damping of P; 0: off.
     tilt_compensation_damping: float = 0.0
     # With tilt compensation on: the arm also absorbs the vehicle's position and yaw
     # tracking error (dq = P J_[p,psi] e_v), as a fast micro-manipulator on the vehicle.
@@ -173,14 +173,6 @@ def arm_inverse(J: np.ndarray, damping: float) -> np.ndarray:
     """
     J_q = J[:, 6:12]
     return J_q.T @ np.linalg.inv(J_q @ J_q.T + damping * damping * np.eye(6))
-
-
-def tilt_compensation(J: np.ndarray, damping: float) -> np.ndarray:
-    """A = -P J_sigma (6, 2): dq = A dsigma cancels the end-effector motion of a roll/pitch change.
-
-    Minimises |J_q dq + J_sigma dsigma|^2 + damping^2 |dq|^2 (`arm_inverse`).
-    """
-    return -arm_inverse(J, damping) @ J[:, SIGMA_IDX]
 
 
 def wrap_angle(a: float) -> float:

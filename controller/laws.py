@@ -28,7 +28,7 @@ from controller.adaptive import AdaptiveTerm, RbfRegressor, grid_centres
 from controller.allocation import Allocation
 from controller.clik import Clik, arm_inverse, wrap_angle
 from controller.config import ControllerConfig
-from controller.coordinates import ZETA_IDX, euler_rate_matrix, rotation_from_ypr
+from controller.coordinates import SIGMA_IDX, ZETA_IDX, euler_rate_matrix, rotation_from_ypr
 from controller.filters import CommandFilter, FirstOrderDifferentiator, TaylorDifferentiator
 from controller.model import RobotModel
 
@@ -185,7 +185,7 @@ class _HierarchicalLaw:
             # references, and the CLIK's own state stays that of a level vehicle.
             J = terms.J
             P = arm_inverse(J, damping)
-            A = -P @ J[:, 4:6]
+            A = -P @ J[:, SIGMA_IDX]  # dq = A dsigma cancels the tilt's end-effector motion
             zeta_r, zeta_r_dot = zeta_r.copy(), zeta_r_dot.copy()
             zeta_r[4:10] += A @ xi[4:6]
             zeta_r_dot[4:10] += A @ xi_dot[4:6]

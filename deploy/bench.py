@@ -66,8 +66,9 @@ def bench_controller(*, steps: int = 2000) -> list[tuple[str, np.ndarray]]:
     """
     from controller.config import ControllerConfig
     from controller.laws import make_law
+    from controller.loop import make_trajectory
     from controller.model import RobotModel
-    from deploy.scenario import LAWS, make_trajectory
+    from deploy.scenario import LAWS
     from plant.description import RobotDescription
 
     robot = RobotModel(RobotDescription.load())

@@ -44,10 +44,8 @@ def _run_one(args: tuple[str, Scenario]) -> tuple[str, dict, dict]:
     log = run_in_process(law, scenario)
     wall = time.perf_counter() - t0
     m = metrics(log)
-    arrays = log.arrays()
-    m["ee_pos_err_max_m"] = float(arrays["ee_pos_err_m"].max())
     m["wall_time_s"] = wall
-    return law, m, arrays
+    return law, m, log.arrays()
 
 
 def run_laws(scenario: Scenario, laws=LAWS, *, jobs: int = 1) -> tuple[dict, dict]:

@@ -21,7 +21,6 @@ from controller.clik import orientation_error
 from controller.config import ControllerConfig
 from controller.loop import ControlLoop
 from controller.model import RobotModel
-from mission.trajectory import HelixTrajectory
 from plant.description import RobotDescription
 from plant.disturbances import DisturbanceConfig
 from plant.physics import MeasurementNoise, Plant, PoseFeedNoise
@@ -122,11 +121,6 @@ class RunLog:
     def arrays(self) -> dict[str, np.ndarray]:
         """The log as numpy arrays."""
         return {k: np.asarray(v) for k, v in self.__dict__.items()}
-
-
-def make_trajectory(robot: RobotModel, xi0: np.ndarray) -> HelixTrajectory:
-    """The paper's helix starting at the end-effector pose of xi0."""
-    return controller.loop.make_trajectory(robot, xi0)
 
 
 class PoseWire:
@@ -257,4 +251,5 @@ def metrics(log: RunLog, *, t_w_s: float = 20.0) -> dict:
         "saturated_steps": int(np.sum(a["saturated"])),
         "guard_steps": int(np.sum(a["status"] != 0)),
         "control_steps": len(a["t_s"]),
+        "ee_pos_err_max_m": float(np.max(a["ee_pos_err_m"])),
     }

@@ -596,7 +596,6 @@ class Launcher:
             t_end_s=cfg.mission_window_s,
         )
         m = metrics(log)
-        m["ee_pos_err_max_m"] = float(np.max(log.ee_pos_err_m))  # as `amsitl reproduce` adds
         results = {
             cfg.law: m,  # the layout of `amsitl reproduce`'s results.json, one law
             "scenario": {"seed": cfg.seed, "duration_s": cfg.mission_window_s},

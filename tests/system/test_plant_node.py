@@ -440,9 +440,8 @@ def test_strict_records_the_truth_in_px4s_frame_order(start_plant, peers, hover,
 
 def test_plant_saves_its_share_of_the_run_to_rerun(start_plant, peers, hover, tmp_path):
     # Given a strict plant saving its Rerun share, 0.5 s long (100 frames simulated)
-    from rerun.chunk import RrdReader
-
     from bridge import rerun_scene as scene
+    from tests.support.rerun_rows import rows_per_entity
 
     rrd = tmp_path / "run.rrd"
     plant = start_plant(
@@ -457,10 +456,7 @@ def test_plant_saves_its_share_of_the_run_to_rerun(start_plant, peers, hover, tm
     assert plant.proc.wait(timeout=10.0) == 0
     # Then its file (named for the process) holds one sample per frame of each plant series
     (path,) = tmp_path.glob("run.plant*.rrd")
-    rows: dict[str, int] = {}
-    for chunk in RrdReader(path).stream():
-        if not chunk.is_static:
-            rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
+    rows = rows_per_entity(path)
     for key in ("rotor_forces_n", "joint_torques_nm", "disturbance_n"):
         entity, _ = scene.SCALAR_SERIES[key]
         assert rows[f"/{entity}"] == 100, (key, rows)

@@ -124,11 +124,10 @@ def test_checks_pass_on_the_papers_figures_and_fail_on_each_violation():
 
 
 def test_live_rerun_logging_changes_nothing_and_logs_every_step(tmp_path):
-    from rerun.chunk import RrdReader
-
     from bridge import rerun_scene as scene
     from bridge.rerun_log import RunRecorder
     from plant.description import RobotDescription
+    from tests.support.rerun_rows import rows_per_entity
 
     scenario = Scenario(seed=1, duration_s=1.0)
     plain = run_in_process("adaptive", scenario).arrays()
@@ -137,9 +136,6 @@ def test_live_rerun_logging_changes_nothing_and_logs_every_step(tmp_path):
         logged = run_in_process("adaptive", scenario, recorder=rec).arrays()
     for key, value in plain.items():
         np.testing.assert_array_equal(value, logged[key], err_msg=key)
-    rows: dict[str, int] = {}
-    for chunk in RrdReader(path).stream():
-        if not chunk.is_static:
-            rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
+    rows = rows_per_entity(path)
     for key in ("ee_pos_err_m", "rotor_forces_n", "delta_hat_norm"):
         assert rows[f"/{scene.SCALAR_SERIES[key][0]}"] == len(plain["t_s"]) == 200, key

@@ -220,20 +220,12 @@ def test_sitl_flies_a_short_helix_end_to_end_and_prints_its_figures(procs, tmp_p
     # and the children are gone, and the Rerun recordings were written
     assert not any(_alive(pid) for pid in procs.pids)
     # with one sample per simulated frame in each process's share (Rerun's own reader)
-    from rerun.chunk import RrdReader
-
     from bridge import rerun_scene as scene
-
-    def rows(path) -> dict[str, int]:
-        counts: dict[str, int] = {}
-        for chunk in RrdReader(path).stream():
-            if not chunk.is_static:
-                counts[chunk.entity_path] = counts.get(chunk.entity_path, 0) + chunk.num_rows
-        return counts
+    from tests.support.rerun_rows import rows_per_entity
 
     plant_rows, controller_rows = (
-        rows(tmp_path / "run.plant.rrd"),
-        rows(tmp_path / "run.controller.rrd"),
+        rows_per_entity(tmp_path / "run.plant.rrd"),
+        rows_per_entity(tmp_path / "run.controller.rrd"),
     )
     simulated = round(results["health"]["plant"]["sim_time_s"] / 0.005)  # frames simulated
     assert plant_rows[f"/{scene.SCALAR_SERIES['rotor_forces_n'][0]}"] == simulated

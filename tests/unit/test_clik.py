@@ -184,7 +184,10 @@ def test_rates_from_reference_ignores_the_measured_zeta_rates(robot, desc):
 
 def test_tilt_compensation_cancels_the_end_effector_motion_of_a_tilt(robot):
     """J_q A = -J_sigma where J_q is invertible; first-order check on the kinematics too."""
-    from controller.clik import tilt_compensation
+    from controller.clik import arm_inverse
+
+    def tilt_compensation(J, damping):  # the law's A = -P J_sigma
+        return -arm_inverse(J, damping) @ J[:, co.SIGMA_IDX]
 
     rng = np.random.default_rng(2)
     while True:  # a configuration clear of the arm's singularities
@@ -205,8 +208,6 @@ def test_tilt_compensation_cancels_the_end_effector_motion_of_a_tilt(robot):
     assert np.linalg.norm(orientation_error(R1, R0)) < 1e-5
     # The same inverse moves the end-effector by what the vehicle's lag displaced it:
     # J_q P J_v e_v = J_v e_v (vehicle_error_compensation).
-    from controller.clik import arm_inverse
-
     e_v = np.array([0.01, -0.02, 0.005, 0.01])
     P = arm_inverse(J, 1e-7)
     np.testing.assert_allclose(J[:, 6:12] @ P @ J[:, 0:4] @ e_v, J[:, 0:4] @ e_v, atol=1e-9)

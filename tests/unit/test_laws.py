@@ -18,7 +18,7 @@ from controller.laws import (
     make_law,
     thrust_and_attitude_reference,
 )
-from deploy.scenario import make_trajectory
+from controller.loop import make_trajectory
 from plant.disturbances import DisturbanceConfig
 from plant.physics import Plant
 

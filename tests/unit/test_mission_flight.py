@@ -96,7 +96,10 @@ def test_the_waypoint_file_reads_as_documented(tmp_path) -> None:
         ("t,x\n1,2\n", "header must be"),
         ("t_s,x_m,y_m,z_m,yaw_deg,pitch_deg,roll_deg\n0,1,2\n", "3 values, expected 7"),
         ("t_s,x_m,y_m,z_m,yaw_deg,pitch_deg,roll_deg\n0,1,2,x,0,0,0\n", "not 7 numbers"),
-        ("t_s,x_m,y_m,z_m,yaw_deg,pitch_deg,roll_deg\n1,0,0,1,0,0,0\n1,0,0,1,0,0,0\n", "increasing"),
+        (
+            "t_s,x_m,y_m,z_m,yaw_deg,pitch_deg,roll_deg\n1,0,0,1,0,0,0\n1,0,0,1,0,0,0\n",
+            "increasing",
+        ),
     ):
         path.write_text(text)
         with pytest.raises(MissionFileError, match=why):

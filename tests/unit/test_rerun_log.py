@@ -28,21 +28,13 @@ from bridge.rerun_sink import (
     web_viewer_address,
 )
 from controller.coordinates import quat_wxyz_from_rotation, rotation_from_ypr
+from tests.support.rerun_rows import rows_per_entity
 
 N_STEPS = 400
 DT_S = 0.005
 
 
 # ----------------------------------------------------------------------- helpers
-def rows_per_entity(path: Path) -> dict[str, int]:
-    """Temporal rows per entity path of a .rrd file, read with Rerun's own reader."""
-    counts: dict[str, int] = {}
-    for chunk in RrdReader(path).stream():
-        if not chunk.is_static:
-            counts[chunk.entity_path] = counts.get(chunk.entity_path, 0) + chunk.num_rows
-    return counts
-
-
 def synthetic_step(k: int, xi0: np.ndarray) -> dict:
     """A plausible control step at t = k * DT_S: a slow drift plus every series."""
     t = k * DT_S
