@@ -161,7 +161,7 @@ class PlantNodeConfig:
         subscription before frame 0 (a joint state put before it is lost).
     health_period_s : wall time between health lines.
     record_path : write the truth of every simulated frame and the health
-        counters to this ``.npz`` at exit (`TruthRecord`); None = no record.
+        counters to this ``.npz`` every second and at exit (`TruthRecord`); None = no record.
     zenoh_config, zenoh_credentials : Zenoh config file (access control, TLS:
         deploy/zenoh/) and credentials file, passed to `bridge.zenoh_link.ArmLink.open`.
     rerun : Rerun sink spec (`bridge.rerun_sink.parse_sink`) for the plant's share of
@@ -722,11 +722,11 @@ class PlantNode:
             tau = self._tau
         plant = self.plant
         plant.set_controls(forces, tau)
-        logging = self.record is not None or self.recorder is not None
-        if logging:
+        observed = self.record is not None or self.recorder is not None
+        if observed:
             xi, applied = plant.xi(), plant.applied_controls()
         plant.step(self.substeps)
-        if logging:
+        if observed:
             disturbance = plant.disturbance_W[0:3].copy()
             if self.record is not None:
                 self.record.add(t_us, xi, applied, disturbance)
