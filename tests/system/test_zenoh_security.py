@@ -330,8 +330,14 @@ def test_an_observer_cannot_publish_to_the_plant(zdir: Path, endpoint: str, acl:
         _put_forged(pubs)
         if acl:
             _assert_nothing_forged_arrives(arm)
-            # (the plant's control message may reach this third session a moment later)
-            assert _poll(lambda: watch.seen(CONTROL_T_US)), "the observer role may read joint_state"
+
+            # The plant may publish before it learns of the observer's subscriber
+            # (declarations travel on their own): resend until one is seen.
+            def resent_and_seen() -> bool:
+                arm.plant.send(_joints(CONTROL_T_US))
+                return _poll(lambda: watch.seen(CONTROL_T_US), 0.1)
+
+            assert _poll(resent_and_seen), "the observer role may read joint_state"
             assert arm.plant.latest().t_us == CONTROL_T_US  # the inbox never saw the forgery
         else:
             assert _poll(lambda: arm.plant_tap.seen(INTRUDER_T_US), WINDOW_S)
