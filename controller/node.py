@@ -117,7 +117,11 @@ class ControllerNodeConfig:
     autostart : arm at start (until the mission link exists).
     duration_s : stop cleanly at the first frame at or after this sim time; None = never.
     connect_timeout_s : wall time to reach the plant (TCP and Zenoh) [s].
-    frame_timeout_s : wall time without any byte from the plant before giving up [s].
+    frame_timeout_s : wall time without any byte from the plant, once its first
+        frame came, before giving up [s]; the plant's lockstep timeout (a
+        strict-lockstep plant answered within it has no reason to be silent), so
+        a stalled plant is reported within the same bound as a stalled
+        controller. Until the first frame, ``connect_timeout_s`` applies.
     joint_state_timeout_s : wall time to wait for a frame's joint state [s].
     float32_motor_commands : model the float32 wire in the loop (always true on a real link).
     log_path : write the per-step log and counters (.npz) here, at exit and every
@@ -150,7 +154,7 @@ class ControllerNodeConfig:
     autostart: bool = False
     duration_s: float | None = None
     connect_timeout_s: float = 30.0
-    frame_timeout_s: float = 10.0
+    frame_timeout_s: float = 1.0
     joint_state_timeout_s: float = 1.0
     float32_motor_commands: bool = True
     log_path: str | None = None
@@ -559,6 +563,7 @@ class ControllerNode:
     def _serve(self) -> int:
         sock, cfg = self._sock, self.config
         last_rx = time.monotonic()
+        silence_limit_s = cfg.connect_timeout_s  # the plant may still be opening its sinks
         while not self._stop:
             readable, _, _ = select.select([sock], [], [], _WAIT_SLICE_S)
             if self.failures is not None:
@@ -567,8 +572,8 @@ class ControllerNode:
                 self._wait_at_gate()
                 last_rx = time.monotonic()  # the plant waits for us, silently
             if not readable:
-                if time.monotonic() - last_rx > cfg.frame_timeout_s:
-                    return self._plant_gone(f"no data from the plant for {cfg.frame_timeout_s} s")
+                if time.monotonic() - last_rx > silence_limit_s:
+                    return self._plant_gone(f"no data from the plant for {silence_limit_s} s")
                 continue
             try:
                 data = sock.recv(65536)
@@ -579,6 +584,7 @@ class ControllerNode:
                     break
                 return self._plant_gone("the plant closed the connection")
             last_rx = time.monotonic()
+            silence_limit_s = cfg.frame_timeout_s
             for msg in self._decoder.feed(data):
                 kind = msg.get_type()
                 if kind == "ODOMETRY":

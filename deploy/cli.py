@@ -263,7 +263,10 @@ def _add_controller_parser(sub) -> None:
     p.add_argument("--zenoh-config", default=None, help="Zenoh JSON5 configuration file")
     p.add_argument("--zenoh-credentials", default=None, help="Zenoh user/password file")
     p.add_argument(
-        "--frame-timeout", type=float, default=10.0, help="plant silent this long = gone [s]"
+        "--frame-timeout",
+        type=float,
+        default=1.0,
+        help="plant silent this long after its first frame = gone (its lockstep timeout) [s]",
     )
     p.add_argument(
         "--joint-timeout", type=float, default=1.0, help="wait for a frame's joint state [s]"

@@ -26,6 +26,10 @@ figures and the wall time from launch to completion). A child exits non-zero,
 one ends while another does not follow within a grace period, or nothing
 connects in time: a message naming the process and its exit code, everything
 stopped, exit code 1. SIGINT / SIGTERM: everything stopped, exit 128 + signal.
+After a failure or a signal, ``results.json`` is still written from the records
+(each checkpointed every second as the run goes) over the part that was flown,
+with ``run.complete`` false and ``run.error`` saying why; a successful run's
+``run.complete`` is true.
 
 Stopping is SIGTERM to the child's process group, then SIGKILL after a grace
 period, always in a ``finally``. Children also get PR_SET_PDEATHSIG (Linux),
@@ -226,7 +230,10 @@ class SitlConfig:
         if self.mission is None:
             cmd += ["--autostart"]
         cmd += ["--connect-timeout", repr(self.connect_timeout_s)]
-        cmd += ["--joint-timeout", repr(self.lockstep_timeout_s)]  # the plant's stall bound
+        # the plant's stall bound, for its joint states and its frames
+        cmd += ["--joint-timeout", repr(self.lockstep_timeout_s)]
+        frame_period_s = 0.005 / (self.speed_factor or math.inf)  # paced: frames this far apart
+        cmd += ["--frame-timeout", repr(max(self.lockstep_timeout_s, 2.0 * frame_period_s))]
         cmd += ["--log", str(self.out_dir / CONTROLLER_LOG)]
         cmd += ["--api-link", f"udpout:127.0.0.1:{self.api_udp_port}"]
         if self.gcs_port is not None:
@@ -441,6 +448,7 @@ class SitlOutcome:
     mission_wall_s: float = float("nan")  # launch to the client's "mission complete"
     pids: list[int] = field(default_factory=list)
     client_lines: list[tuple[float, str]] = field(default_factory=list)
+    error: str | None = None  # why the run failed, as the launcher said it
 
 
 class Launcher:
@@ -523,8 +531,7 @@ class Launcher:
         done = [t for t, line in outcome.client_lines if line.startswith("mission complete")]
         if done:
             outcome.mission_wall_s = done[0] - t0
-        if outcome.code == EXIT_OK:
-            self._results(outcome)
+        self._results(outcome)
         return outcome
 
     def _open_viewer(self) -> None:
@@ -547,6 +554,7 @@ class Launcher:
         while True:
             if self._signal is not None:
                 name = signal.Signals(self._signal).name
+                outcome.error = f"stopped by {name}"
                 self._say(f"{name}: stopping the plant and the controller")
                 return 128 + self._signal
             if connected.is_set() and not announced:
@@ -554,7 +562,8 @@ class Launcher:
                 outcome.connect_wall_s = time.monotonic() - t0
                 self._say(f"plant and controller connected after {outcome.connect_wall_s:.2f} s")
             elif not announced and time.monotonic() - t0 > cfg.connect_timeout_s + 5.0:
-                self._say(f"error: no connection within {cfg.connect_timeout_s} s")
+                outcome.error = f"no connection within {cfg.connect_timeout_s} s"
+                self._say(f"error: {outcome.error}")
                 return EXIT_CHILD_FAILED
             codes = {c.name: c.proc.poll() for c in self.children}
             for c in self.children:
@@ -562,10 +571,11 @@ class Launcher:
                 if code is not None and code != 0:
                     how = f" (killed by {signal.Signals(-code).name})" if code < 0 else ""
                     last = c.lines[-1] if c.lines else "none"
-                    self._say(
-                        f"error: the {c.name} (pid {c.pid}) exited with code {code}{how}; "
+                    outcome.error = (
+                        f"the {c.name} (pid {c.pid}) exited with code {code}{how}; "
                         f"its last message: {last}"
                     )
+                    self._say(f"error: {outcome.error}")
                     return EXIT_CHILD_FAILED
             if all(code == 0 for code in codes.values()):
                 return EXIT_OK
@@ -575,29 +585,49 @@ class Launcher:
                 late = [c for c in self.children if codes[c.name] is None]
                 ended = [c.name for c in self.children if codes[c.name] == 0]
                 for c in late:
-                    self._say(
-                        f"error: the {c.name} (pid {c.pid}) did not stop after the "
+                    outcome.error = (
+                        f"the {c.name} (pid {c.pid}) did not stop after the "
                         f"{' and the '.join(ended)}"
                     )
+                    self._say(f"error: {outcome.error}")
                 return EXIT_CHILD_FAILED
             time.sleep(_POLL_S)
 
     def _results(self, outcome: SitlOutcome) -> None:
+        """Write results.json from the records; after a failure, over what was flown."""
         from controller.model import RobotModel
         from deploy.scenario import metrics
         from mission.flight import parse_figures
         from plant.description import RobotDescription
 
         cfg = self.config
-        log, health = merge_records(
-            cfg.out_dir / PLANT_RECORD,
-            cfg.out_dir / CONTROLLER_LOG,
-            RobotModel(RobotDescription.load()),
-            t_end_s=cfg.mission_window_s,
-        )
+        complete = outcome.code == EXIT_OK
+        try:
+            log, health = merge_records(
+                cfg.out_dir / PLANT_RECORD,
+                cfg.out_dir / CONTROLLER_LOG,
+                RobotModel(RobotDescription.load()),
+                t_end_s=cfg.mission_window_s,
+            )
+        except (OSError, ValueError, KeyError) as exc:
+            if complete:
+                raise
+            self._say(f"no results.json: the records cannot be merged ({exc})")
+            return
+        if not log.t_s:
+            if complete:
+                raise ValueError("the records of a complete run share no control step")
+            self._say("no results.json: nothing was flown")
+            return
         m = metrics(log)
         results = {
             cfg.law: m,  # the layout of `amsitl reproduce`'s results.json, one law
+            "run": {
+                "complete": complete,
+                "exit_code": outcome.code,
+                "error": outcome.error,
+                "flown_s": log.t_s[-1],
+            },
             "scenario": {"seed": cfg.seed, "duration_s": cfg.mission_window_s},
             "health": health,
             "sitl": {
@@ -618,6 +648,12 @@ class Launcher:
                 "wall_s_to_completion": outcome.mission_wall_s,
             }
         (cfg.out_dir / "results.json").write_text(json.dumps(results, indent=2) + "\n")
+        if not complete:
+            self._say(
+                f"wrote {cfg.out_dir / 'results.json'} over the {log.t_s[-1]:.2f} s flown "
+                "before the failure (run.complete false)"
+            )
+            return
         outcome.results, outcome.log = results, log
         p = health["plant"]
         self._say(

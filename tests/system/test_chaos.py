@@ -10,17 +10,17 @@ Four cases, the victim and the moment drawn from ``random.Random(SEED)``:
 
 Each time: the launcher notices, names the dead child and its signal, exits 1
 within a few seconds; every PID of the run (launcher and children) is gone;
-and what was written so far is readable: the controller's log is checkpointed
-as the run goes (`controller.node`, ``checkpoint_s``), so it exists even when
-the controller is the victim; the survivors write theirs on the launcher's
-SIGTERM. The plant's truth record is written only at exit (`plant.node`), so a
-SIGKILLed plant loses it: the test records that as lost (and accepts a
-readable record, should the plant flush as it goes). ``results.json`` is not
-written by a failed run. The table of what happened is printed at the end.
+and what was written so far is readable: the controller's log and the plant's
+truth record are checkpointed as the run goes (every second, `controller.node`,
+`plant.node`), so they exist even when their writer is the victim (it loses at
+most its last second); the survivors write theirs on the launcher's SIGTERM.
+When both hold flown steps, ``results.json`` covers them, marked incomplete and
+naming the victim. The table of what happened is printed at the end.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import random
 import re
@@ -135,13 +135,69 @@ def test_a_sigkilled_process_stops_the_run_cleanly(procs, tmp_path, victim, kind
         assert ctrl_rows > 0 or not flew
     if victim == "plant":
         if plant_rows is None:
-            lost.append("plant truth record (written only at exit)")
-    else:
+            lost.append("plant truth record (killed before its first checkpoint)")
+    elif re.search(r"amsitl plant\[\d+\]: listening", text):
+        # (a plant stopped while still importing has no record: it never started)
         assert plant_rows is not None, "a plant stopped by SIGTERM writes its record"
-    assert not (tmp_path / "results.json").exists()
+    results = tmp_path / "results.json"
+    flown_s = None
+    if ctrl_rows and plant_rows and flew:
+        run = json.loads(results.read_text())["run"]
+        assert run["complete"] is False and f"the {victim} (pid" in run["error"], run
+        flown_s = run["flown_s"]
+    elif results.exists():
+        assert json.loads(results.read_text())["run"]["complete"] is False
     TABLE.append(
         f"{victim:14s} {kind or 'no-mission':10s} +{delay_s:.2f} s ({phase}): detected in "
         f"{detect_s:.2f} s, exit {code}; controller log {ctrl_rows} steps, plant record "
-        f"{'lost' if plant_rows is None else f'{plant_rows} frames'}"
+        f"{'lost' if plant_rows is None else f'{plant_rows} frames'}; results.json "
+        f"{'none' if flown_s is None else f'over {flown_s:.2f} s flown'}"
         + (f"; lost: {', '.join(lost)}" if lost else "")
+    )
+
+
+@pytest.mark.parametrize(
+    ("victim", "witness", "says"),
+    [
+        ("plant", "controller", r"no data from the plant for 1\.0 s"),
+        ("controller", "plant", r"lockstep timeout"),
+    ],
+)
+def test_a_stalled_process_is_reported_by_the_other_within_the_lockstep_timeout(
+    procs, tmp_path, victim, witness, says
+):
+    # Given a flying `amsitl sitl --no-mission` run (lockstep timeout 1 s)
+    n = free_instance()
+    (gcs_port,) = free_udp_ports(1, start=random.randrange(20000, 32000))
+    launcher = procs.start(
+        "sitl", "--instance", str(n), "--gcs-port", str(gcs_port), "--out", str(tmp_path),
+        "--no-rerun", "--no-mission", "--duration", "30",
+    )  # fmt: skip
+    lines = Lines(launcher)
+    m = lines.wait_for(r"started the plant \(pid (\d+)\) and the controller \(pid (\d+)\)")
+    pids = {"plant": int(m.group(1)), "controller": int(m.group(2))}
+    procs.pids += list(pids.values())
+    lines.wait_for(r"plant and controller connected", timeout_s=30.0)
+    time.sleep(2.5)  # past the records' second checkpoint (a stopped process writes none)
+    # When the victim stops (SIGSTOP: alive, connected, silent)
+    t_stop = time.monotonic()
+    os.kill(pids[victim], signal.SIGSTOP)
+    # Then the other side reports it within the timeout and the launcher exits 1 naming it
+    lines.wait_for(rf"amsitl {witness}\[\d+\]: error: .*{says}", timeout_s=10.0)
+    detect_s = time.monotonic() - t_stop
+    code = launcher.wait(timeout=15.0)
+    text = lines.text()
+    assert code == 1, text
+    assert detect_s < 2.5, (detect_s, text)  # 1 s timeout + a poll slice + the message's way
+    assert re.search(rf"error: the {witness} \(pid {pids[witness]}\) exited with code", text)
+    # and the stopped victim is gone too (the launcher's SIGKILL reaches a stopped process)
+    deadline = time.monotonic() + 5.0
+    while any(_alive(p) for p in pids.values()) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not [name for name, p in pids.items() if _alive(p)], text
+    run = json.loads((tmp_path / "results.json").read_text())["run"]
+    assert run["complete"] is False and run["flown_s"] > 0.0, run
+    TABLE.append(
+        f"{victim:14s} SIGSTOP    +2.50 s (flying): the {witness} reported it after "
+        f"{detect_s:.2f} s, exit {code}; results.json over {run['flown_s']:.2f} s flown"
     )

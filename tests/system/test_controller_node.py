@@ -297,6 +297,23 @@ def test_controller_flies_frames_skips_bad_poses_and_reports_a_dead_plant(run, t
     assert counters["missing_joint_state"] == 0
 
 
+def test_a_plant_that_stalls_is_reported_within_the_frame_timeout(run) -> None:
+    # Given a flying controller with its default frame timeout (1 s, the plant's lockstep one)
+    proc, plant, _ = run("--autostart")
+    plant.accept()
+    for k in range(5):
+        plant.answer(plant.send_frame(k))
+    # When the plant goes silent with the link open (a stalled process)
+    t_stall = time.monotonic()
+    # Then the controller gives up after the timeout, saying so
+    code = proc.wait(timeout=10.0)
+    detect_s = time.monotonic() - t_stall
+    err = proc.stderr.read().decode()
+    assert code == EXIT_PLANT_GONE, err
+    assert "no data from the plant for 1.0 s at sim t=0.020 s" in err
+    assert 1.0 <= detect_s < 3.0, detect_s  # the timeout, plus one select slice and exit
+
+
 def test_a_disarmed_controller_answers_with_motors_off(run) -> None:
     _proc, plant, _ = run("--no-start-gate")
     plant.accept()

@@ -211,6 +211,9 @@ def test_sitl_flies_a_short_helix_end_to_end_and_prints_its_figures(procs, tmp_p
     assert re.search(r"end-effector position error: peak \d+\.\d+ cm, RMS \d+\.\d+ cm", text)
     # and results.json holds them beside the truth over the 12 s mission
     results = json.loads((tmp_path / "results.json").read_text())
+    assert results["run"] == {
+        "complete": True, "exit_code": 0, "error": None, "flown_s": pytest.approx(11.995)
+    }  # fmt: skip
     assert results["scenario"]["duration_s"] == 12.0
     assert results["adaptive"]["control_steps"] == 2400
     vehicle = results["mission"]["figures_from_vehicle"]
@@ -259,7 +262,10 @@ def test_killing_the_controller_stops_the_launcher_with_no_orphan(procs, tmp_pat
     assert re.search(r"the controller \(pid \d+\) exited with code -9", lines.text()), lines.text()
     # and neither child is left behind
     assert not _alive(plant_pid) and not _alive(ctrl_pid)
-    assert not (tmp_path / "results.json").exists()
+    # and results.json, if the records hold a flown step, says the run is incomplete
+    if (tmp_path / "results.json").exists():
+        run = json.loads((tmp_path / "results.json").read_text())["run"]
+        assert run["complete"] is False and "the controller (pid" in run["error"]
 
 
 def test_ctrl_c_stops_the_launcher_and_both_children(procs, tmp_path) -> None:
