@@ -21,6 +21,8 @@ Names follow PX4's ``GROUP_NAME`` upper case, at most 16 characters:
 ``COM_*``          link-loss failsafe, PX4's names and defaults
                    (`bridge.vehicle_commander`): ``COM_DL_LOSS_T``,
                    ``COM_OF_LOSS_T``, ``COM_FAIL_ACT_T``
+``CA_FAILURE_MODE`` motor failure handling, PX4's: 0 ignore, 1 allocate around a
+                   failed motor (`controller.allocation`)
 =================  ===========================================================
 
 Gain bounds are a sanity envelope, 1/100 to 10 times the value in
@@ -62,6 +64,7 @@ class ParamSpec:
     description : one line.
     path : where the value lives in `controller.config.ControllerConfig`, e.g.
         ``("model_based", "K_pP", 0)``; None for values outside it.
+    integer : only whole numbers are taken (an enumeration such as ``CA_FAILURE_MODE``).
     """
 
     name: str
@@ -71,6 +74,7 @@ class ParamSpec:
     unit: str
     description: str
     path: tuple[str | int, ...] | None = None
+    integer: bool = False
 
 
 @dataclass(frozen=True)
@@ -152,6 +156,8 @@ class ParamStore:
                 current,
                 f"{name} {value:g} refused: outside [{s.min:g}, {s.max:g}]{unit}",
             )
+        if s.integer and v != int(v):
+            return SetResult(False, current, f"{name} {value:g} refused: not a whole number")
         self._values[i] = v
         return SetResult(True, v)
 
@@ -421,9 +427,31 @@ def failsafe_param_specs() -> list[ParamSpec]:
     ]
 
 
+def allocation_param_specs() -> list[ParamSpec]:
+    """Motor failure handling of the allocation (PX4's ``CA_FAILURE_MODE``, 0 or 1)."""
+    return [
+        ParamSpec(
+            name="CA_FAILURE_MODE",
+            default=1.0,
+            min=0.0,
+            max=1.0,
+            unit="",
+            description="motor failure: 0 ignore, 1 remove the failed motor from the allocation",
+            integer=True,
+        ),
+    ]
+
+
 def vehicle_param_store(config: ControllerConfig) -> ParamStore:
-    """The vehicle's table: every gain of ``config``, the ``MIS_*`` and ``COM_*`` values."""
-    return ParamStore([*gain_param_specs(config), *mission_param_specs(), *failsafe_param_specs()])
+    """The vehicle's table: every gain of ``config``, the ``MIS_*``, ``COM_*`` and ``CA_*`` values."""
+    return ParamStore(
+        [
+            *gain_param_specs(config),
+            *mission_param_specs(),
+            *failsafe_param_specs(),
+            *allocation_param_specs(),
+        ]
+    )
 
 
 def mission_limits(store: ParamStore) -> MissionLimits:

@@ -119,7 +119,7 @@ class ControlLoop:
         self.period_us = round(1e6 * config.dt_s)
         self.law = make_law(law_name, robot=robot, config=config)
         self.estimator = make_estimator(config, robot)
-        self.allocation = Allocation(robot.desc)
+        self.allocation = self.law.allocation  # one: a rotor taken out is out of both
         self.trajectory = trajectory or make_trajectory(robot, robot.desc.initial_xi())
         self.float32_motor_commands = float32_motor_commands
         self._tau_max = np.asarray(robot.desc.max_torque_nm, dtype=float)
@@ -139,6 +139,14 @@ class ControlLoop:
         self.estimator.reset(xi0, self.robot.gravity(xi0) if u0 is None else u0)
         self.law.reset(xi0)
         self.started = True
+
+    def set_failed_rotors(self, rotors) -> None:
+        """Allocate around ``rotors`` (indices 0-7) from the next step on; () restores all.
+
+        The estimator's model of the applied input follows (the failed rotors' columns
+        are zero), see `controller.allocation.Allocation.set_failed_rotors`.
+        """
+        self.allocation.set_failed_rotors(rotors)
 
     # ------------------------------------------------------------------- step
     def step(

@@ -44,7 +44,8 @@ are applied before the frame's control step (`mission.flight.FlightPlan`):
   ``failure.inject``): forwarded to the plant on the TCP link before this
   frame's answer, the plant's COMMAND_ACK relayed to the requester, FAILED
   after 1 s without one; DENIED with ``failure_injection`` off
-  (`controller.vehicle_glue`).
+  (`controller.vehicle_glue`). A motor OFF the plant accepted is taken out of
+  the allocation while ``CA_FAILURE_MODE`` is 1 (`controller.allocation`).
 
 The start gate (strict lockstep, on unless ``--autostart`` or ``--no-start-gate``):
 frame 0 is held unanswered, so the plant's world stays at its initial hover at
@@ -394,6 +395,7 @@ class ControllerNode:
         self.gate_open = not config.gated
         self.vehicle = None  # bridge.vehicle.VehicleEndpoint once running
         self.failures = None  # controller.vehicle_glue.FailureForwarder with the vehicle
+        self._motors_off: frozenset[int] = frozenset()  # rotors the plant switched off
         self.recorder = None  # bridge.rerun_log.RunRecorder with --rerun
         self.figures_sent = ""
         self.stop_reason = ""
@@ -489,8 +491,34 @@ class ControllerNode:
             answer=vehicle.answer,
             notify=vehicle.notify,
             say=self._say,
+            applied=self._on_failure_applied,
         )
         vehicle.forward_commands = vehicle.forward_commands | {MAV_CMD_INJECT_FAILURE}
+
+    def _on_failure_applied(self, params: tuple[float, float, float]) -> None:
+        from controller.vehicle_glue import motors_off_after
+
+        off = motors_off_after(self._motors_off, params)
+        if off != self._motors_off:
+            self._motors_off = off
+            self._update_allocation()
+
+    def _update_allocation(self) -> None:
+        """Allocate around the motors that are off if ``CA_FAILURE_MODE`` is 1 (PX4's)."""
+        mode = self.vehicle.params.get("CA_FAILURE_MODE") if self.vehicle is not None else 1.0
+        rotors = self._motors_off if mode == 1.0 else frozenset()
+        if rotors == self.loop.allocation.failed_rotors:
+            return
+        try:
+            self.loop.set_failed_rotors(rotors)
+        except ValueError as exc:  # e.g. every motor off: nothing to allocate to
+            self._say(f"allocation unchanged: {exc}")
+            return
+        names = ", ".join(f"motor {i + 1}" for i in sorted(rotors)) or "none"
+        text = f"allocation: rotors out: {names}"
+        self._say(text)
+        if self.vehicle is not None:
+            self.vehicle.notify(text, mavlink.MAV_SEVERITY_WARNING)
 
     def _close(self) -> None:
         if self._sock is not None:
@@ -811,8 +839,11 @@ class ControllerNode:
     def _apply_param(self, event) -> None:
         from bridge.params import apply_param
 
+        if event.name == "CA_FAILURE_MODE":
+            self._update_allocation()
+            return
         if event.path is None:
-            return  # the endpoint's own (MIS_*)
+            return  # the endpoint's own (MIS_*, COM_*)
         self.gains = apply_param(self.gains, event.path, event.value)
         if event.path[0] in _law_sections(self.config.law):
             refresh_law(self.loop.law, self.gains)

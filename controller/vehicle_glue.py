@@ -24,6 +24,11 @@ are matched to requests first in, first out; a request that timed out stays in
 the queue (marked) until its late ACK arrives, so that ACK is not taken for the
 next request's.
 
+Every injection the plant ACCEPTED, on time or late, is also reported to
+``applied`` (its params 1-3): the controller learns of a failed motor as PX4's
+failure detector does from its ESC telemetry in SITL, and its allocation can
+fly around it (`controller.allocation`, ``CA_FAILURE_MODE``).
+
 PX4 refuses injection unless ``SYS_FAILURE_EN`` = 1; the equivalent here is the
 controller's ``--failure-injection`` (default on: this is a simulator). Off,
 every request is answered DENIED with a STATUSTEXT saying why. A client that
@@ -90,6 +95,23 @@ def plant_command(params: tuple[float, ...]) -> mavlink.MAVLink_command_long_mes
     )
 
 
+def motors_off_after(off: frozenset[int], params: tuple[float, float, float]) -> frozenset[int]:
+    """The rotors (0-7) switched off once an accepted injection ``params`` (1-3) applies.
+
+    Motor (unit 101) instance i = rotor i - 1, 0 = all: OFF adds, OK removes; STUCK
+    leaves the set alone (a stuck rotor still thrusts); other units change nothing.
+    """
+    unit, kind, instance = (int(x) for x in params)
+    if unit != mavlink.FAILURE_UNIT_SYSTEM_MOTOR:
+        return off
+    rotors = frozenset(range(8)) if instance == 0 else frozenset({instance - 1})
+    if kind == mavlink.FAILURE_TYPE_OFF:
+        return off | rotors
+    if kind == mavlink.FAILURE_TYPE_OK:
+        return off - rotors
+    return off
+
+
 @dataclass
 class _Pending:
     """A request forwarded to the plant and not ACKed yet."""
@@ -121,6 +143,7 @@ class FailureForwarder:
     notify : ``(text, severity)``: a STATUSTEXT to every link (`VehicleEndpoint.notify`).
     say : a line for the controller's log.
     timeout_s : wall time for the plant's ACK [s].
+    applied : ``(params 1-3)`` of each injection the plant accepted (module notes).
     """
 
     def __init__(
@@ -132,8 +155,10 @@ class FailureForwarder:
         notify: Callable[[str, int], None],
         say: Callable[[str], None],
         timeout_s: float = ACK_TIMEOUT_S,
+        applied: Callable[[tuple[float, float, float]], None] | None = None,
     ) -> None:
         self.enabled = enabled
+        self._applied = applied
         self._send = send
         self._answer = answer
         self._notify = notify
@@ -191,6 +216,7 @@ class FailureForwarder:
         what = describe(p.request.params)
         if p.expired:
             self._say(f"failure injection {what}: late ACK {result_name(result)} (answered FAILED)")
+            self._report_applied(p, result)
             return True
         self.counters.failure_acks += 1
         self._answer(p.request, result)
@@ -201,7 +227,12 @@ class FailureForwarder:
         )
         self._notify(f"failure injection {what}: {result_name(result)}", severity)
         self._say(f"failure injection {what}: plant answered {result_name(result)}")
+        self._report_applied(p, result)
         return True
+
+    def _report_applied(self, p: _Pending, result: int) -> None:
+        if result == mavlink.MAV_RESULT_ACCEPTED and self._applied is not None:
+            self._applied(tuple(float(x) for x in p.request.params[0:3]))
 
     def poll(self, now_s: float) -> None:
         """Answer FAILED for requests whose ACK is overdue (call it every loop pass)."""

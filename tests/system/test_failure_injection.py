@@ -13,9 +13,11 @@ simulated one, seed 0, truth record) and a controller (adaptive law,
 ============================  ===================================================
 failure                       the behaviour asserted (figures printed at the end)
 ============================  ===================================================
-rotor 0 OFF                   not survivable: the coaxial partner saturates,
-                              the error passes 10 cm within 0.5 s, the run ends
-                              (the plant stops on a physics divergence or a crash)
+rotor 0 OFF                   the controller, told by the plant's ACK, allocates
+                              around it (CA_FAILURE_MODE 1): the PID flies on
+                              (< 3 cm); the adaptive law's noisy rotor commands
+                              saturate the partner rotor, the error passes 10 cm
+                              and the run ends (physics divergence or crash)
 rotor 0 STUCK (MAVSDK)        survived: error stays < 6 cm
 pose feed OFF 0.5 s, then OK  prediction only: every sample of the outage counted
                               invalid, error grows but stays < 5 cm, recovers
@@ -43,7 +45,12 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
 from controller.model import RobotModel
-from controller.vehicle_glue import ACK_TIMEOUT_S, FailureForwarder, plant_command
+from controller.vehicle_glue import (
+    ACK_TIMEOUT_S,
+    FailureForwarder,
+    motors_off_after,
+    plant_command,
+)
 from deploy.sitl import free_instance, merge_records
 from plant.description import RobotDescription
 from tests.support.vehicle_rig import free_udp_ports
@@ -119,6 +126,7 @@ def run_scenario(
     duration_s: float,
     schedule: list[tuple[float, int, int, int]],
     extra: Callable[[int], Callable[[int, int, int], int]] | None = None,
+    law: str = "adaptive",
 ) -> Run:
     """Fly the helix from t = 0 and inject ``schedule`` = [(t after connect [s], unit, type, inst)].
 
@@ -134,6 +142,7 @@ def run_scenario(
     )  # fmt: skip
     controller = procs.start(
         "controller", "--instance", str(n), "--autostart", "--duration", repr(duration_s),
+        "--law", law,
         "--gcs-link", f"udpout:127.0.0.1:{gcs_port}", "--api-link", f"udpout:127.0.0.1:{api_port}",
         "--log", str(tmp_path / "controller.npz"), "--joint-timeout", "10",
     )  # fmt: skip
@@ -187,10 +196,13 @@ def run_scenario(
 # ------------------------------------------------------------------ scenarios
 
 
-def test_one_rotor_off_mid_helix_is_lost_control_and_the_run_stops(procs, tmp_path, robot):
-    # Given the adaptive law flying the helix
+@pytest.mark.parametrize("law", ["pid", "adaptive"])
+def test_one_rotor_off_mid_helix_is_allocated_around(procs, tmp_path, robot, law):
+    # Given a law flying the helix
     # When rotor 0 (the upper rotor of arm 0) is switched off at about 1 s
-    run = run_scenario(procs, tmp_path, robot, duration_s=3.0, schedule=[(T_FAIL_S, MOTOR, OFF, 1)])
+    run = run_scenario(
+        procs, tmp_path, robot, duration_s=3.0, schedule=[(T_FAIL_S, MOTOR, OFF, 1)], law=law
+    )
     # Then the plant accepted it through the controller, and said so to the client
     assert run.acks == [mavlink.MAV_RESULT_ACCEPTED], run.controller_text
     assert "unit 101 type 1 instance 1: ACCEPTED" in "".join(run.texts), run.texts  # 2 chunks
@@ -199,20 +211,25 @@ def test_one_rotor_off_mid_helix_is_lost_control_and_the_run_stops(procs, tmp_pa
     after = run.plant_t_s >= t_fail + 0.005
     assert np.all(run.applied[after, 0] == 0.0)
     assert np.all(run.applied[(run.plant_t_s < t_fail) & (run.plant_t_s > 0.1), 0] > 0.0)
-    # and the error, under 1 cm before, passes 10 cm within 0.5 s: one rotor of eight
-    # lost is not survivable with this allocation (its coaxial partner saturates at f_max)
-    before, peak = run.peak_cm(0.1, t_fail), run.peak_cm(t_fail, t_fail + 0.5)
-    assert before < 1.0 and peak > 10.0, (before, peak)
-    f_max = float(np.max(run.applied[:, 0:8]))
-    assert np.mean(run.applied[after, 1] >= 0.99 * f_max) > 0.5  # rotor 1 mostly at f_max
-    # and nothing hangs: the plant stops (duration, physics divergence 6 or crash 7),
-    # the controller ends with it (0 or 5: plant gone)
-    assert run.plant_code in (0, 6, 7) and run.controller_code in (0, 5)
+    # and the controller, told by the ACK, allocates around it (CA_FAILURE_MODE 1)
+    assert "allocation: rotors out: motor 1" in run.controller_text
+    assert any("allocation: rotors out: motor 1" in t for t in run.texts), run.texts
+    before = run.peak_cm(0.1, t_fail)
+    peak = run.peak_cm(t_fail, 99)
     end = float(run.plant_t_s[-1])
+    if law == "pid":
+        # which the PID flies on: the error stays near what it was (1.2 cm in-process)
+        assert before < 1.0 and peak < 3.0, (before, peak)
+        assert run.plant_code == 0 and run.controller_code == 0 and end >= 2.99
+    else:
+        # the model-based law does not: its noisy rotor commands saturate the partner
+        # rotor (tests/system/test_rotor_loss.py), the error passes 10 cm, the run ends
+        # (the plant stops on a physics divergence or a crash; the controller with it)
+        assert before < 1.0 and peak > 10.0, (before, peak)
+        assert run.plant_code in (0, 6, 7) and run.controller_code in (0, 5)
     FIGURES.append(
-        ("rotor 0 OFF", f"before {before:.2f} cm; peak {peak:.1f} cm within 0.5 s, "
-         f"{run.peak_cm(t_fail, 99):.1f} cm overall; injected t={t_fail:.2f} s, plant exit "
-         f"{run.plant_code} at t={end:.2f} s")
+        (f"rotor 0 OFF, {law}", f"before {before:.2f} cm; after {peak:.1f} cm peak; injected "
+         f"t={t_fail:.2f} s, plant exit {run.plant_code} at t={end:.2f} s")
     )  # fmt: skip
 
 
@@ -335,6 +352,7 @@ class _Wire:
     sent: list = field(default_factory=list)
     answers: list = field(default_factory=list)
     notes: list = field(default_factory=list)
+    applied: list = field(default_factory=list)
 
     def forwarder(self, *, enabled: bool = True) -> FailureForwarder:
         return FailureForwarder(
@@ -343,6 +361,7 @@ class _Wire:
             answer=lambda req, result: self.answers.append((req, result)),
             notify=lambda text, _sev: self.notes.append(text),
             say=lambda _text: None,
+            applied=self.applied.append,
         )
 
 
@@ -411,3 +430,27 @@ def test_a_retry_in_flight_is_not_forwarded_twice() -> None:
     fwd.request(_req(), now_s=0.5, t_sim_s=0.0)  # MAVSDK resends after 0.5 s
     fwd.request(_req(link=1), now_s=0.5, t_sim_s=0.0)  # another client: its own
     assert len(wire.sent) == 2 and fwd.waiting == 2
+
+
+def test_accepted_injections_on_time_or_late_are_reported_as_applied() -> None:
+    wire = _Wire()
+    fwd = wire.forwarder()
+    fwd.request(_req(101.0, 1.0, 1.0), now_s=0.0, t_sim_s=0.0)
+    fwd.on_ack(_plant_ack(mavlink.MAV_RESULT_ACCEPTED))
+    fwd.request(_req(101.0, 1.0, 2.0), now_s=0.0, t_sim_s=0.0)
+    fwd.on_ack(_plant_ack(mavlink.MAV_RESULT_DENIED))  # refused: nothing applied
+    fwd.request(_req(101.0, 1.0, 3.0), now_s=0.0, t_sim_s=0.0)
+    fwd.poll(ACK_TIMEOUT_S)  # FAILED to the requester...
+    fwd.on_ack(_plant_ack(mavlink.MAV_RESULT_ACCEPTED))  # ...but the plant did apply it
+    assert wire.applied == [(101.0, 1.0, 1.0), (101.0, 1.0, 3.0)]
+
+
+def test_motors_off_follow_off_and_ok_of_the_motor_unit_only() -> None:
+    off = motors_off_after(frozenset(), (MOTOR, OFF, 1))
+    assert off == {0}
+    assert motors_off_after(off, (MOTOR, OFF, 6)) == {0, 5}
+    assert motors_off_after(off, (MOTOR, STUCK, 2)) == {0}  # a stuck rotor still thrusts
+    assert motors_off_after(off, (VIO, OFF, 0)) == {0}
+    assert motors_off_after(frozenset({0, 5}), (MOTOR, OK, 1)) == {5}
+    assert motors_off_after(frozenset(), (MOTOR, OFF, 0)) == set(range(8))  # 0 = every motor
+    assert motors_off_after(frozenset({0, 5}), (MOTOR, OK, 0)) == set()

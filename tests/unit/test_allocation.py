@@ -7,6 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from controller.allocation import Allocation
 from plant.description import GRAVITY_M_S2
 
 
@@ -100,3 +101,52 @@ def test_yaw_last_always_stays_in_range_and_keeps_feasible_thrust(allocation, f_
     assert _in_range(f, allocation)
     n = allocation.gamma.shape[1]
     assert f.sum() == pytest.approx(min(max(f_z, 0.0), n * allocation.max_force_n), abs=1e-9)
+
+
+# ------------------------------------------------ a failed rotor (CA_FAILURE_MODE 1)
+
+
+@pytest.fixture
+def own(desc) -> Allocation:
+    """An allocation of this test alone (the session's must stay with all eight rotors)."""
+    return Allocation(desc)
+
+
+def test_hover_without_rotor_0_is_the_hand_derived_split(own, desc):
+    # By hand: W/8 [0, 3/2, 1, 3/2, 1, 1/2, 1, 3/2] sums to W; the y > 0 rotors (0-3) and
+    # the y < 0 ones (4-7) carry 4 W/8 each, so do x > 0 (0, 1, 6, 7) and x < 0 (2-5):
+    # no roll or pitch torque; the yaw signs (+ - - + + - - +) cancel the drag torques.
+    weight = desc.total_mass_kg * GRAVITY_M_S2
+    own.set_failed_rotors({0})
+    f = own.forces_from_wrench(weight, np.zeros(3))
+    np.testing.assert_allclose(
+        f, weight / 8 * np.array([0, 1.5, 1, 1.5, 1, 0.5, 1, 1.5]), atol=1e-12
+    )
+    assert f.max() < own.max_force_n  # 9.6 N of 12.3 N: a hover is possible
+
+
+@pytest.mark.parametrize("failed", [{0}, {3}, {6}, {0, 1}, {2, 5}])
+def test_around_failed_rotors_every_wrench_is_realised_exactly(own, failed):
+    rng = np.random.default_rng(len(failed))
+    own.set_failed_rotors(failed)
+    assert own.failed_rotors == frozenset(failed)
+    every_rotor = own.gamma_all
+    for _ in range(20):
+        w = rng.normal(size=4) * [20.0, 1.0, 1.0, 0.1]
+        f = own.forces_from_wrench(w[0], w[1:])
+        np.testing.assert_allclose(every_rotor @ f, w, atol=1e-12)  # the real rotors' wrench
+        assert np.all(f[sorted(failed)] == 0.0)
+        f_prio = own.forces_yaw_last(w[0] + 50.0, w[1:])
+        assert np.all(f_prio[sorted(failed)] == 0.0)
+        assert np.all((f_prio >= -1e-12) & (f_prio <= own.max_force_n + 1e-12))
+
+
+def test_an_impossible_set_is_refused_and_the_previous_kept(own):
+    own.set_failed_rotors({2})
+    with pytest.raises(ValueError, match="cannot be allocated"):
+        own.set_failed_rotors(range(8))
+    with pytest.raises(ValueError, match="0-7"):
+        own.set_failed_rotors({8})
+    assert own.failed_rotors == {2}
+    own.set_failed_rotors(())
+    np.testing.assert_array_equal(own.gamma, own.gamma_all)

@@ -99,3 +99,11 @@ def test_apply_param_rebuilds_only_the_path(config) -> None:
 def test_mission_limits_follow_the_mis_parameters(store) -> None:
     store.set("MIS_MAX_SPEED", 0.8)
     assert mission_limits(store).max_speed_m_s == pytest.approx(0.8)
+
+
+def test_ca_failure_mode_takes_0_or_1_only(store) -> None:
+    assert store.get("CA_FAILURE_MODE") == 1.0  # PX4's 1: allocate around a failed motor
+    refused = store.set("CA_FAILURE_MODE", 0.5)
+    assert not refused.accepted and refused.value == 1.0 and "whole number" in refused.reason
+    assert not store.set("CA_FAILURE_MODE", 2.0).accepted
+    assert store.set("CA_FAILURE_MODE", 0.0).accepted and store.get("CA_FAILURE_MODE") == 0.0
