@@ -14,7 +14,8 @@ Names follow PX4's ``GROUP_NAME`` upper case, at most 16 characters:
 ``MB_*``           model-based law, Table III: ``MB_KPP_X`` = K_pP[x],
                    ``MB_KQV_3`` = K_qV[3], ``MB_KPSI_P`` = k_psi,P, ...
 ``MB_CLIK_*``      its CLIK (eq. 16-19): ``MB_CLIK_KP_1..6``, ``_KV_1..6``, ``_KN``
-``AD_*``           adaptive term (eq. 47/56): ``AD_BETA``, ``AD_RHO``, ``AD_Q_1..12``
+``AD_*``           adaptive term (eq. 47/56): ``AD_BETA``, ``AD_RHO``, ``AD_Q_1..12``,
+                   ``AD_QC_1..12``
 ``PID_*``          PID baseline, Table IV: ``PID_KPP_X``, ``PID_ATT_PPI_PSI``
                    (K_phiP of the PI on psi), ``PID_KQI_6``, ``PID_CLIK_KP_1``, ...
 ``MIS_*``          mission acceptance (mission/validation.py) and takeoff
@@ -278,6 +279,15 @@ def gain_param_specs(config: ControllerConfig) -> list[ParamSpec]:
             "",
             "velocity block of Q (eq. 47)",
             ("adaptive", "Q_velocity"),
+            allow_zero=True,
+        ),
+        *_vector(
+            "AD_QC",
+            ad.Q_cross,
+            tuple(str(i) for i in range(1, 13)),
+            "",
+            "cross block Q12 of Q (eq. 47, 52)",
+            ("adaptive", "Q_cross"),
             allow_zero=True,
         ),
         *_vector("PID_KPP", pid.K_pP, _XYZ, "N/m", "position K_p,P (eq. 37)", ("pid", "K_pP")),

@@ -95,6 +95,42 @@ def _ranges_array(ranges: Sequence[Sequence[float]] | Array) -> Array:
     return r
 
 
+def lyapunov_q(*, q22: Array, q12: Array, K_P: Array, K_V: Array) -> Array:
+    """Q (2n, 2n) of eq. (47) from its velocity block Q22 and a cross block Q12 (diagonals, (n,)).
+
+    Per coordinate i, ``Q_i = [[q11, q12], [q12, q22]]`` with ``q11 = q12 k_V + q22 k_P``:
+    then eq. (52) gives ``P_z,i = diag(2 q12 k_P, 2 (q22 k_V - q12))`` for the error
+    dynamics of eq. (48) (gains k_P = K_P[i], k_V = K_V[i]), positive definite for
+    ``0 < q12 < q22 k_V`` -- Theorem 1's requirement, which Table III's Q (Q12 = 0, Q11 = 0,
+    only semi-definite) does not meet.  The update then reads
+    ``B^T Q z = Q22 (dxi_err + Lambda xi_err)`` with ``Lambda = Q12 / Q22``.
+    ``q12 = 0`` gives Table III's block exactly (``q11 = 0``: Q11 never enters the law).
+
+    Raises
+    ------
+    AdaptiveConfigError : shapes, non-finite or negative entries, or q12 outside [0, q22 k_V).
+    """
+    q22, q12, K_P, K_V = (np.asarray(a, dtype=float) for a in (q22, q12, K_P, K_V))
+    n = q22.shape[0] if q22.ndim == 1 else -1
+    if n < 1 or any(a.shape != (n,) for a in (q12, K_P, K_V)):
+        raise AdaptiveConfigError("q22, q12, K_P, K_V must be vectors of one length")
+    if not all(np.all(np.isfinite(a)) for a in (q22, q12, K_P, K_V)):
+        raise AdaptiveConfigError("q22, q12, K_P, K_V must be finite")
+    if np.any(q22 < 0.0) or np.any(q12 < 0.0) or np.any(K_P <= 0.0) or np.any(K_V <= 0.0):
+        raise AdaptiveConfigError("q22, q12 must be >= 0 and K_P, K_V > 0")
+    cross = q12 > 0.0
+    if np.any(q12[cross] >= q22[cross] * K_V[cross]):
+        raise AdaptiveConfigError(
+            f"each q12 must lie in [0, q22 k_V) for P_z > 0 (eq. 52), got {q12.tolist()}"
+        )
+    Q = np.zeros((2 * n, 2 * n))
+    i = np.arange(n)
+    Q[i, i] = np.where(cross, q12 * K_V + q22 * K_P, 0.0)
+    Q[i, n + i] = Q[n + i, i] = q12
+    Q[n + i, n + i] = q22
+    return Q
+
+
 # ------------------------------------------------------------------------ centres
 
 

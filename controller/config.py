@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import tomllib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -91,6 +91,8 @@ class AdaptiveGains:
     width: float
     include_bias: bool
     rho: float
+    # (12,) diagonal of the cross block Q12 = Q21 of Q (eq. 47, 52); 0 = Table III's Q.
+    Q_cross: np.ndarray = field(default_factory=lambda: np.zeros(12))
 
 
 @dataclass(frozen=True)
@@ -169,7 +171,17 @@ class ControllerConfig:
                 width=_scalar(ad, "width"),
                 include_bias=bool(ad["include_bias"]),
                 rho=_scalar(ad, "rho"),
+                Q_cross=(
+                    _diag(ad, "Q_cross", 12, allow_zero=True) if "Q_cross" in ad else np.zeros(12)
+                ),
             )
+            K_V = np.concatenate((model_based.K_pV, model_based.K_phiV, model_based.K_qV))
+            qc, q22 = adaptive.Q_cross, adaptive.Q_velocity
+            if np.any((qc > 0) & (qc >= q22 * K_V)):
+                raise GainsError(
+                    "adaptive Q_cross must lie in [0, Q_velocity * K_V) per coordinate "
+                    "(P_z > 0 in eq. 52)"
+                )
             pid_gains = PidGains(
                 **{
                     k: _diag(pid, k, 3)

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from controller.adaptive import AdaptiveTerm, RbfRegressor, grid_centres
+from controller.adaptive import AdaptiveTerm, RbfRegressor, grid_centres, lyapunov_q
 from controller.allocation import Allocation
 from controller.clik import Clik, arm_inverse, wrap_angle
 from controller.config import ControllerConfig
@@ -280,7 +280,7 @@ class ModelBasedLaw(_HierarchicalLaw):
         self.adaptive = AdaptiveTerm(
             regressor=regressor,
             beta=a.beta,
-            q=np.concatenate((np.zeros(12), a.Q_velocity)),
+            q=lyapunov_q(q22=a.Q_velocity, q12=a.Q_cross, K_P=self.K_P, K_V=self.K_V),
             rho=a.rho,
             enabled=adaptive,
         )

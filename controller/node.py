@@ -321,7 +321,7 @@ def refresh_law(law, config: ControllerConfig) -> None:
     new K_I scales the integral at once). Parameters of the other law are stored in
     the configuration and used only if that law is the one running.
     """
-    from controller.adaptive import AdaptiveTerm
+    from controller.adaptive import AdaptiveConfigError, AdaptiveTerm, lyapunov_q
     from controller.laws import ModelBasedLaw, PidLaw
 
     law.config = config
@@ -331,8 +331,11 @@ def refresh_law(law, config: ControllerConfig) -> None:
         law.K_V = np.concatenate((g.K_pV, g.K_phiV, g.K_qV))
         law.clik.gains = g.clik
         a, old = config.adaptive, law.adaptive
-        q = np.concatenate((np.zeros(12), a.Q_velocity))
-        if (a.beta, a.rho) != (old.beta, old.rho) or not np.array_equal(np.diag(old.q), q):
+        try:
+            q = lyapunov_q(q22=a.Q_velocity, q12=a.Q_cross, K_P=law.K_P, K_V=law.K_V)
+        except AdaptiveConfigError:  # e.g. a K_V lowered below Q_cross / Q_velocity: keep Q
+            q = np.array(old.q)
+        if (a.beta, a.rho) != (old.beta, old.rho) or not np.array_equal(old.q, q):
             new = AdaptiveTerm(
                 regressor=old.regressor, beta=a.beta, q=q, rho=a.rho, enabled=old.enabled
             )

@@ -60,16 +60,18 @@ def test_writes_the_figures_and_the_results(reproduction):
 def test_tracking_figures_of_the_three_laws(reproduction):
     """What the reproduction achieves on the default seed (docs/assumptions.md).
 
-    The issue's bound (adaptive <= 1.5 cm) holds on seed 0 (1.44 cm; seeds 1-2 give
-    2.16 / 2.05 cm); the low-level RMS ordering is not met (results.md says FAIL),
-    and these assertions pin what we do reach so that a regression shows.
+    The issue's bound (adaptive <= 1.5 cm) holds on seed 0 (1.48 cm; seeds 1-2 give
+    2.24 / 2.02 cm); of the low-level RMS ordering the vehicle part is not met (the PID's
+    stiffer position loop, docs/assumptions.md) and the joint part only by 2 % on this
+    seed (a tie across seeds, so not pinned); these assertions pin what we do reach so
+    that a regression shows.
     """
     doc = json.loads((reproduction[0] / "results.json").read_text())
     peak = {
         law: doc[law]["ee_pos_err_peak_after_20s_m"] for law in ("adaptive", "model_based", "pid")
     }
-    assert peak["adaptive"] <= 0.015  # measured 1.44 cm
-    assert peak["adaptive"] < peak["model_based"] < peak["pid"]  # 1.44 < 2.10 < 7.97 cm
+    assert peak["adaptive"] <= 0.015  # measured 1.48 cm
+    assert peak["adaptive"] < peak["model_based"] < peak["pid"]  # 1.48 < 2.10 < 7.97 cm
     assert peak["pid"] >= 2.0 * peak["adaptive"]  # the paper: ~4 cm vs ~1 cm
     rms = {law: doc[law]["lowlevel_rms"] for law in ("adaptive", "model_based", "pid")}
     assert rms["adaptive"]["vehicle_position_m"] < rms["model_based"]["vehicle_position_m"]

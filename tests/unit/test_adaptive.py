@@ -15,6 +15,7 @@ from controller.adaptive import (
     RbfRegressor,
     UpdateStatus,
     grid_centres,
+    lyapunov_q,
     project,
     random_centres,
 )
@@ -303,6 +304,35 @@ def test_lyapunov_q_estimate_converges_to_a_constant_disturbance() -> None:
     # Then (Corollary 1: the constant regressor is persistently exciting) delta_hat -> delta
     np.testing.assert_allclose(delta_hat, delta, atol=1e-4)
     np.testing.assert_allclose(e_ss, 0.0, atol=1e-4)
+
+
+def test_lyapunov_q_meets_theorem_1_and_reduces_to_table_iii() -> None:
+    # Given Table III's velocity block and a cross block Q12 = Lambda Q22 (Lambda = 1 rad/s)
+    q22 = np.asarray(PAPER_Q_DIAG[12:])
+    Q = lyapunov_q(q22=q22, q12=1.0 * q22, K_P=KP, K_V=KV)
+    # Then Q > 0 and P_z = -(Q Omega + Omega^T Q) of eq. (52) is diagonal and > 0
+    Om = np.block([[np.zeros((12, 12)), np.eye(12)], [-np.diag(KP), -np.diag(KV)]])
+    P_z = -(Q @ Om + Om.T @ Q)
+    assert np.all(np.linalg.eigvalsh(Q) > 0)
+    np.testing.assert_allclose(P_z, np.diag(np.concatenate((2 * q22 * KP, 2 * q22 * (KV - 1.0)))))
+    # And Q12 = 0 gives Table III's Q exactly; Q12 >= Q22 K_V (P_z not > 0) is refused
+    np.testing.assert_array_equal(
+        lyapunov_q(q22=q22, q12=np.zeros(12), K_P=KP, K_V=KV), np.diag(PAPER_Q_DIAG)
+    )
+    with pytest.raises(AdaptiveConfigError):
+        lyapunov_q(q22=q22, q12=q22 * KV, K_P=KP, K_V=KV)
+
+
+def test_lyapunov_q_update_is_driven_by_the_sliding_error() -> None:
+    # Given Q from lyapunov_q with Q12 = Lambda Q22 and a bias-only regressor
+    q22, lam = np.asarray(PAPER_Q_DIAG[12:]), 0.7
+    Q = lyapunov_q(q22=q22, q12=lam * q22, K_P=KP, K_V=KV)
+    term = AdaptiveTerm(regressor=_bias_only(), beta=PAPER_BETA, q=Q, rho=math.inf)
+    rng = np.random.default_rng(3)
+    e, de = rng.normal(size=12), rng.normal(size=12)
+    # Then one step adds dt / beta Q22 (de + Lambda e) to the bias weights
+    delta = term.update(z=np.zeros(24), xi_err=e, xi_dot_err=de, dt_s=DT_S)
+    np.testing.assert_allclose(delta, DT_S / PAPER_BETA * q22 * (de + lam * e), rtol=1e-12)
 
 
 # ----------------------------------------------------------- status and errors
