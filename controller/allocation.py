@@ -96,9 +96,10 @@ class Allocation:
         to [0, ``max_thrust_n``] (8 f_max, less with a rotor out).
         """
         f_max = self.max_force_n
-        f_t = self.forces_from_wrench(min(max(f_z_n, 0.0), self.max_thrust_n), np.zeros(3))
-        f_rp = self.forces_from_wrench(0.0, np.array([mu_B_nm[0], mu_B_nm[1], 0.0]))
-        f_y = self.forces_from_wrench(0.0, np.array([0.0, 0.0, mu_B_nm[2]]))
+        g = self.gamma_inv  # its columns: the forces of unit thrust, roll, pitch, yaw torque
+        f_t = g[:, 0] * min(max(f_z_n, 0.0), self.max_thrust_n)
+        f_rp = g[:, 1] * mu_B_nm[0] + g[:, 2] * mu_B_nm[1]
+        f_y = g[:, 3] * mu_B_nm[2]
         r = _max_scale(f_t, f_rp, f_max)
         base = f_t + r * f_rp
         s = _max_scale(base, f_y, f_max) if r >= 1.0 else 0.0
@@ -108,7 +109,7 @@ class Allocation:
 def _max_scale(base: np.ndarray, d: np.ndarray, f_max: float) -> float:
     """Largest s in [0, 1] with 0 <= base + s d <= f_max elementwise (base in range)."""
     s = 1.0
-    for b, di in zip(base, d, strict=True):
+    for b, di in zip(base.tolist(), d.tolist(), strict=True):  # Python floats: 2x faster here
         if di > 1e-12:
             s = min(s, (f_max - b) / di)
         elif di < -1e-12:

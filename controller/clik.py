@@ -5,6 +5,10 @@ v_e come from the measured xi, dxi): this outer loop is what keeps the
 end-effector accurate even when the inner loop is not (paper Sec. 6 and eq. 70).
 It outputs the reference acceleration of the controlled variables
 zeta = [p_b, psi, q] and integrates it into zeta_r, dzeta_r for the bottom layer.
+
+The per-step code writes products as ``A.dot(B)`` and gathers columns with
+``take``: for operands this small NumPy's ``@`` and fancy indexing cost about twice
+as much (ufunc dispatch, index machinery).
 """
 
 from __future__ import annotations
@@ -52,7 +56,7 @@ def orientation_error(R_e: np.ndarray, R_d: np.ndarray) -> np.ndarray:
     and with +K_p,O e_O in eq. (16) would push away from the target. R_d R_e^T
     is the definition of its ref. [33] (Siciliano et al.), used here.
     """
-    q = quat_wxyz_from_rotation(R_d @ R_e.T)  # w >= 0 by construction
+    q = quat_wxyz_from_rotation(R_d.dot(R_e.T))  # w >= 0 by construction
     return q[1:4]
 
 
@@ -63,14 +67,14 @@ def pose_error(p_e: np.ndarray, R_e: np.ndarray, p_d: np.ndarray, R_d: np.ndarra
 
 def right_pseudo_inverse(J: np.ndarray, damping: float = 0.0) -> np.ndarray:
     """J^dagger = J^T (J J^T + damping^2 I)^-1 (eq. 16; damping 0 gives the exact right inverse)."""
-    A = J @ J.T
+    A = J.dot(J.T)
     if damping > 0.0:
         A = A + damping * damping * np.eye(A.shape[0])
     return np.linalg.solve(A, J).T
 
 
 def null_space_projector(J: np.ndarray, J_pinv: np.ndarray) -> np.ndarray:
-    """N(J) = I - J^dagger J (eq. 19)."""
+    """N(J) = I - J^dagger J (eq. 19); the control step applies it as x - J^dagger (J x)."""
     return np.eye(J.shape[1]) - J_pinv @ J
 
 
@@ -78,10 +82,34 @@ def null_space_projector_dot(*, J: np.ndarray, J_dot: np.ndarray, J_pinv: np.nda
     """dN/dt = -(dJ^dagger J + J^dagger dJ) for J^dagger = J^T (J J^T)^-1 (eq. 19, App. A).
 
     d(J^dagger)/dt = dJ^T A^-1 - J^T A^-1 (dJ J^T + J dJ^T) A^-1 with A = J J^T.
+    The control step applies it to a vector with `null_space_projector_dot_times`.
     """
     A_inv = np.linalg.inv(J @ J.T)
     J_pinv_dot = J_dot.T @ A_inv - J_pinv @ (J_dot @ J.T + J @ J_dot.T) @ A_inv
     return -(J_pinv_dot @ J + J_pinv @ J_dot)
+
+
+def null_space_projector_dot_times(
+    *, J: np.ndarray, J_dot: np.ndarray, J_pinv: np.ndarray, x: np.ndarray, damping: float = 0.0
+) -> np.ndarray:
+    """dN/dt x (n,): `null_space_projector_dot` applied to x by matrix-vector products only.
+
+    dN/dt x = -(dJ^dagger (J x) + J^dagger (dJ x)), and with A = J J^T, y = A^-1 J x:
+    dJ^dagger J x = dJ^T y - J^dagger (dJ (J^T y) + J (dJ^T y)).
+    ``J_pinv`` is ``right_pseudo_inverse(J, damping)``; with damping 0 it is J^T A^-1, so
+    y = J_pinv^T x needs no second factorisation of A.
+    """
+    if damping == 0.0:
+        y = J_pinv.T.dot(x)
+    else:  # the formula is that of the exact inverse, as in `null_space_projector_dot`
+        y = np.linalg.solve(J.dot(J.T), J.dot(x))
+    dJt_y = J_dot.T.dot(y)
+    dJ_pinv_Jx = dJt_y - J_pinv.dot(J_dot.dot(J.T.dot(y)) + J.dot(dJt_y))
+    return -(dJ_pinv_Jx + J_pinv.dot(J_dot.dot(x)))
+
+
+_I6 = np.eye(6)
+_I6.flags.writeable = False
 
 
 class Clik:
@@ -127,8 +155,9 @@ class Clik:
         """
         g = self.gains
         J = terms.J
-        J_z, J_s = J[:, ZETA_IDX], J[:, SIGMA_IDX]
+        J_z = J.take(ZETA_IDX, axis=1)
         Jd = terms.J_dot
+        Jd_z = Jd.take(ZETA_IDX, axis=1)
         # rates_from_reference: v_e, the drift dJ_zeta dzeta and the null-space terms use the
         # CLIK's own dzeta_r, so no measured rate enters ddzeta_r; the pose error e stays
         # closed on the measured pose. The caller evaluates J_dot along the same rates.
@@ -139,16 +168,18 @@ class Clik:
         J_pinv = right_pseudo_inverse(J_z, g.damping)
         if g.attitude_feedthrough:  # eq. (16) as written
             v_e = terms.v_e
-            drift = (
-                Jd @ xi_dot + J_s @ sigma_ddot
+            drift = Jd.dot(xi_dot) + J[:, SIGMA_IDX].dot(
+                sigma_ddot
             )  # dJ_zeta dzeta + dJ_sigma dsigma + J_sigma ddsigma
         else:  # roll/pitch motion left to the pose-error feedback (see docs/assumptions.md)
-            v_e = J_z @ zeta_dot
-            drift = Jd[:, ZETA_IDX] @ zeta_dot
+            v_e = J_z.dot(zeta_dot)
+            drift = Jd_z.dot(zeta_dot)
         task = a_d + g.K_v * (v_d - v_e) + g.K_p * self.e
-        N = null_space_projector(J_z, J_pinv)
-        N_dot = null_space_projector_dot(J=J_z, J_dot=Jd[:, ZETA_IDX], J_pinv=J_pinv)
-        return J_pinv @ (task - drift) - N @ (g.k_N * zeta_dot + N_dot @ zeta_dot)
+        # N (k_N dzeta + dN dzeta) with N x = x - J^dagger (J x): no (10, 10) matrix is formed.
+        x = g.k_N * zeta_dot + null_space_projector_dot_times(
+            J=J_z, J_dot=Jd_z, J_pinv=J_pinv, x=zeta_dot, damping=g.damping
+        )
+        return J_pinv.dot(task - drift) - (x - J_pinv.dot(J_z.dot(x)))
 
     def update(self, *, terms, xi_dot, sigma_ddot, ref, dt_s: float):
         """Compute ddzeta_r, integrate the references over ``dt_s``; returns (zeta_r, dzeta_r, ddzeta_r).
@@ -172,9 +203,10 @@ def arm_inverse(J: np.ndarray, damping: float) -> np.ndarray:
     of eq. (7)-(10).
     """
     J_q = J[:, 6:12]
-    return J_q.T @ np.linalg.inv(J_q @ J_q.T + damping * damping * np.eye(6))
+    return J_q.T.dot(np.linalg.inv(J_q.dot(J_q.T) + damping * damping * _I6))
 
 
 def wrap_angle(a: float) -> float:
     """Wrap an angle difference into (-pi, pi]."""
+    a = float(a)  # a numpy scalar would make each operation below ~2.5x slower
     return a - 2.0 * math.pi * math.floor((a + math.pi) / (2.0 * math.pi))

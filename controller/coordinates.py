@@ -37,9 +37,19 @@ ZETA_IDX = np.array([0, 1, 2, 3, 6, 7, 8, 9, 10, 11])
 SIGMA_IDX = np.array([4, 5])
 
 
+def _floats(v: Array) -> list[float]:
+    """Components of a small vector as Python floats.
+
+    Scalar arithmetic on them is ~2.5x cheaper than on numpy scalars, and the rotation
+    helpers below run several times per control step.
+    """
+    return np.asarray(v, dtype=float).tolist()
+
+
 def skew(v: Array) -> Array:
     """Skew-symmetric matrix S(v) with S(v) w = v x w.  ``v`` shape (3,)."""
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    x, y, z = _floats(v)
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
 def rot_x(a_rad: float) -> Array:
@@ -71,9 +81,10 @@ def rotation_from_ypr(ypr_rad: Array) -> Array:
     -------
     (3, 3) rotation from body to world axes.
     """
-    cy, sy = math.cos(ypr_rad[0]), math.sin(ypr_rad[0])
-    cp, sp = math.cos(ypr_rad[1]), math.sin(ypr_rad[1])
-    cr, sr = math.cos(ypr_rad[2]), math.sin(ypr_rad[2])
+    yaw, pitch, roll = _floats(ypr_rad)
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    cp, sp = math.cos(pitch), math.sin(pitch)
+    cr, sr = math.cos(roll), math.sin(roll)
     return np.array(
         [
             [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
@@ -88,17 +99,19 @@ def ypr_from_rotation(R: Array) -> Array:
 
     Pitch is returned in [-pi/2, pi/2]; yaw and roll in (-pi, pi].
     """
-    yaw = math.atan2(R[1, 0], R[0, 0])
-    pitch = math.atan2(-R[2, 0], math.hypot(R[2, 1], R[2, 2]))
-    roll = math.atan2(R[2, 1], R[2, 2])
+    (r00, _, _), (r10, _, _), (r20, r21, r22) = np.asarray(R, dtype=float).tolist()
+    yaw = math.atan2(r10, r00)
+    pitch = math.atan2(-r20, math.hypot(r21, r22))
+    roll = math.atan2(r21, r22)
     return np.array([yaw, pitch, roll])
 
 
 def quat_wxyz_from_ypr(ypr_rad: Array) -> Array:
     """Unit quaternion [w, x, y, z] of Rz(psi) Ry(theta) Rx(phi)."""
-    cy, sy = math.cos(0.5 * ypr_rad[0]), math.sin(0.5 * ypr_rad[0])
-    cp, sp = math.cos(0.5 * ypr_rad[1]), math.sin(0.5 * ypr_rad[1])
-    cr, sr = math.cos(0.5 * ypr_rad[2]), math.sin(0.5 * ypr_rad[2])
+    yaw, pitch, roll = _floats(ypr_rad)
+    cy, sy = math.cos(0.5 * yaw), math.sin(0.5 * yaw)
+    cp, sp = math.cos(0.5 * pitch), math.sin(0.5 * pitch)
+    cr, sr = math.cos(0.5 * roll), math.sin(0.5 * roll)
     return np.array(
         [
             cr * cp * cy + sr * sp * sy,
@@ -111,7 +124,9 @@ def quat_wxyz_from_ypr(ypr_rad: Array) -> Array:
 
 def rotation_from_quat_wxyz(q: Array) -> Array:
     """Rotation matrix of a unit quaternion [w, x, y, z] (normalised here)."""
-    w, x, y, z = np.asarray(q, dtype=float) / math.sqrt(float(np.dot(q, q)))
+    w, x, y, z = _floats(q)
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w / n, x / n, y / n, z / n
     return np.array(
         [
             [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
@@ -123,19 +138,20 @@ def rotation_from_quat_wxyz(q: Array) -> Array:
 
 def quat_wxyz_from_rotation(R: Array) -> Array:
     """Unit quaternion [w, x, y, z] with w >= 0 of a rotation matrix (Shepperd's method)."""
-    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = np.asarray(R, dtype=float).tolist()
+    tr = r00 + r11 + r22
     if tr > 0.0:
         s = 2.0 * math.sqrt(1.0 + tr)
-        q = [0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s]
-    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
-        q = [(R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s]
-    elif R[1, 1] > R[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
-        q = [(R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s]
+        q = [0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s]
+    elif r00 > r11 and r00 > r22:
+        s = 2.0 * math.sqrt(1.0 + r00 - r11 - r22)
+        q = [(r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s]
+    elif r11 > r22:
+        s = 2.0 * math.sqrt(1.0 + r11 - r00 - r22)
+        q = [(r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s]
     else:
-        s = 2.0 * math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
-        q = [(R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s]
+        s = 2.0 * math.sqrt(1.0 + r22 - r00 - r11)
+        q = [(r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s]
     qa = np.array(q)
     return -qa if qa[0] < 0.0 else qa
 
@@ -145,16 +161,18 @@ def euler_rate_matrix(ypr_rad: Array) -> Array:
 
     Singular at theta = +-pi/2 (Remark 5.1).
     """
-    cy, sy = math.cos(ypr_rad[0]), math.sin(ypr_rad[0])
-    cp, sp = math.cos(ypr_rad[1]), math.sin(ypr_rad[1])
+    yaw, pitch, _ = _floats(ypr_rad)
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    cp, sp = math.cos(pitch), math.sin(pitch)
     return np.array([[0.0, -sy, cy * cp], [0.0, cy, sy * cp], [1.0, 0.0, -sp]])
 
 
 def euler_rate_matrix_dot(ypr_rad: Array, ypr_dot_rad_s: Array) -> Array:
     """Time derivative dT/dt of eq. (9) along the rates ``ypr_dot_rad_s``, shape (3, 3)."""
-    cy, sy = math.cos(ypr_rad[0]), math.sin(ypr_rad[0])
-    cp, sp = math.cos(ypr_rad[1]), math.sin(ypr_rad[1])
-    dy, dp = ypr_dot_rad_s[0], ypr_dot_rad_s[1]
+    yaw, pitch, _ = _floats(ypr_rad)
+    dy, dp, _ = _floats(ypr_dot_rad_s)
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    cp, sp = math.cos(pitch), math.sin(pitch)
     return np.array(
         [
             [0.0, -cy * dy, -sy * cp * dy - cy * sp * dp],
@@ -164,15 +182,53 @@ def euler_rate_matrix_dot(ypr_rad: Array, ypr_dot_rad_s: Array) -> Array:
     )
 
 
+def body_rate_matrix(ypr_rad: Array) -> Array:
+    """E(phi_b) = R_b^T T(phi_b) (3, 3), with omega_B = E dphi_b (eq. 9 in body axes).
+
+    In closed form (ZYX angles: psi, theta, phi):
+    E = [[-s_theta, 0, 1], [c_theta s_phi, c_phi, 0], [c_theta c_phi, -s_phi, 0]].
+    """
+    _, pitch, roll = _floats(ypr_rad)
+    cp, sp = math.cos(pitch), math.sin(pitch)
+    cr, sr = math.cos(roll), math.sin(roll)
+    return np.array([[-sp, 0.0, 1.0], [cp * sr, cr, 0.0], [cp * cr, -sr, 0.0]])
+
+
+def body_rate_matrix_dot(ypr_rad: Array, ypr_dot_rad_s: Array) -> Array:
+    """dE/dt (3, 3) of `body_rate_matrix` along the rates ``ypr_dot_rad_s``."""
+    _, pitch, roll = _floats(ypr_rad)
+    _, dp, dr = _floats(ypr_dot_rad_s)
+    cp, sp = math.cos(pitch), math.sin(pitch)
+    cr, sr = math.cos(roll), math.sin(roll)
+    return np.array(
+        [
+            [-cp * dp, 0.0, 0.0],
+            [cp * cr * dr - sp * sr * dp, -sr * dr, 0.0],
+            [-cp * sr * dr - sp * cr * dp, -cr * dr, 0.0],
+        ]
+    )
+
+
+def body_rate_matrix_inverse(ypr_rad: Array) -> Array:
+    """E^-1 = T^-1 R_b (3, 3), with dphi_b = E^-1 omega_B (eq. 9); singular at theta = +-pi/2.
+
+    In closed form: E^-1 = [[0, s_phi / c_theta, c_phi / c_theta], [0, c_phi, -s_phi],
+    [1, s_phi t_theta, c_phi t_theta]].
+    """
+    _, pitch, roll = _floats(ypr_rad)
+    cp, tp = math.cos(pitch), math.tan(pitch)
+    cr, sr = math.cos(roll), math.sin(roll)
+    return np.array([[0.0, sr / cp, cr / cp], [0.0, cr, -sr], [1.0, sr * tp, cr * tp]])
+
+
 def euler_rates_from_body_rate(ypr_rad: Array, omega_B_rad_s: Array) -> Array:
     """dphi_b from the body-axes angular velocity: dphi_b = T^-1 R_b omega_B (eq. 9)."""
-    R = rotation_from_ypr(ypr_rad)
-    return np.linalg.solve(euler_rate_matrix(ypr_rad), R @ omega_B_rad_s)
+    return body_rate_matrix_inverse(ypr_rad) @ omega_B_rad_s
 
 
 def body_rate_from_euler_rates(ypr_rad: Array, ypr_dot_rad_s: Array) -> Array:
     """omega_B = R_b^T T(phi_b) dphi_b (eq. 9), shape (3,)."""
-    return rotation_from_ypr(ypr_rad).T @ (euler_rate_matrix(ypr_rad) @ ypr_dot_rad_s)
+    return body_rate_matrix(ypr_rad) @ ypr_dot_rad_s
 
 
 # --------------------------------------------------------------------------- MuJoCo
@@ -207,7 +263,7 @@ def mujoco_velocity_map(xi: Array) -> Array:
     Generalised forces transform as u = J_mj^T qfrc.
     """
     J = np.eye(12)
-    J[3:6, 3:6] = rotation_from_ypr(xi[3:6]).T @ euler_rate_matrix(xi[3:6])
+    J[3:6, 3:6] = body_rate_matrix(xi[3:6])
     return J
 
 
@@ -220,7 +276,8 @@ def xi_ddot_from_mujoco(xi: Array, xi_dot: Array, qacc: Array) -> Array:
     ypr, ypr_dot = xi[3:6], xi_dot[3:6]
     R = rotation_from_ypr(ypr)
     rhs = R @ qacc[3:6] - euler_rate_matrix_dot(ypr, ypr_dot) @ ypr_dot
-    return np.concatenate((qacc[0:3], np.linalg.solve(euler_rate_matrix(ypr), rhs), qacc[6:]))
+    T_inv = body_rate_matrix_inverse(ypr) @ R.T  # T^-1 = E^-1 R_b^T
+    return np.concatenate((qacc[0:3], T_inv @ rhs, qacc[6:]))
 
 
 # ------------------------------------------------------------------------ Pinocchio
@@ -236,7 +293,7 @@ class PinocchioFreeFlyerMap:
       ``J_map = blkdiag(R_b^T, R_b^T T(phi_b), I_6)``; dynamics transform as
       M(xi) = J_map^T M_v J_map and u = J_map^T tau_v (this gives eq. 12);
     * ``J_dot`` (12, 12): dJ_map/dt along dxi,
-      ``blkdiag(-S(omega_B) R^T, -S(omega_B) R^T T + R^T dT, 0)``;
+      ``blkdiag(-S(omega_B) R^T, dE/dt, 0)`` with E = R^T T (`body_rate_matrix`);
     * ``R`` (3, 3): R_b(phi_b).
 
     The buffers are overwritten by the next update; copy what you keep.
@@ -252,22 +309,20 @@ class PinocchioFreeFlyerMap:
         """Refresh the buffers at configuration xi (12,) and, if given, rates dxi (12,)."""
         ypr = xi[3:6]
         R = rotation_from_ypr(ypr)
-        T = euler_rate_matrix(ypr)
         Rt = R.T
-        RtT = Rt @ T
-        w, x, y, z = quat_wxyz_from_ypr(ypr)
+        E = body_rate_matrix(ypr)
         q = self.q
         q[0:3] = xi[0:3]
-        q[3:7] = (x, y, z, w)
+        q[3:7] = quat_wxyz_from_ypr(ypr)[[1, 2, 3, 0]]  # Pinocchio stores [x, y, z, w]
         q[7:] = xi[6:]
         self.R = R
         self.J[0:3, 0:3] = Rt
-        self.J[3:6, 3:6] = RtT
+        self.J[3:6, 3:6] = E
         if xi_dot is not None:
             ypr_dot = xi_dot[3:6]
-            S = skew(RtT @ ypr_dot)
-            self.J_dot[0:3, 0:3] = -S @ Rt
-            self.J_dot[3:6, 3:6] = Rt @ euler_rate_matrix_dot(ypr, ypr_dot) - S @ RtT
+            # d(R^T)/dt = -S(omega_B) R^T; .dot, not @: half the cost on 3x3 operands
+            self.J_dot[0:3, 0:3] = skew(-E.dot(ypr_dot)).dot(Rt)
+            self.J_dot[3:6, 3:6] = body_rate_matrix_dot(ypr, ypr_dot)
 
 
 def pinocchio_q_from_xi(xi: Array) -> Array:

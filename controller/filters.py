@@ -569,8 +569,12 @@ class CommandFilter:
         if not (dt_s > 0 and omega_rad_s > 0):
             raise FilterConfigError("dt_s and omega_rad_s must be > 0")
         self._n, self._dt_s, self._w = int(n), float(dt_s), float(omega_rad_s)
-        wh = self._w * self._dt_s
-        self._phi = math.exp(-wh) * np.array([[1.0 + wh, self._dt_s], [-self._w * wh, 1.0 - wh]])
+        w, h = self._w, self._dt_s
+        wh = w * h
+        phi = math.exp(-wh) * np.array([[1.0 + wh, h], [-w * wh, 1.0 - wh]])
+        # (x - u, x') one period later, and x'' = -w^2 (x - u) - 2 w x' then: (3, 2).
+        self._transition = np.vstack((phi, np.array([-w * w, -2.0 * w]).dot(phi)))
+        self._deviation = np.zeros((2, self._n))  # scratch: (x - u, x') now
         self._est = np.zeros((3, self._n))
 
     def reset(self, x0: Array) -> None:
@@ -581,8 +585,11 @@ class CommandFilter:
     def update(self, u: Array) -> Array:
         """One period with input u (n,) held; returns (3, n): value, rate, acceleration."""
         u = np.asarray(u, dtype=float)
-        w = self._w
         # Deviation from the equilibrium (u, 0) decays with the transition matrix.
-        x, v = self._phi @ np.stack((self._est[0] - u, self._est[1]))
-        self._est = np.stack((u + x, v, -w * w * x - 2.0 * w * v))
-        return self._est.copy()
+        dev = self._deviation
+        np.subtract(self._est[0], u, out=dev[0])
+        dev[1] = self._est[1]
+        est = self._transition.dot(dev)
+        est[0] += u
+        self._est = est
+        return est.copy()

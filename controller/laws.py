@@ -13,6 +13,9 @@ never raises) -> read ``output``.
 Both turn the bottom layer's thrust f_z and body torques mu_b into rotor forces
 by eq. (35) and clip them to [0, f_max] (the plant cannot do otherwise); the
 output says when that happened.
+
+The per-step code writes products as ``A.dot(B)``: for operands this small NumPy's
+``@`` costs about twice as much (the matmul ufunc's dispatch).
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ from controller.adaptive import AdaptiveTerm, RbfRegressor, grid_centres, lyapun
 from controller.allocation import Allocation
 from controller.clik import Clik, arm_inverse, wrap_angle
 from controller.config import ControllerConfig
-from controller.coordinates import SIGMA_IDX, ZETA_IDX, euler_rate_matrix, rotation_from_ypr
+from controller.coordinates import ZETA_IDX, body_rate_matrix_inverse, rotation_from_ypr
 from controller.filters import CommandFilter, FirstOrderDifferentiator, TaylorDifferentiator
 from controller.model import RobotModel
 
@@ -71,10 +74,11 @@ def thrust_and_attitude_reference(u_f: np.ndarray, psi_r: float) -> tuple[float,
 
     Inverts eq. (27) exactly when u_f,z > 0.
     """
-    norm = math.sqrt(float(u_f @ u_f))
+    fx, fy, fz = u_f.tolist()  # Python floats: cheaper scalar arithmetic than numpy's
+    norm = math.sqrt(fx * fx + fy * fy + fz * fz)
     c, s = math.cos(psi_r), math.sin(psi_r)
-    theta = math.atan((u_f[0] * c + u_f[1] * s) / u_f[2])
-    phi = math.asin(max(-1.0, min(1.0, (u_f[0] * s - u_f[1] * c) / norm)))
+    theta = math.atan((fx * c + fy * s) / fz)
+    phi = math.asin(max(-1.0, min(1.0, (fx * s - fy * c) / norm)))
     return norm, theta, phi
 
 
@@ -84,15 +88,15 @@ def force_from_thrust_and_attitude(f_z: float, psi: float, theta: float, phi: fl
 
 
 def body_torque_from_u_mu(ypr: np.ndarray, u_mu: np.ndarray) -> np.ndarray:
-    """mu_b^b = R_b^T T^-T u_mu, eq. (34)."""
-    return rotation_from_ypr(ypr).T @ np.linalg.solve(euler_rate_matrix(ypr).T, u_mu)
+    """mu_b^b = R_b^T T^-T u_mu, eq. (34), with R_b^T T^-T = (T^-1 R_b)^T in closed form."""
+    return body_rate_matrix_inverse(ypr).T.dot(u_mu)
 
 
 def _finite_reference(ref) -> bool:
     """Every field of an end-effector reference is finite (sums of squares: NaN and inf propagate)."""
-    vectors = (ref.p_W_m, ref.v_W_m_s, ref.omega_W_rad_s, ref.a_W_m_s2, ref.alpha_W_rad_s2)
-    total = sum(float(x @ x) for x in vectors) + float(np.einsum("ij,ij->", ref.R_WE, ref.R_WE))
-    return math.isfinite(total)
+    p, v, w, a, dw = ref.p_W_m, ref.v_W_m_s, ref.omega_W_rad_s, ref.a_W_m_s2, ref.alpha_W_rad_s2
+    R = ref.R_WE
+    return math.isfinite(p.dot(p) + v.dot(v) + w.dot(w) + a.dot(a) + dw.dot(dw) + np.vdot(R, R))
 
 
 class _HierarchicalLaw:
@@ -144,7 +148,7 @@ class _HierarchicalLaw:
         if xi is None or ref is None:
             self.output.status = Status.NO_STATE
             return Status.NO_STATE
-        if not (np.isfinite(xi @ xi) and np.isfinite(xi_dot @ xi_dot) and _finite_reference(ref)):
+        if not (math.isfinite(xi.dot(xi) + xi_dot.dot(xi_dot)) and _finite_reference(ref)):
             self.output.status = Status.NONFINITE_INPUT
             return Status.NONFINITE_INPUT
         if not self._started:
@@ -173,7 +177,9 @@ class _HierarchicalLaw:
         zeta_r, zeta_r_dot, zeta_r_ddot = self.clik.update(
             terms=clik_terms, xi_dot=clik_rates, sigma_ddot=np.zeros(2), ref=ref, dt_s=dt_s
         )
-        if not np.isfinite(zeta_r @ zeta_r + zeta_r_dot @ zeta_r_dot + zeta_r_ddot @ zeta_r_ddot):
+        if not math.isfinite(
+            zeta_r.dot(zeta_r) + zeta_r_dot.dot(zeta_r_dot) + zeta_r_ddot.dot(zeta_r_ddot)
+        ):
             # Checked before the bottom layer so that no NaN reaches its integrators or chi_hat.
             self.clik.reset(xi[ZETA_IDX])
             self.output.status = Status.NONFINITE_REFERENCE
@@ -185,33 +191,34 @@ class _HierarchicalLaw:
             # references, and the CLIK's own state stays that of a level vehicle.
             J = terms.J
             P = arm_inverse(J, damping)
-            A = -P @ J[:, SIGMA_IDX]  # dq = A dsigma cancels the tilt's end-effector motion
+            A = -P.dot(J[:, 4:6])  # dq = A dsigma cancels the tilt's end-effector motion
             zeta_r, zeta_r_dot = zeta_r.copy(), zeta_r_dot.copy()
-            zeta_r[4:10] += A @ xi[4:6]
-            zeta_r_dot[4:10] += A @ xi_dot[4:6]
+            zeta_r[4:10] += A.dot(xi[4:6])
+            zeta_r_dot[4:10] += A.dot(xi_dot[4:6])
             if self.clik.gains.vehicle_error_compensation:
                 # Where the vehicle lags its reference the end-effector moves by -J_v e_v;
                 # the arm puts it back (the vehicle error itself is left to the inner loop).
-                B = P @ J[:, 0:4]
+                B = P.dot(J[:, 0:4])
                 e_v = zeta_r[0:4] - xi[0:4]
                 e_v[3] = wrap_angle(e_v[3])
-                zeta_r[4:10] += B @ e_v
-                zeta_r_dot[4:10] += B @ (zeta_r_dot[0:4] - xi_dot[0:4])
+                zeta_r[4:10] += B.dot(e_v)
+                zeta_r_dot[4:10] += B.dot(zeta_r_dot[0:4] - xi_dot[0:4])
         out = self.output
         out.ee_error = self.clik.e
         status, f_z, mu_B, tau = self._bottom(terms, zeta_r, zeta_r_dot, zeta_r_ddot, dt_s)
-        if not np.isfinite(f_z + mu_B @ mu_B + tau @ tau):
+        if not math.isfinite(f_z + mu_B.dot(mu_B) + tau.dot(tau)):
             self.reset(xi)
             out.status = Status.NUMERICAL_FAILURE
             return Status.NUMERICAL_FAILURE
         f = self.allocation.forces_from_wrench(f_z, mu_B)
         if self._allocation_mode == "yaw_last":
             f_prio = self.allocation.forces_yaw_last(f_z, mu_B)
-            out.saturated = bool(np.any(np.abs(f_prio - f) > 1e-9))  # wrench not fully realised
-            f_clipped = np.clip(f_prio, 0.0, self.allocation.max_force_n)
+            # Array methods, not np.any/np.clip: half the cost (no function dispatch).
+            out.saturated = bool((np.abs(f_prio - f) > 1e-9).any())  # wrench not fully realised
+            f_clipped = f_prio.clip(0.0, self.allocation.max_force_n)
         else:
-            f_clipped = np.clip(f, 0.0, self.allocation.max_force_n)
-            out.saturated = bool(np.any(f_clipped != f))
+            f_clipped = f.clip(0.0, self.allocation.max_force_n)
+            out.saturated = bool((f_clipped != f).any())
         out.rotor_forces_n = f_clipped
         out.joint_torques_nm = tau
         out.thrust_n = f_z
@@ -296,54 +303,50 @@ class ModelBasedLaw(_HierarchicalLaw):
         xi, xi_dot = self._xi, self._xi_dot
         M = terms.M
         out = self.output
-        # Auxiliary inputs eq. (23)-(25): p, psi, q (indices of zeta in xi).
-        xi_r = np.empty(12)
-        xi_r_dot = np.empty(12)
+        # Auxiliary inputs eq. (23)-(25): p, psi, q (indices of zeta in xi). The roll/pitch
+        # entries hold the measured state (zero error) until their references exist, below.
+        xi_r = xi.copy()
+        xi_r_dot = xi_dot.copy()
         xi_r[ZETA_IDX] = zeta_r
         xi_r_dot[ZETA_IDX] = zeta_r_dot
         err = xi_r - xi
         err[3] = wrap_angle(err[3])
-        alpha = np.empty(12)
+        alpha = np.zeros(12)
         alpha[ZETA_IDX] = zeta_r_ddot
-        r = M @ self._delta_hat if self.adaptive.enabled else np.zeros(12)
-        # Position controller eq. (26) with M_bar: only the psi column of M_pphi.
-        alpha[ZETA_IDX] += (
-            self.K_V[ZETA_IDX] * (xi_r_dot[ZETA_IDX] - xi_dot[ZETA_IDX])
-            + self.K_P[ZETA_IDX] * err[ZETA_IDX]
-        )
-        u_f = (
-            M[0:3, 0:4] @ alpha[0:4]
-            + M[0:3, 6:12] @ alpha[6:12]
-            + terms.c[0:3]
-            + terms.g[0:3]
-            + r[0:3]
-        )
+        alpha += self.K_V * (xi_r_dot - xi_dot) + self.K_P * err
+        # g + C dxi + r, eq. (26), (33), (36) (C dxi is zero unless compensate_coriolis).
+        bias = terms.g + terms.c if self.with_coriolis else terms.g
+        if self.adaptive.enabled:
+            bias = bias + M.dot(self._delta_hat)
+        # Position controller eq. (26) with M_bar: alpha's roll/pitch rows are still zero, so
+        # M[0:3] alpha uses only the psi column of M_pphi.
+        u_f = M[0:3].dot(alpha) + bias[0:3]
         status, f_z, theta_r, phi_r = self._attitude_reference(u_f, float(zeta_r[3]))
         # Attitude controller eq. (31)-(32) with Taylor-differentiated references [36].
         est = self.sigma_r_filter.update(np.array([theta_r, phi_r]))
         sigma_r_dot, sigma_r_ddot = est[1].copy(), est[2].copy()
         self._sigma_r_ddot = sigma_r_ddot
-        if self._command_filter:  # the filter state is the (smooth) roll/pitch reference
-            theta_r, phi_r = float(est[0][0]), float(est[0][1])
-        xi_r[4:6] = (theta_r, phi_r)
+        # With the command filter its state is the (smooth) roll/pitch reference.
+        xi_r[4:6] = est[0] if self._command_filter else (theta_r, phi_r)
         xi_r_dot[4:6] = sigma_r_dot
         err[4:6] = xi_r[4:6] - xi[4:6]
         alpha[4:6] = (
             sigma_r_ddot + self.K_V[4:6] * (sigma_r_dot - xi_dot[4:6]) + self.K_P[4:6] * err[4:6]
         )
         # eq. (33) and (36): the lower rows of M alpha + C dxi + g + r (full M there).
-        u_rest = M[3:12] @ alpha + terms.c[3:12] + terms.g[3:12] + r[3:12]
+        u_rest = M[3:12].dot(alpha) + bias[3:12]
         mu_B = body_torque_from_u_mu(xi[3:6], u_rest[0:3])  # eq. (34)
         tau = u_rest[3:9]
         # Adaptive update eq. (47)/(56) with this step's errors; used next step.
         if self.adaptive.enabled:
             z = self._z
             z[:12], z[12:] = xi, xi_dot
-            self._delta_hat = np.array(
-                self.adaptive.update(z=z, xi_err=err, xi_dot_err=xi_r_dot - xi_dot, dt_s=dt_s)
+            delta_hat = self.adaptive.update(
+                z=z, xi_err=err, xi_dot_err=xi_r_dot - xi_dot, dt_s=dt_s
             )
+            self._delta_hat = delta_hat.copy()  # the update returns a view of its buffer
             out.chi_hat_norm = self.adaptive.chi_norm
-        out.delta_hat_norm = float(np.linalg.norm(self._delta_hat))
+        out.delta_hat_norm = math.sqrt(self._delta_hat.dot(self._delta_hat))
         out.xi_r, out.xi_r_dot, out.alpha, out.u_f_W_n = xi_r, xi_r_dot, alpha, u_f
         return status, f_z, mu_B, tau
 

@@ -181,7 +181,7 @@ class ControlLoop:
             else:
                 motors = self.allocation.command_from_force(forces)
             self._forces, self._motors, self._tau = forces, motors, out.joint_torques_nm
-            tau_applied = np.clip(self._tau, -self._tau_max, self._tau_max)
+            tau_applied = self._tau.clip(-self._tau_max, self._tau_max)
             self.estimator.set_input(self.applied_input(xi_hat, forces, tau_applied))
         elif self._forces is None:
             return None

@@ -13,6 +13,10 @@ angle rates, not body angular velocity. The velocity map of
 End-effector kinematics: the geometric Jacobian with respect to dxi,
 J_xi = [J_b T_A, J_eb] (eq. 7-9), so v_e = [dp_e, omega_e] = J_xi dxi; its
 columns split into J_eta, J_sigma, J_zeta as in eq. (10).
+
+The per-step queries (`RobotModel.terms`, `RobotModel.mass_matrix_and_gravity`) write
+products as ``A.dot(B)``: for operands this small NumPy's ``@`` costs about twice as
+much (the matmul ufunc's dispatch), and these run every control step.
 """
 
 from __future__ import annotations
@@ -153,7 +157,7 @@ class RobotModel:
         M_pin = pin.crba(self.model, self.data, q)
         g_pin = pin.computeGeneralizedGravity(self.model, self.data, q)
         J_T = J.T
-        return J_T @ M_pin @ J, J_T @ g_pin
+        return J_T.dot(M_pin).dot(J), J_T.dot(g_pin)
 
     def coriolis(self, xi: np.ndarray, xi_dot: np.ndarray) -> np.ndarray:
         """C(xi, dxi) dxi (12,) in xi coordinates (see the module docstring)."""
@@ -181,7 +185,7 @@ class RobotModel:
         ff = self._map
         ff.update(xi, xi_dot)
         q, J_map, J_map_dot = ff.q, ff.J, ff.J_dot
-        v = J_map @ xi_dot
+        v = J_map.dot(xi_dot)
         # Kinematics, joint Jacobians and their time variation (one pass).
         pin.computeJointJacobiansTimeVariation(model, data, q, v)
         J_pin = pin.getFrameJacobian(model, data, self.ee_frame_id, LWA)
@@ -192,21 +196,21 @@ class RobotModel:
         J_mapT = J_map.T
         if with_coriolis:
             nle = pin.nonLinearEffects(model, data, q, v)
-            c = J_mapT @ (M_pin @ (J_map_dot @ xi_dot) + nle - g_pin)
+            c = J_mapT.dot(M_pin.dot(J_map_dot.dot(xi_dot)) + nle - g_pin)
         else:
             c = np.zeros(12)
-        J = J_pin @ J_map
-        J_dot = Jd_pin @ J_map + J_pin @ J_map_dot
+        J = J_pin.dot(J_map)
+        J_dot = Jd_pin.dot(J_map) + J_pin.dot(J_map_dot)
         return ModelTerms(
-            M=J_mapT @ M_pin @ J_map,
+            M=J_mapT.dot(M_pin).dot(J_map),
             c=c,
-            g=J_mapT @ g_pin,
+            g=J_mapT.dot(g_pin),
             p_e=oMf.translation.copy(),
             R_e=oMf.rotation.copy(),
             J=J,
             J_dot=J_dot,
-            v_e=J @ xi_dot,
-            J_dot_xi_dot=J_dot @ xi_dot,
+            v_e=J.dot(xi_dot),
+            J_dot_xi_dot=J_dot.dot(xi_dot),
         )
 
     def jacobian_dot(self, xi: np.ndarray, xi_dot: np.ndarray) -> np.ndarray:
@@ -218,10 +222,10 @@ class RobotModel:
         model, data = self.model, self.data
         ff = self._map
         ff.update(xi, xi_dot)
-        pin.computeJointJacobiansTimeVariation(model, data, ff.q, ff.J @ xi_dot)
+        pin.computeJointJacobiansTimeVariation(model, data, ff.q, ff.J.dot(xi_dot))
         J_pin = pin.getFrameJacobian(model, data, self.ee_frame_id, LWA)
         Jd_pin = pin.getFrameJacobianTimeVariation(model, data, self.ee_frame_id, LWA)
-        return Jd_pin @ ff.J + J_pin @ ff.J_dot
+        return Jd_pin.dot(ff.J) + J_pin.dot(ff.J_dot)
 
     def forward_dynamics(self, xi: np.ndarray, xi_dot: np.ndarray, u: np.ndarray) -> np.ndarray:
         """ddxi = M^-1 (u - C dxi - g), eq. (11) with d = 0; u (12,) in xi coordinates."""

@@ -26,7 +26,7 @@ import math
 
 import numpy as np
 
-from controller.coordinates import euler_rate_matrix, rotation_from_ypr
+from controller.coordinates import body_rate_matrix, rotation_from_ypr
 from controller.filters import FirstOrderDifferentiator
 from controller.model import RobotModel
 
@@ -57,12 +57,13 @@ def observer_gains(omega_rad_s: float, dt_s: float) -> np.ndarray:
 def generalized_input(xi: np.ndarray, wrench: np.ndarray, tau_nm: np.ndarray) -> np.ndarray:
     """u (12,) of eq. (12) from thrust/body torques [f_z, mu_b^b] (4,) and joint torques (6,).
 
-    u = [R_b e_z f_z, T^T R_b mu_b^b, tau]: the inverse of eq. (34).
+    u = [R_b e_z f_z, T^T R_b mu_b^b, tau]: the inverse of eq. (34); T^T R_b = (R_b^T T)^T
+    is the closed-form `body_rate_matrix` transposed.
     """
-    R = rotation_from_ypr(xi[3:6])
+    ypr = xi[3:6]
     u = np.empty(12)
-    u[0:3] = R[:, 2] * wrench[0]
-    u[3:6] = euler_rate_matrix(xi[3:6]).T @ (R @ wrench[1:4])
+    u[0:3] = rotation_from_ypr(ypr)[:, 2] * wrench[0]
+    u[3:6] = body_rate_matrix(ypr).T.dot(wrench[1:4])
     u[6:12] = tau_nm
     return u
 
@@ -114,7 +115,7 @@ class ModelObserver:
         acc = np.linalg.solve(M, self._u - g) + self.unmodelled
         xi = self.xi + dt * self.xi_dot + 0.5 * dt * dt * acc
         xi_dot = self.xi_dot + dt * acc
-        if np.all(np.isfinite(xi_meas)):
+        if np.isfinite(xi_meas).all():
             r = xi_meas - xi
             for i in _WRAPPED:
                 r[i] = math.remainder(r[i], 2.0 * math.pi)

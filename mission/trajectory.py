@@ -142,13 +142,14 @@ def _reference_on_path(
     ypr_dot = dypr_ds_rad * s_dot
     ypr_ddot = dypr_ds_rad * s_ddot
     T = euler_rate_matrix(ypr_rad)
+    # .dot, not @: half the cost on 3x3 operands, and this runs every control step.
     return EndEffectorReference(
         p_W_m=p_W_m,
         R_WE=rotation_from_ypr(ypr_rad),
         v_W_m_s=dp_ds_W_m * s_dot,
-        omega_W_rad_s=T @ ypr_dot,
+        omega_W_rad_s=T.dot(ypr_dot),
         a_W_m_s2=d2p_ds2_W_m * s_dot**2 + dp_ds_W_m * s_ddot,
-        alpha_W_rad_s2=T @ ypr_ddot + euler_rate_matrix_dot(ypr_rad, ypr_dot) @ ypr_dot,
+        alpha_W_rad_s2=T.dot(ypr_ddot) + euler_rate_matrix_dot(ypr_rad, ypr_dot).dot(ypr_dot),
     )
 
 
@@ -248,6 +249,7 @@ class HelixTrajectory:
     yaw_change_rad: float = math.pi / 4.0
     roll_change_rad: float = math.pi / 4.0
     _ypr0_rad: Array = field(init=False, repr=False)
+    _dypr_ds_rad: Array = field(init=False, repr=False)
     _c_W_m: Array = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -278,7 +280,10 @@ class HelixTrajectory:
         a0 = self.start_angle_rad
         c = self.p0_W_m - self.radius_m * np.array([math.cos(a0), math.sin(a0), 0.0])
         c.flags.writeable = False
+        dypr_ds = np.array([self.yaw_change_rad, 0.0, self.roll_change_rad])
+        dypr_ds.flags.writeable = False
         set_(self, "_ypr0_rad", ypr0)
+        set_(self, "_dypr_ds_rad", dypr_ds)
         set_(self, "_c_W_m", c)
 
     @property
@@ -313,10 +318,6 @@ class HelixTrajectory:
             s_dot=s_dot,
             s_ddot=s_ddot,
         )
-
-    @property
-    def _dypr_ds_rad(self) -> Array:
-        return np.array([self.yaw_change_rad, 0.0, self.roll_change_rad])
 
 
 def _rotation_matrix(name: str, value: object) -> Array:

@@ -14,6 +14,7 @@ from controller.clik import (
     ClikGains,
     null_space_projector,
     null_space_projector_dot,
+    null_space_projector_dot_times,
     orientation_error,
     right_pseudo_inverse,
 )
@@ -51,6 +52,23 @@ def test_pseudo_inverse_and_null_space_projector(robot):
     np.testing.assert_allclose(N_dot, (N_at(h) - N_at(-h)) / (2 * h), atol=1e-7)
     # Damped least squares tends to the right inverse as the damping vanishes.
     np.testing.assert_allclose(right_pseudo_inverse(J, 1e-8), J_pinv, atol=1e-10)
+
+
+@pytest.mark.parametrize("damping", [0.0, 0.05])
+def test_null_space_projector_dot_times_is_the_matrix_applied(robot, damping):
+    """The matrix-free dN/dt x of the control step equals `null_space_projector_dot` @ x."""
+    rng = np.random.default_rng(6)
+    xi, xi_dot = random_state(rng)
+    t = robot.terms(xi, xi_dot)
+    J, J_dot = t.J_zeta, t.J_dot[:, co.ZETA_IDX]
+    J_pinv = right_pseudo_inverse(J, damping)
+    x = rng.normal(size=10)
+    np.testing.assert_allclose(
+        null_space_projector_dot_times(J=J, J_dot=J_dot, J_pinv=J_pinv, x=x, damping=damping),
+        null_space_projector_dot(J=J, J_dot=J_dot, J_pinv=J_pinv) @ x,
+        rtol=1e-10,
+        atol=1e-12,
+    )
 
 
 @pytest.mark.parametrize("feedthrough", [True, False])

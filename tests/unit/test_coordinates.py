@@ -84,3 +84,16 @@ def test_pinocchio_map_and_its_derivative():
         co.pinocchio_velocity_map(xi + h * xi_dot) - co.pinocchio_velocity_map(xi - h * xi_dot)
     ) / (2 * h)
     np.testing.assert_allclose(co.pinocchio_velocity_map_dot(xi, xi_dot), Jd_fd, atol=1e-8)
+
+
+@pytest.mark.parametrize("ypr", YPRS[:5])
+def test_closed_form_body_rate_matrix_its_inverse_and_derivative(ypr):
+    E = co.body_rate_matrix(ypr)
+    np.testing.assert_allclose(
+        E, co.rotation_from_ypr(ypr).T @ co.euler_rate_matrix(ypr), atol=1e-15
+    )
+    np.testing.assert_allclose(co.body_rate_matrix_inverse(ypr) @ E, np.eye(3), atol=1e-12)
+    rate = np.array([0.3, -0.7, 1.1])
+    h = 1e-6
+    Ep, Em = co.body_rate_matrix(ypr + h * rate), co.body_rate_matrix(ypr - h * rate)
+    np.testing.assert_allclose(co.body_rate_matrix_dot(ypr, rate), (Ep - Em) / (2 * h), atol=1e-8)
