@@ -291,6 +291,7 @@ class FailureState:
         self._rng = np.random.default_rng([seed, 2])
         self._unit: dict[FailureUnit, FailureType] = {}  # single-instance units in failure
         self._rotor = [FailureType.OK] * N_ROTORS
+        self._rotors_ok = True  # no rotor failure in force
         self._last: dict[FailureUnit, object] = {}  # last output, per unit (STUCK's memory)
         self._stuck: dict[FailureUnit, object] = {}
         self._last_thrust_n = np.zeros(N_ROTORS)
@@ -318,6 +319,7 @@ class FailureState:
             for i in rotors:
                 self._rotor[i] = kind
                 self._stuck_thrust_n[i] = self._last_thrust_n[i]
+            self._rotors_ok = all(k is FailureType.OK for k in self._rotor)
             where = "all rotors" if instance == 0 else f"rotor {instance - 1}"
             return Outcome(MavResult.ACCEPTED, f"{unit.name} {kind.name}: {where}")
         if kind is FailureType.OK:
@@ -357,6 +359,9 @@ class FailureState:
     def rotor_thrusts_n(self, commanded_n: Array) -> Array:
         """Thrusts (8,) [N] the rotors produce for the commanded ones (8,): OFF 0, STUCK held."""
         out = np.array(commanded_n, dtype=float)
+        if self._rotors_ok:  # the usual case: skip the per-rotor loop
+            self._last_thrust_n = out.copy()
+            return out
         for i, kind in enumerate(self._rotor):
             if kind is FailureType.OFF:
                 out[i] = 0.0
@@ -375,13 +380,11 @@ class FailureState:
                 [baro.abs_pressure_hpa, baro.pressure_alt_m, baro.temperature_degc]
             ),
         }
-        fields = HIL_SENSOR_ALL
-        for unit, nominal in values.items():
-            out = self._filter(unit, nominal)
-            if out is None:
-                fields &= ~SENSOR_BITS[unit]
-                out = np.full(3, math.nan)  # missing means NaN, for readers ignoring the bits
-            values[unit] = out
+        if self._unit:
+            fields = self._filter_sensors(values)
+        else:  # nothing in force (the usual case): as _filter, without its per-unit calls
+            fields = HIL_SENSOR_ALL
+            self._last.update(values)
         p_hpa, alt_m, temp_c = (float(v) for v in values[FailureUnit.SENSOR_BARO])
         return HilSensorReadings(
             accel_B_m_s2=values[FailureUnit.SENSOR_ACCEL],
@@ -392,6 +395,17 @@ class FailureState:
             temperature_degc=temp_c,
             fields_updated=fields,
         )
+
+    def _filter_sensors(self, values: dict[FailureUnit, Array]) -> int:
+        """Replace each HIL_SENSOR reading by its unit's output (NaN if off); the fields bits."""
+        fields = HIL_SENSOR_ALL
+        for unit, nominal in values.items():
+            out = self._filter(unit, nominal)
+            if out is None:
+                fields &= ~SENSOR_BITS[unit]
+                out = np.full(3, math.nan)  # missing means NaN, for readers ignoring the bits
+            values[unit] = out
+        return fields
 
     def gps(self, fix: GpsSample) -> GpsSample | None:
         """The faulty receiver's fix; None: HIL_GPS is not sent."""
@@ -482,17 +496,19 @@ def physics_fault(data: mujoco.MjData) -> str | None:
     an invalid value got past the plant's validation, which is a bug worth
     stopping for too. Non-finite qpos/qvel covers MuJoCo's auto-reset being off.
     """
+    counts = data.warning.number  # one array read: each data.warning[i] costs ~1 us
     for warning, what in _STATE_WARNINGS.items():
-        w = data.warning[warning]
-        if w.number:
+        if counts[warning]:
             return (
-                f"MuJoCo found a NaN, Inf or huge value in {what} at DOF {w.lastinfo} "
-                "and reset the state"
+                f"MuJoCo found a NaN, Inf or huge value in {what} at DOF "
+                f"{data.warning[warning].lastinfo} and reset the state"
             )
-    w = data.warning[mujoco.mjtWarning.mjWARN_BADCTRL]
-    if w.number:
-        return f"a NaN, Inf or huge control reached actuator {w.lastinfo}"
-    if not (np.all(np.isfinite(data.qpos)) and np.all(np.isfinite(data.qvel))):
+    if counts[mujoco.mjtWarning.mjWARN_BADCTRL]:
+        return (
+            "a NaN, Inf or huge control reached actuator "
+            f"{data.warning[mujoco.mjtWarning.mjWARN_BADCTRL].lastinfo}"
+        )
+    if not (np.isfinite(data.qpos).all() and np.isfinite(data.qvel).all()):
         return "non-finite qpos or qvel"
     return None
 
@@ -554,12 +570,12 @@ class CrashDetector:
 
     def update(self, data: mujoco.MjData, t_us: int) -> Crash | None:
         """Judge the state after a frame at simulated time ``t_us`` [us]; a new crash or None."""
-        speed = float(np.linalg.norm(data.qvel[0:3]))
-        x, y = data.qpos[4], data.qpos[5]  # quaternion w, x, y, z at qpos[3:7]
+        v = data.qvel[0:3]
+        speed = math.sqrt(v.dot(v))  # np.linalg.norm's arithmetic without its checks (~1.3 us)
+        _, x, y, _ = data.qpos[3:7].tolist()  # quaternion w, x, y, z at qpos[3:7]
         tilt = math.acos(min(1.0, max(-1.0, 1.0 - 2.0 * (x * x + y * y))))
         ncon = data.ncon
-        geoms = data.contact.geom[:ncon] if ncon else np.zeros((0, 2), dtype=int)
-        touching = bool(np.any(geoms == self._floor))
+        touching = bool(ncon) and bool(np.any(data.contact.geom[:ncon] == self._floor))
         reason = None
         if touching and self._speed_before > self.config.max_impact_speed_m_s:
             reason = (

@@ -94,7 +94,25 @@ class Plant:
         self._joint_madr = (self.model.M_rowadr + self.model.M_rownnz - 1)[6:].copy()
         self._ee = self.model.site("ee").id
         self.disturbance_W = np.zeros(6)  # d of eq. (73) applied (as -d) in the last step
+        self._cache_step_views()
         self.reset()
+
+    def _cache_step_views(self) -> None:
+        """Views into MjData and scratch buffers `step` uses (1000 calls per simulated s).
+
+        MjData's arrays never move, so views taken once stay valid; each attribute
+        lookup on MjData builds a new numpy wrapper (~0.1 us), each temporary ~0.3 us.
+        """
+        data = self.data
+        self._timestep = float(self.model.opt.timestep)
+        self._quat = data.qpos[3:7]
+        self._v_W = data.qvel[0:3]
+        self._omega_B = data.qvel[3:6]
+        self._dq = data.qvel[6:]
+        self._xfrc_vehicle = data.xfrc_applied[self._vehicle]
+        self._qfrc_joints = data.qfrc_applied[6:]
+        self._M = data.M
+        self._ctrl_lo, self._ctrl_hi = self.model.actuator_ctrlrange.T.copy()
 
     @property
     def timestep_s(self) -> float:
@@ -122,22 +140,35 @@ class Plant:
 
     def step(self, n: int = 1) -> None:
         """Advance ``n`` physics steps."""
-        data, dist = self.data, self.disturbances
+        model, data, dist = self.model, self.data, self.disturbances
         for _ in range(n):
-            qvel = data.qvel
             if dist.aerodynamic_enabled:
-                R = rotation_from_quat_wxyz(data.qpos[3:7])
-                d = dist.aerodynamic_wrench(data.time, qvel[0:3], R @ qvel[3:6])
-                data.xfrc_applied[self._vehicle] = -d  # world force and torque at the CoM
-                self.disturbance_W = d
+                self._apply_aerodynamic_wrench(dist)
             if dist.joint_friction_enabled:
-                # Eq. (74) is applied explicitly, and its slope 2 F |dq| makes the explicit step
-                # unstable on the light wrist above ~6 rad/s (a crash, a tumble). Friction never
-                # does more than stop a joint within one step: cap it there (M_ii |dq_i| / h).
-                dq = qvel[6:]
-                cap = data.M[self._joint_madr] * np.abs(dq) / self.model.opt.timestep
-                data.qfrc_applied[6:] = np.clip(dist.joint_friction_torque(dq), -cap, cap)
-            mujoco.mj_step(self.model, data)
+                self._apply_joint_friction(dist)
+            mujoco.mj_step(model, data)
+
+    def _apply_aerodynamic_wrench(self, dist: DisturbanceConfig) -> None:
+        """Apply -d of eq. (73) at the vehicle CoM (world force and torque), d from this state."""
+        t_s = self.data.time
+        if t_s < dist.t_w_s:
+            d = np.zeros(6)  # before the onset: no rotation needed
+        else:
+            omega_W = rotation_from_quat_wxyz(self._quat).dot(self._omega_B)
+            d = dist.aerodynamic_wrench(t_s, self._v_W, omega_W)
+        np.negative(d, out=self._xfrc_vehicle)
+        self.disturbance_W = d
+
+    def _apply_joint_friction(self, dist: DisturbanceConfig) -> None:
+        """Apply tau_f of eq. (74) to the joints, from this state, capped (see below).
+
+        Eq. (74) is applied explicitly, and its slope 2 F |dq| makes the explicit step
+        unstable on the light wrist above ~6 rad/s (a crash, a tumble). Friction never does
+        more than stop a joint within one step: cap it there (M_ii |dq_i| / h).
+        """
+        dq = self._dq
+        cap = self._M.take(self._joint_madr) * np.abs(dq) / self._timestep
+        self._qfrc_joints[:] = dist.joint_friction_torque(dq).clip(-cap, cap)
 
     # ------------------------------------------------------------------ state
     def xi(self) -> np.ndarray:
@@ -157,5 +188,4 @@ class Plant:
 
     def applied_controls(self) -> np.ndarray:
         """The controls (14,) after MuJoCo's clipping to the actuator ranges."""
-        lo, hi = self.model.actuator_ctrlrange.T
-        return np.clip(self.data.ctrl, lo, hi)
+        return np.clip(self.data.ctrl, self._ctrl_lo, self._ctrl_hi)

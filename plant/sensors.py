@@ -34,6 +34,7 @@ Gazebo's bias random walks and turn-on biases are not modelled.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field, fields
 
@@ -140,15 +141,21 @@ class SensorConfig:
                 f"gps_satellites must be in [0, 254], got {self.gps_satellites}"
             )
 
-    @property
+    @functools.cached_property
     def gravity_W_m_s2(self) -> Array:
-        """g_W (3,) in the z-up world [m/s²]."""
-        return np.array([0.0, 0.0, -self.gravity_m_s2])
+        """g_W (3,) in the z-up world [m/s²] (read-only: computed once, read every frame)."""
+        return _read_only(np.array([0.0, 0.0, -self.gravity_m_s2]))
 
-    @property
+    @functools.cached_property
     def mag_field_W_gauss(self) -> Array:
-        """Earth field (3,) in world axes [gauss]."""
-        return world_from_ned(np.asarray(self.mag_field_ned_gauss, dtype=float))
+        """Earth field (3,) in world axes [gauss] (read-only: computed once, read every frame)."""
+        return _read_only(world_from_ned(np.asarray(self.mag_field_ned_gauss, dtype=float)))
+
+
+def _read_only(a: Array) -> Array:
+    """``a``, flagged read-only (a cached value shared by every caller)."""
+    a.setflags(write=False)
+    return a
 
 
 # --------------------------------------------------------------------- samples

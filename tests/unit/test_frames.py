@@ -162,3 +162,45 @@ def test_bad_origin_rejected() -> None:
         frames.GeodeticOrigin(lat_deg=95.0)
     with pytest.raises(ValueError, match="not finite"):
         frames.GeodeticOrigin(alt_msl_m=math.nan)
+
+
+# ------------------------------------------- scalar forms equal the array functions
+
+
+def _awkward_vectors(rng: np.random.Generator, n: int) -> np.ndarray:
+    """(n, 3) vectors over many magnitudes, with +-0 and NaN entries."""
+    v = rng.normal(size=(n, 3)) * 10.0 ** rng.uniform(-6, 6, size=(n, 1))
+    u = rng.random((n, 3))
+    v[u < 0.1], v[(u > 0.1) & (u < 0.2)], v[(u > 0.2) & (u < 0.25)] = 0.0, -0.0, math.nan
+    return v
+
+
+def test_component_forms_equal_the_array_forms_bit_for_bit():
+    for v in _awkward_vectors(np.random.default_rng(0), 2000):
+        ned = np.array(frames.ned_components_from_world(v))
+        frd = np.array(frames.frd_components_from_flu(v))
+        assert ned.tobytes() == frames.ned_from_world(v).tobytes()
+        assert frd.tobytes() == frames.frd_from_flu(v).tobytes()
+
+
+def _awkward_rotations(rng: np.random.Generator, n: int):
+    """Random rotations, and signed permutations (exact +-0 entries) in every branch."""
+    from controller.coordinates import rotation_from_quat_wxyz
+
+    for k in range(n):
+        if k % 2:
+            yield rotation_from_quat_wxyz(rng.normal(size=4))
+        else:
+            R = np.eye(3)[rng.permutation(3)] * rng.choice([-1.0, 1.0], size=3)
+            R = R * np.linalg.det(R)  # a proper rotation
+            R[R == 0.0] = rng.choice([0.0, -0.0], size=6)
+            yield R
+
+
+def test_quaternion_components_equal_the_matrix_route_bit_for_bit():
+    """P R D by entries and Shepperd on floats: the same bits as the 3x3 products and numpy."""
+    from controller.coordinates import quat_wxyz_from_rotation
+
+    for R in _awkward_rotations(np.random.default_rng(1), 4000):
+        expected = quat_wxyz_from_rotation(frames.rotation_ned_frd_from_world_body(R))
+        assert frames.quaternion_ned_frd_from_world_body(R).tobytes() == expected.tobytes()

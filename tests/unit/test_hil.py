@@ -437,3 +437,63 @@ def test_parser_property_valid_frames_survive_any_interleaving(segments, cuts) -
     assert got[: len(expected)] == expected
     assert all(m.get_type() == "HEARTBEAT" for m in out[len(expected) :])
     assert decoder.stats.bytes_in == len(data)
+
+
+# ------------------------------------- HilEncoder frames are pymavlink's, byte for byte
+
+
+def _random_messages(rng: np.random.Generator, n: int):
+    """Random messages of every type the plant sends (zero tails too: MAVLink 2 trims them)."""
+
+    def f(k: int = 1) -> list[float]:
+        v = rng.normal(size=k) * 10.0 ** rng.uniform(-3, 3)
+        v[rng.random(k) < 0.3] = 0.0
+        return [float(x) for x in v]
+
+    def i(hi: int) -> int:
+        return 0 if rng.random() < 0.3 else int(rng.integers(hi))
+
+    for _ in range(n):
+        yield mavlink.MAVLink_hil_sensor_message(i(2**63), *f(13), i(2**32), i(256))
+        yield mavlink.MAVLink_hil_state_quaternion_message(
+            i(2**63), f(4), *f(3), i(2**31), i(2**31), i(2**31),
+            *(i(2**15) for _ in range(3)), i(2**16), i(2**16), *(i(2**15) for _ in range(3))
+        )  # fmt: skip
+        yield mavlink.MAVLink_odometry_message(
+            i(2**63), i(256), i(256), *f(3), f(4), *f(6), f(21), f(21), i(256), i(256), i(128)
+        )
+        yield mavlink.MAVLink_hil_gps_message(
+            i(2**63), i(256), i(2**31), i(2**31), i(2**31), i(2**16), i(2**16), i(2**16),
+            i(2**15), i(2**15), i(2**15), i(2**16), i(256), i(256), i(2**16)
+        )  # fmt: skip
+        yield mavlink.MAVLink_hil_actuator_controls_message(i(2**63), f(16), i(256), i(2**63))
+        yield mavlink.MAVLink_command_ack_message(
+            i(2**16), i(256), i(256), i(2**31), i(256), i(256)
+        )
+        yield hil.encode_heartbeat()
+
+
+def test_encoder_frames_equal_pymavlinks_own_packing():
+    """Over random field values and 2000+ sequence numbers (wrapping at 256)."""
+    ours = hil.HilEncoder()
+    theirs = mavlink.MAVLink(None, srcSystem=hil.SIM_SYSTEM_ID, srcComponent=hil.SIM_COMPONENT_ID)
+    for msg in _random_messages(np.random.default_rng(11), 300):
+        expected = msg.pack(theirs)
+        theirs.seq = (theirs.seq + 1) % 256
+        assert ours.pack(msg) == expected, msg.get_type()
+
+
+def test_encoder_packs_messages_with_text_through_pymavlink():
+    msg = mavlink.MAVLink_statustext_message(mavlink.MAV_SEVERITY_INFO, b"plant up", 0, 0)
+    theirs = mavlink.MAVLink(None, srcSystem=hil.SIM_SYSTEM_ID, srcComponent=hil.SIM_COMPONENT_ID)
+    assert hil.HilEncoder().pack(msg) == msg.pack(theirs)
+
+
+def test_actuator_motors_are_numpys_clip_at_the_tolerance_edges():
+    edges = [0.0, -0.0, 1.0, 0.5, -1e-7, 1.0 + 1e-7, -hil.MOTOR_RANGE_TOLERANCE, 1e-300]
+    for u in edges:
+        msg = _through_bytes(
+            hil.encode_hil_actuator_controls(time_usec=1, motors=[u] * 8, armed=True)
+        )
+        expected = np.clip(np.array(msg.controls[:8], dtype=float), 0.0, 1.0)
+        assert hil.decode_hil_actuator_controls(msg).motors.tobytes() == expected.tobytes()
