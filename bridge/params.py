@@ -22,6 +22,8 @@ Names follow PX4's ``GROUP_NAME`` upper case, at most 16 characters:
 ``COM_*``          link-loss failsafe, PX4's names and defaults
                    (`bridge.vehicle_commander`): ``COM_DL_LOSS_T``,
                    ``COM_OF_LOSS_T``, ``COM_FAIL_ACT_T``
+``SYS_FAILURE_EN``  failure injection allowed (1, the default of this simulator;
+                   PX4's is 0), `controller.vehicle_glue`
 ``CA_FAILURE_MODE`` motor failure handling, PX4's: 0 ignore, 1 allocate around a
                    failed motor (`controller.allocation`)
 =================  ===========================================================
@@ -437,9 +439,18 @@ def failsafe_param_specs() -> list[ParamSpec]:
     ]
 
 
-def allocation_param_specs() -> list[ParamSpec]:
-    """Motor failure handling of the allocation (PX4's ``CA_FAILURE_MODE``, 0 or 1)."""
+def failure_param_specs() -> list[ParamSpec]:
+    """Failures: PX4's ``SYS_FAILURE_EN`` (injection allowed) and ``CA_FAILURE_MODE``."""
     return [
+        ParamSpec(
+            name="SYS_FAILURE_EN",
+            default=1.0,
+            min=0.0,
+            max=1.0,
+            unit="",
+            description="failure injection (MAV_CMD_INJECT_FAILURE): 0 refused, 1 applied",
+            integer=True,
+        ),
         ParamSpec(
             name="CA_FAILURE_MODE",
             default=1.0,
@@ -459,7 +470,7 @@ def vehicle_param_store(config: ControllerConfig) -> ParamStore:
             *gain_param_specs(config),
             *mission_param_specs(),
             *failsafe_param_specs(),
-            *allocation_param_specs(),
+            *failure_param_specs(),
         ]
     )
 

@@ -474,6 +474,8 @@ class ControllerNode:
                 controller_config=self.gains,
                 desc=self.desc,
             )
+            # --no-failure-injection is SYS_FAILURE_EN's start value (set before the thread runs)
+            self.vehicle.params.set("SYS_FAILURE_EN", float(cfg.failure_injection))
             self._open_failure_forwarder()
             self.vehicle.start()
             gcs, api, *extra = cfg.vehicle_links
@@ -844,6 +846,11 @@ class ControllerNode:
 
         if event.name == "CA_FAILURE_MODE":
             self._update_allocation()
+            return
+        if event.name == "SYS_FAILURE_EN":
+            if self.failures is not None:
+                self.failures.enabled = event.value == 1.0
+            self._say(f"failure injection {'on' if event.value == 1.0 else 'off'} (SYS_FAILURE_EN)")
             return
         if event.path is None:
             return  # the endpoint's own (MIS_*, COM_*)

@@ -29,8 +29,9 @@ Every injection the plant ACCEPTED, on time or late, is also reported to
 failure detector does from its ESC telemetry in SITL, and its allocation can
 fly around it (`controller.allocation`, ``CA_FAILURE_MODE``).
 
-PX4 refuses injection unless ``SYS_FAILURE_EN`` = 1; the equivalent here is the
-controller's ``--failure-injection`` (default on: this is a simulator). Off,
+PX4 refuses injection unless ``SYS_FAILURE_EN`` = 1; so does this vehicle, whose
+parameter starts at the controller's ``--failure-injection`` (default on: this is
+a simulator) and can be set at run time. Off,
 every request is answered DENIED with a STATUSTEXT saying why. A client that
 retries a command while the first one is in flight (MAVSDK resends after
 0.5 s) is not forwarded twice: the pending ACK answers it.
@@ -187,7 +188,7 @@ class FailureForwarder:
             c.failure_denied += 1
             self._answer(request, mavlink.MAV_RESULT_DENIED)
             self._notify(
-                "failure injection refused: disabled (--no-failure-injection)",
+                "failure injection refused: disabled (SYS_FAILURE_EN 0)",
                 mavlink.MAV_SEVERITY_WARNING,
             )
             self._say(f"failure injection {what} from {who}: DENIED (disabled)")

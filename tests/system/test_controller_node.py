@@ -161,6 +161,7 @@ class FakePlant:
         )
         self.decoder = HilDecoder()
         self.conn: socket.socket | None = None
+        self.others: list = []  # what else the controller sent (e.g. COMMAND_LONG)
 
     def accept(self, timeout_s: float = 20.0) -> None:
         self.server.settimeout(timeout_s)
@@ -187,6 +188,8 @@ class FakePlant:
             for msg in self.decoder.feed(data):
                 if msg.get_type() == "HIL_ACTUATOR_CONTROLS":
                     act = msg
+                else:
+                    self.others.append(msg)
         tau = self.link.recv(max(0.0, deadline - time.monotonic()))
         assert tau is not None, "no torque_cmd"
         assert act.time_usec == t_us and tau.t_us == t_us
@@ -356,6 +359,60 @@ def test_the_start_gate_holds_frame_0_until_armed_and_told_to_fly(run) -> None:
         assert cmd.armed and np.all((cmd.motors > 0.5) & (cmd.motors < 0.9)), cmd.motors
         cmd, _ = plant.answer(plant.send_frame(1))
         assert cmd.armed
+    finally:
+        gcs.close()
+
+
+def test_sys_failure_en_gates_injection_at_run_time(run) -> None:
+    # Given a flying controller (autostart) with its GCS link on a port we listen on
+    from pymavlink import mavutil
+
+    from tests.support.vehicle_rig import free_udp_ports, gcs_recv
+
+    (port,) = free_udp_ports(1, start=random.randrange(20000, 32000))
+    gcs = mavutil.mavlink_connection(
+        f"udpin:127.0.0.1:{port}", source_system=255, source_component=190, dialect="common"
+    )
+    try:
+        _proc, plant, _ = run("--autostart", "--gcs-link", f"udpout:127.0.0.1:{port}")
+        plant.accept()
+        k = 0
+        plant.answer(plant.send_frame(k))
+        assert gcs.wait_heartbeat(timeout=10.0) is not None
+
+        def set_param(value: float) -> None:
+            gcs.mav.param_set_send(1, 1, b"SYS_FAILURE_EN", value, 9)
+            echo = gcs_recv(gcs, "PARAM_VALUE", lambda m: m.param_id == "SYS_FAILURE_EN")
+            assert echo.param_value == value
+
+        def inject() -> tuple[int | None, list]:
+            """Motor 3 OFF, frames flowing until an ACK or a forwarded command (5 s at most)."""
+            nonlocal k
+            gcs.mav.command_long_send(1, 1, 420, 0, 101, 1, 3, 0, 0, 0, 0)
+            plant.others.clear()
+            deadline = time.monotonic() + 5.0
+            while time.monotonic() < deadline:  # the controller forwards before it answers
+                k += 1
+                plant.answer(plant.send_frame(k))
+                m = gcs.recv_match(type="COMMAND_ACK", blocking=False)
+                if m is not None and m.command == 420:
+                    return int(m.result), list(plant.others)
+                if any(m.get_type() == "COMMAND_LONG" for m in plant.others):
+                    return None, list(plant.others)
+            return None, list(plant.others)
+
+        # When SYS_FAILURE_EN is set to 0 and a failure injected
+        set_param(0.0)
+        result, got = inject()
+        # Then it is DENIED and never reaches the plant
+        assert result == mavlink.MAV_RESULT_DENIED
+        assert not [m for m in got if m.get_type() == "COMMAND_LONG"]
+        # When it is set back to 1, the same injection is forwarded to the plant
+        set_param(1.0)
+        result, got = inject()
+        forwarded = [m for m in got if m.get_type() == "COMMAND_LONG" and m.command == 420]
+        assert result is None and len(forwarded) == 1  # (its ACK would come from the plant)
+        assert (forwarded[0].param1, forwarded[0].param2, forwarded[0].param3) == (101, 1, 3)
     finally:
         gcs.close()
 
