@@ -719,8 +719,12 @@ class ControllerNode:
         drifted; its correction gains are tuned for one sample's noise, and a whole
         outage's innovation at once kicks the rate and unmodelled-acceleration states,
         which the law turns into saturated rotors (measured: 0.5 s without a pose,
-        then 30 cm of error and a diverged plant). The position restarts at the
-        sample; the rates are kept (prediction kept them plausible).
+        then 30 cm of error and a diverged plant). The estimate restarts at rest at
+        the sample: its rates are zeroed, not kept, and converge at the observer's
+        bandwidth. That soft start is deliberate: restarting with the true rates (or
+        the predicted ones, or rates fitted to the outage's innovation) hands the law
+        the whole drift at once and kicks harder or diverges (docs/assumptions.md,
+        "A pose-feed outage").
         """
         est = self.loop.estimator
         est.reset(np.array(xi_meas, dtype=float), self.loop.robot.gravity(xi_meas))
