@@ -17,6 +17,10 @@ pair) gone, so the same right inverse spreads its share over the others. With
 rotor 0 gone the hover needs 9.6 N of the partner (f_max 12.3 N) and the yaw
 torque is balanced by the arm opposite (6.4 / 3.2 N).
 
+When eq. (35) asks for forces out of [0, f_max], `Allocation.forces_yaw_last`
+solves a small box-constrained weighted least squares over the null space of
+Gamma instead (thrust, then roll/pitch, yaw last).
+
 Motor commands follow PX4's HIL_ACTUATOR_CONTROLS convention for multicopter
 motors: u in [0, 1], with rotor speed omega = u omega_max (as Gazebo's motor model
 maps it), hence f = gamma_t omega^2 = f_max u^2.
@@ -25,6 +29,13 @@ maps it), hence f = gamma_t omega^2 = f_max u^2.
 from __future__ import annotations
 
 import numpy as np
+
+# Saturated allocation (`Allocation.forces_yaw_last`): weights of the thrust, roll, pitch
+# and yaw errors (each in newtons of one rotor), and of the distance to eq. (35)'s f*.
+PRIORITY_WEIGHTS = (1e4, 1.0, 1.0, 1e-5)
+PREFERENCE_WEIGHT = 1e-9
+MAX_ITERATIONS = 24
+MULTIPLIER_TOLERANCE = 1e-9
 
 
 class Allocation:
@@ -66,6 +77,17 @@ class Allocation:
         self.gamma_inv = gamma.T @ np.linalg.inv(gamma @ gamma.T)
         # The largest thrust alone keeps every rotor <= f_max: 8 f_max with all eight.
         self.max_thrust_n = self.max_force_n / float(np.max(self.gamma_inv[:, 0]))
+        # The least squares of `forces_yaw_last`: || A f - b || with A = [W^1/2 S Gamma; lambda^1/2 I].
+        n = gamma.shape[1]
+        self._row_weights = np.sqrt(PRIORITY_WEIGHTS) / np.abs(self.gamma_all).max(axis=1)
+        self._preference = np.sqrt(PREFERENCE_WEIGHT)
+        self._ls_matrix = np.vstack(
+            (self._row_weights[:, None] * gamma, self._preference * np.eye(n))
+        )
+        self._working = np.ones(n, dtype=bool)
+        self._working[sorted(failed)] = False
+        self._upper = np.where(self._working, self.max_force_n, 0.0)
+        self._pinv_cache: dict[bytes, np.ndarray] = {}
 
     def wrench_from_forces(self, f_n: np.ndarray) -> np.ndarray:
         """[f_z, mu_x, mu_y, mu_z] (4,) [N, N m] of rotor forces f (8,) [N], eq. (13)."""
@@ -90,28 +112,76 @@ class Allocation:
     def forces_yaw_last(self, f_z_n: float, mu_B_nm: np.ndarray) -> np.ndarray:
         """Rotor forces in [0, f_max]: thrust first, then roll/pitch torque, yaw torque last.
 
-        f = f_T + r f_rp + s f_yaw with the largest r, then s, in [0, 1] that keep every
-        rotor in range. The yaw authority (drag arm c ~ 0.016 m against 0.247 m for
-        roll/pitch) is the first given up, as in PX4's mixer. Thrust alone is clipped
-        to [0, ``max_thrust_n``] (8 f_max, less with a rotor out).
+        Eq. (35), f* = Gamma^+ v with v = [f_z, mu_b^b], whenever f* is in range (each
+        rotor in [0, f_max], a failed one at 0): nominal flight is the exact inverse,
+        bit for bit. Otherwise the box-constrained weighted least squares
+
+            min_f  || W^(1/2) S (Gamma f - v) ||^2 + lambda || f - f* ||^2,  0 <= f <= f_max,
+
+        where S scales each row of Gamma to a largest entry of 1 (each wrench error in
+        newtons of one rotor) and W = diag(`PRIORITY_WEIGHTS`) puts thrust far above
+        roll/pitch torque and roll/pitch far above yaw torque: the yaw authority (drag
+        arm c ~ 0.016 m against 0.247 m for roll/pitch) is the first given up, as in
+        PX4's mixer, the thrust the last (weighted, not strict: 25 N m of tilt torque
+        out of reach costs 0.01 N of thrust). The small `PREFERENCE_WEIGHT` lambda
+        makes the minimiser unique, and zero at f*. Unlike scaling fixed eq. (35)
+        directions, this uses the null space of Gamma (4-dimensional with eight rotors, 3 with one out) to move
+        load off the saturated rotors: with rotor 0 out it gives about 1.5 times the
+        roll/pitch and yaw authority at hover. The thrust target is clipped to
+        [0, ``max_thrust_n``] (8 f_max, less with a rotor out).
+
+        Solved by the primal active-set method of Härkegård ("Efficient active set
+        algorithms for solving constrained least squares problems in aircraft control
+        allocation", IEEE CDC 2002) from clip(f*): every iterate is in range, and the
+        optimum is reached in a few iterations (at most `MAX_ITERATIONS`; the last
+        iterate is returned if not).
         """
-        f_max = self.max_force_n
         g = self.gamma_inv  # its columns: the forces of unit thrust, roll, pitch, yaw torque
-        f_t = g[:, 0] * min(max(f_z_n, 0.0), self.max_thrust_n)
-        f_rp = g[:, 1] * mu_B_nm[0] + g[:, 2] * mu_B_nm[1]
-        f_y = g[:, 3] * mu_B_nm[2]
-        r = _max_scale(f_t, f_rp, f_max)
-        base = f_t + r * f_rp
-        s = _max_scale(base, f_y, f_max) if r >= 1.0 else 0.0
-        return base + s * f_y
+        f_t = min(max(f_z_n, 0.0), self.max_thrust_n)
+        mu_x, mu_y, mu_z = float(mu_B_nm[0]), float(mu_B_nm[1]), float(mu_B_nm[2])
+        f_star = g[:, 0] * f_t + (g[:, 1] * mu_x + g[:, 2] * mu_y) + g[:, 3] * mu_z
+        if f_star.min() >= 0.0 and f_star.max() <= self.max_force_n:
+            return f_star
+        b = np.concatenate((self._row_weights * (f_t, mu_x, mu_y, mu_z), self._preference * f_star))
+        return self._active_set(b, f_star.clip(0.0, self._upper))
 
+    def _active_set(self, b: np.ndarray, f: np.ndarray) -> np.ndarray:
+        """min || A f - b ||^2 over 0 <= f <= f_max (failed rotors: 0), from the in-range f (8,)."""
+        A, ub, working = self._ls_matrix, self._upper, self._working
+        lower = f <= 0.0  # held at a bound (a failed rotor: at both, never released)
+        upper = f >= ub
+        for _ in range(MAX_ITERATIONS):
+            held = lower | upper
+            f_held = f * held
+            f_new = f_held + self._free_pinv(held).dot(b - A.dot(f_held))  # held rows: exact
+            outside = (f_new < 0.0) | (f_new > ub)
+            if not outside.any():
+                f = f_new
+                # KKT: the gradient A^T (A f - b) is >= 0 at a lower bound, <= 0 at an upper one.
+                grad = A.T.dot(A.dot(f) - b)
+                push = np.where(upper, grad, -grad) * (held & working)
+                i = int(push.argmax())
+                if push[i] <= MULTIPLIER_TOLERANCE:
+                    return f
+                lower[i] = upper[i] = False  # release the rotor that most wants to leave
+            else:  # step towards f_new up to the first bound it crosses, and hold that rotor
+                d = f_new - f
+                with np.errstate(all="ignore"):  # d is 0 only where not outside
+                    steps = np.where(outside, np.where(d < 0.0, -f, ub - f) / d, np.inf)
+                i = int(steps.argmin())
+                f = f + max(0.0, float(steps[i])) * d
+                lower[i], upper[i] = d[i] < 0.0, d[i] > 0.0
+                f[i] = ub[i] if upper[i] else 0.0
+        return f.clip(0.0, ub)
 
-def _max_scale(base: np.ndarray, d: np.ndarray, f_max: float) -> float:
-    """Largest s in [0, 1] with 0 <= base + s d <= f_max elementwise (base in range)."""
-    s = 1.0
-    for b, di in zip(base.tolist(), d.tolist(), strict=True):  # Python floats: 2x faster here
-        if di > 1e-12:
-            s = min(s, (f_max - b) / di)
-        elif di < -1e-12:
-            s = min(s, -b / di)
-    return max(0.0, s)
+    def _free_pinv(self, held: np.ndarray) -> np.ndarray:
+        """Pseudo-inverse (8, 12) of A's free columns, zero rows for held rotors; cached."""
+        key = held.tobytes()
+        p = self._pinv_cache.get(key)
+        if p is None:
+            free = np.flatnonzero(~held)
+            p = np.zeros(self._ls_matrix.T.shape)
+            if free.size:
+                p[free] = np.linalg.pinv(self._ls_matrix[:, free])
+            self._pinv_cache[key] = p
+        return p

@@ -14,10 +14,8 @@ simulated one, seed 0, truth record) and a controller (adaptive law,
 failure                       the behaviour asserted (figures printed at the end)
 ============================  ===================================================
 rotor 0 OFF                   the controller, told by the plant's ACK, allocates
-                              around it (CA_FAILURE_MODE 1): the PID flies on
-                              (< 3 cm); the adaptive law's noisy rotor commands
-                              saturate the partner rotor, the error passes 10 cm
-                              and the run ends (physics divergence or crash)
+                              around it (CA_FAILURE_MODE 1): the PID and the
+                              adaptive law fly on (< 3 cm)
 rotor 0 STUCK (MAVSDK)        survived: error stays < 6 cm
 pose feed OFF 0.25 s, then OK prediction only: every sample of the outage counted
                               invalid, error grows < 3 cm, kicked < 6 cm on the
@@ -211,23 +209,19 @@ def test_one_rotor_off_mid_helix_is_allocated_around(procs, tmp_path, robot, law
     # and rotor 0 produced no thrust from the frame the command preceded
     after = run.plant_t_s >= t_fail + 0.005
     assert np.all(run.applied[after, 0] == 0.0)
-    assert np.all(run.applied[(run.plant_t_s < t_fail) & (run.plant_t_s > 0.1), 0] > 0.0)
+    # (before it rotor 0 thrusts, the hover's 6.4 N on average; the PID's saturated
+    # allocation sets it to 0 in about one step of ten)
+    assert np.mean(run.applied[(run.plant_t_s < t_fail) & (run.plant_t_s > 0.1), 0]) > 3.0
     # and the controller, told by the ACK, allocates around it (CA_FAILURE_MODE 1)
     assert "allocation: rotors out: motor 1" in run.controller_text
     assert any("allocation: rotors out: motor 1" in t for t in run.texts), run.texts
+    # and flies on: the error stays near what it was (in-process 1.1 cm for the PID,
+    # 0.6 cm for the adaptive law after a loss at 1 s)
     before = run.peak_cm(0.1, t_fail)
     peak = run.peak_cm(t_fail, 99)
     end = float(run.plant_t_s[-1])
-    if law == "pid":
-        # which the PID flies on: the error stays near what it was (1.2 cm in-process)
-        assert before < 1.0 and peak < 3.0, (before, peak)
-        assert run.plant_code == 0 and run.controller_code == 0 and end >= 2.99
-    else:
-        # the model-based law does not: its noisy rotor commands saturate the partner
-        # rotor (tests/system/test_rotor_loss.py), the error passes 10 cm, the run ends
-        # (the plant stops on a physics divergence or a crash; the controller with it)
-        assert before < 1.0 and peak > 10.0, (before, peak)
-        assert run.plant_code in (0, 6, 7) and run.controller_code in (0, 5)
+    assert before < 1.0 and peak < 3.0, (before, peak)
+    assert run.plant_code == 0 and run.controller_code == 0 and end >= 2.99
     FIGURES.append(
         (f"rotor 0 OFF, {law}", f"before {before:.2f} cm; after {peak:.1f} cm peak; injected "
          f"t={t_fail:.2f} s, plant exit {run.plant_code} at t={end:.2f} s")

@@ -7,18 +7,24 @@ in SITL when the injection it forwarded is accepted; otherwise it goes on
 commanding the dead rotor. Measured (seed 0, end-effector position error from
 the truth):
 
-======================  ===============  ==================================
-law, failure at         allocated around  not
-======================  ===============  ==================================
-PID, t = 1 s (3 s on)   1.2 cm peak      60 cm and diverging
-adaptive, t = 40 s      0.5 cm peak      lost (metres)
-======================  ===============  ==================================
+========================  ===============  ==================================
+law, failure at           allocated around  not
+========================  ===============  ==================================
+PID, t = 1 s (3 s on)     1.1 cm peak      60 cm and diverging
+adaptive, t = 1 s         0.6 cm peak
+adaptive, t = 10 s        0.4 cm peak
+adaptive, t = 25 s        1.5 cm peak
+adaptive, t = 40 s        0.5 cm peak      9.7 cm peak, back to 0.6 cm by 49 s
+========================  ===============  ==================================
 
-The model-based laws do not survive the loss earlier in the helix even with the
-reallocation (1, 10 and 25 s tried): their rotor commands swing about 1.6 N (one
-standard deviation) frame to frame with the measurement noise, and the partner
-rotor, at 9.6 N of 12.3 N for the hover alone, saturates in about half the steps
-(docs/assumptions.md).
+The adaptive law's rotor commands swing about 1.6 N (one standard deviation) frame
+to frame with the measurement noise, and three rotors sit at 9.6 N of 12.3 N for the
+hover alone: the allocation saturates in a quarter to half of the steps after the
+loss. It survives because the saturated allocation uses the null space of the
+seven rotors (`controller.allocation.Allocation.forces_yaw_last`); scaling fixed
+eq. (35) directions, it diverged at 1, 10 and 25 s, and was lost unaware of the
+loss at 40 s (docs/assumptions.md); now its adaptive term takes the dead rotor for a
+disturbance and wins it back.
 """
 
 from __future__ import annotations
@@ -41,15 +47,21 @@ def _peak_after_cm(law: str, t_fail_s: float, known: bool, flown_s: float) -> fl
 
 
 @pytest.mark.parametrize(
-    ("law", "t_fail_s", "flown_s", "bound_cm"),
-    [("pid", 1.0, 3.0, 3.0), ("adaptive", 40.0, 3.0, 2.0)],
+    ("law", "t_fail_s", "flown_s", "bound_cm", "unknown_min_cm"),
+    [("pid", 1.0, 3.0, 3.0, 20.0), ("adaptive", 40.0, 3.0, 2.0, 5.0)],
 )
 def test_allocating_around_a_dead_rotor_keeps_the_end_effector_on_track(
-    law, t_fail_s, flown_s, bound_cm
+    law, t_fail_s, flown_s, bound_cm, unknown_min_cm
 ):
     known = _peak_after_cm(law, t_fail_s, True, flown_s)
     unknown = _peak_after_cm(law, t_fail_s, False, flown_s)
     print(f"\n{law}, rotor 0 off at {t_fail_s} s: {known:.2f} cm allocated around, "
           f"{unknown:.1f} cm not")  # fmt: skip
     assert known < bound_cm
-    assert unknown > 20.0  # the same loss, the controller unaware: control lost
+    assert unknown > unknown_min_cm  # the same loss, the controller unaware: far worse
+
+
+@pytest.mark.parametrize("t_fail_s", [1.0, 10.0, 25.0])
+def test_the_adaptive_law_flies_on_after_an_early_loss(t_fail_s):
+    # Diverged within 1-3 s with the fixed-direction allocation (docs/assumptions.md).
+    assert _peak_after_cm("adaptive", t_fail_s, True, 4.0) < 3.0
