@@ -60,9 +60,12 @@ def bench_model(*, calls: int = 5000) -> list[tuple[str, np.ndarray]]:
 def bench_controller(*, steps: int = 2000) -> list[tuple[str, np.ndarray]]:
     """Time one control step (set_state, set_reference, update) of each law along the helix.
 
-    The states are the hover pose with measurement-sized noise and the references
-    the helix's, so every branch of the step (CLIK, bottom layer, allocation,
-    adaptation) runs as in flight.
+    Each state is the law's own previous reference xi_r, dxi_r with measurement-sized
+    noise (1e-3, 1e-2) and the references are the helix's: every branch of the step
+    (CLIK, bottom layer, allocation, adaptation) runs, with tracking errors of flight's
+    size: the model-based laws saturate the allocation in about one step of ten (in
+    flight one of two hundred; a state held at the hover while the helix moves on
+    would make it two of three), the PID in six of ten (flight: seven).
     """
     from controller.config import ControllerConfig
     from controller.laws import make_law
@@ -82,12 +85,16 @@ def bench_controller(*, steps: int = 2000) -> list[tuple[str, np.ndarray]]:
         law = make_law(name, robot=robot, config=config)
         law.reset(xi0)
         k = 0
+        xi, xi_dot = xi0, np.zeros(12)
 
         def step(law=law):
-            nonlocal k
-            law.set_state(xi0 + rng.normal(scale=1e-3, size=12), rng.normal(scale=1e-2, size=12))
+            nonlocal k, xi, xi_dot
+            law.set_state(
+                xi + rng.normal(scale=1e-3, size=12), xi_dot + rng.normal(scale=1e-2, size=12)
+            )
             law.set_reference(traj.at(k * dt))
             law.update(dt)
+            xi, xi_dot = law.output.xi_r, law.output.xi_r_dot
             k += 1
 
         rows.append((f"{name} control step", time_call(step, calls=steps)))
