@@ -314,7 +314,7 @@ def test_a_plant_that_stalls_is_reported_within_the_frame_timeout(run) -> None:
     err = proc.stderr.read().decode()
     assert code == EXIT_PLANT_GONE, err
     assert "no data from the plant for 1.0 s at sim t=0.020 s" in err
-    assert 1.0 <= detect_s < 3.0, detect_s  # the timeout, plus one select slice and exit
+    assert 0.9 <= detect_s < 3.0, detect_s  # the timeout (from its last byte), a slice, exit
 
 
 def test_a_disarmed_controller_answers_with_motors_off(run) -> None:
