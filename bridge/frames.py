@@ -94,28 +94,12 @@ def acceleration_world_from_ned(a_N_m_s2: Array) -> Array:
     return world_from_ned(a_N_m_s2)
 
 
-def ned_components_from_world(v_W: Array) -> tuple[float, float, float]:
-    """`ned_from_world` of one vector (3,) as three floats, bit for bit, without temporaries.
-
-    For the per-frame encoders; ``* -1.0`` (not unary minus) keeps the array
-    version's NaN bits.
-    """
-    x, y, z = np.asarray(v_W, dtype=float).tolist()
-    return y, x, z * -1.0
-
-
 # ------------------------------------------------------------------- FLU <-> FRD
 
 
 def frd_from_flu(v_B: Array) -> Array:
     """Any body vector in FRD axes: (x_F, y_L, z_U) -> (x_F, y_R, z_D); shape (..., 3)."""
     return np.asarray(v_B, dtype=float) * _FLIP_YZ
-
-
-def frd_components_from_flu(v_B: Array) -> tuple[float, float, float]:
-    """`frd_from_flu` of one vector (3,) as three floats, bit for bit, without temporaries."""
-    x, y, z = np.asarray(v_B, dtype=float).tolist()
-    return x, y * -1.0, z * -1.0
 
 
 def flu_from_frd(v_F: Array) -> Array:
@@ -185,11 +169,6 @@ def quaternion_ned_frd_from_world_body(R_WB: Array) -> Array:
     return quat_wxyz_from_rotation(rotation_ned_frd_from_world_body(R_WB))
 
 
-def quaternion_ned_frd_components(R_WB: Array) -> list[float]:
-    """`quaternion_ned_frd_from_world_body` as four floats, for the per-frame encoders."""
-    return quat_wxyz_from_rotation(rotation_ned_frd_from_world_body(R_WB)).tolist()
-
-
 def rotation_world_body_from_quaternion_ned_frd(q_NF_wxyz: Array) -> Array:
     """R_WB (3, 3) from a MAVLink quaternion [w, x, y, z] (FRD -> NED); normalised first."""
     return rotation_world_body_from_ned_frd(rotation_from_quat_wxyz(q_NF_wxyz))
@@ -229,7 +208,7 @@ def geodetic_from_world(
     PX4 ``MapProjection::reproject`` (azimuthal equidistant) of the local north
     and east metres; altitude = origin altitude + world z (z-up).
     """
-    north_m, east_m, down_m = ned_components_from_world(p_W_m)
+    north_m, east_m, down_m = position_ned_from_world(p_W_m)
     lat0, lon0 = math.radians(origin.lat_deg), math.radians(origin.lon_deg)
     x_rad, y_rad = north_m / EARTH_RADIUS_M, east_m / EARTH_RADIUS_M
     c = math.hypot(x_rad, y_rad)
@@ -240,7 +219,7 @@ def geodetic_from_world(
         sin_lat0, cos_lat0 = math.sin(lat0), math.cos(lat0)
         lat = math.asin(cos_c * sin_lat0 + x_rad * sin_c * cos_lat0 / c)
         lon = lon0 + math.atan2(y_rad * sin_c, c * cos_lat0 * cos_c - x_rad * sin_lat0 * sin_c)
-    return math.degrees(lat), math.degrees(lon), origin.alt_msl_m - down_m
+    return math.degrees(lat), math.degrees(lon), origin.alt_msl_m - float(down_m)
 
 
 def world_from_geodetic(

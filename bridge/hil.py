@@ -56,11 +56,7 @@ the HIL link does that. Signed frames are accepted without checking the signatur
 
 from __future__ import annotations
 
-import functools
 import math
-import operator
-import struct
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -69,17 +65,22 @@ from pymavlink.dialects.v20 import common as mavlink
 from bridge.frames import (
     PX4_SITL_HOME,
     GeodeticOrigin,
+    acceleration_ned_from_world,
     acceleration_world_from_ned,
     angular_rate_flu_from_frd,
-    frd_components_from_flu,
+    angular_rate_frd_from_flu,
     geodetic_from_world,
     magnetic_field_flu_from_frd,
-    ned_components_from_world,
+    magnetic_field_frd_from_flu,
+    position_ned_from_world,
     position_world_from_ned,
-    quaternion_ned_frd_components,
+    quaternion_ned_frd_from_world_body,
     rotation_world_body_from_quaternion_ned_frd,
     specific_force_flu_from_frd,
+    specific_force_frd_from_flu,
     velocity_flu_from_frd,
+    velocity_frd_from_flu,
+    velocity_ned_from_world,
     velocity_world_from_ned,
     world_from_geodetic,
 )
@@ -126,8 +127,7 @@ _INT32 = (-(2**31), 2**31 - 1)
 
 def _clamp_int(value: float, lo: int, hi: int) -> int:
     """Round to the nearest integer inside [lo, hi] (MAVLink integer fields saturate here)."""
-    n = round(value)  # an int, for Python and numpy floats alike
-    return lo if n < lo else hi if n > hi else n  # not min(max(...)): ~0.2 us less per field
+    return int(min(max(round(value), lo), hi))
 
 
 def _uint16_or_unknown(value: float) -> int:
@@ -283,12 +283,14 @@ def encode_hil_sensor(
     ``sensor_id = 0`` is the IMU that drives PX4's lockstep clock; its
     ``time_usec`` must increase strictly with a steady step (the caller's job).
     """
-    # The frame helpers' component forms: Python floats, no numpy temporaries.
+    a = specific_force_frd_from_flu(accel_B_m_s2)
+    w = angular_rate_frd_from_flu(gyro_B_rad_s)
+    m = magnetic_field_frd_from_flu(mag_B_gauss)
     return mavlink.MAVLink_hil_sensor_message(
         int(time_usec),
-        *frd_components_from_flu(accel_B_m_s2),  # specific force, FLU -> FRD
-        *frd_components_from_flu(gyro_B_rad_s),  # angular rate
-        *frd_components_from_flu(mag_B_gauss),  # magnetic field
+        *(float(v) for v in a),
+        *(float(v) for v in w),
+        *(float(v) for v in m),
         float(abs_pressure_hpa),
         0.0,  # diff_pressure [hPa]: no airspeed sensor (bit 0x400 stays clear)
         float(pressure_alt_m),
@@ -331,7 +333,7 @@ def encode_hil_gps(
 
     NaN accuracies or course map to 65535 ("unknown"); integer fields saturate.
     """
-    v_N_cm_s = [v * 100.0 for v in ned_components_from_world(v_W_m_s)]
+    v_N_cm_s = velocity_ned_from_world(v_W_m_s) * 100.0
     cog = UINT16_UNKNOWN
     if math.isfinite(course_over_ground_deg):
         cog = _clamp_int((course_over_ground_deg % 360.0) * 100.0, 0, 36000) % 36000
@@ -377,22 +379,23 @@ def encode_hil_state_quaternion(
     *, time_usec: int, truth: VehicleTruth, origin: GeodeticOrigin = PX4_SITL_HOME
 ) -> mavlink.MAVLink_hil_state_quaternion_message:
     """HIL_STATE_QUATERNION (ground truth) of the true state, world origin at ``origin``."""
+    q = quaternion_ned_frd_from_world_body(truth.R_WB)
+    w = angular_rate_frd_from_flu(truth.omega_B_rad_s)
     lat_deg, lon_deg, alt_msl_m = geodetic_from_world(truth.p_WB_W_m, origin)
-    v_N_cm_s = np.array(ned_components_from_world(truth.v_WB_W_m_s)) * 100.0
-    # No wind: air = ground speed; np.linalg.norm's arithmetic without its checks (~1.3 us).
-    speed_cm_s = _uint16_or_unknown(math.sqrt(v_N_cm_s.dot(v_N_cm_s)))
-    a_N_mm_s2 = [a * 1000.0 for a in ned_components_from_world(truth.a_WB_W_m_s2)]
+    v_N_cm_s = velocity_ned_from_world(truth.v_WB_W_m_s) * 100.0
+    a_N_mm_s2 = acceleration_ned_from_world(truth.a_WB_W_m_s2) * 1000.0
+    speed_cm_s = _uint16_or_unknown(float(np.linalg.norm(v_N_cm_s)))  # no wind: air = ground
     return mavlink.MAVLink_hil_state_quaternion_message(
         int(time_usec),
-        quaternion_ned_frd_components(truth.R_WB),
-        *frd_components_from_flu(truth.omega_B_rad_s),
+        [float(v) for v in q],
+        *(float(v) for v in w),
         _deg_e7(lat_deg),
         _deg_e7(lon_deg),
         _clamp_int(alt_msl_m * 1000.0, *_INT32),
-        *(_clamp_int(v, *_INT16) for v in v_N_cm_s.tolist()),
+        *(_clamp_int(v, *_INT16) for v in v_N_cm_s),
         speed_cm_s,
         speed_cm_s,
-        *(_clamp_int(a, *_INT16) for a in a_N_mm_s2),
+        *(_clamp_int(v, *_INT16) for v in a_N_mm_s2),
     )
 
 
@@ -441,15 +444,17 @@ def encode_odometry(
 ) -> mavlink.MAVLink_odometry_message:
     """ODOMETRY of the pose feed: pose in LOCAL_NED, twist in BODY_FRD (see module notes)."""
     R_WB = np.asarray(pose.R_WB, dtype=float)
-    v_F = frd_components_from_flu(R_WB.T @ np.asarray(pose.v_WB_W_m_s, dtype=float))
+    p_N = position_ned_from_world(pose.p_WB_W_m)
+    v_F = velocity_frd_from_flu(R_WB.T @ np.asarray(pose.v_WB_W_m_s, dtype=float))
+    w_F = angular_rate_frd_from_flu(pose.omega_B_rad_s)
     return mavlink.MAVLink_odometry_message(
         int(time_usec),
         mavlink.MAV_FRAME_LOCAL_NED,
         mavlink.MAV_FRAME_BODY_FRD,
-        *ned_components_from_world(pose.p_WB_W_m),  # position, LOCAL_NED
-        quaternion_ned_frd_components(R_WB),
-        *v_F,
-        *frd_components_from_flu(pose.omega_B_rad_s),
+        *(float(v) for v in p_N),
+        [float(v) for v in quaternion_ned_frd_from_world_body(R_WB)],
+        *(float(v) for v in v_F),
+        *(float(v) for v in w_F),
         _diagonal_covariance(pose.position_std_m, pose.orientation_std_rad),
         _diagonal_covariance(pose.velocity_std_m_s, pose.angular_rate_std_rad_s),
         int(reset_counter),
@@ -514,16 +519,15 @@ def decode_hil_actuator_controls(
     controls = list(msg.controls)
     if len(controls) < N_MOTORS:
         return Rejection("HIL_ACTUATOR_CONTROLS", f"{len(controls)} channels, need {N_MOTORS}")
-    motors = [float(u) for u in controls[:N_MOTORS]]  # floats: numpy scalars are ~10x slower
+    motors = np.array(controls[:N_MOTORS], dtype=float)
     for i, u in enumerate(motors):
         if not math.isfinite(u):
             return Rejection("HIL_ACTUATOR_CONTROLS", f"motor {i} command is {u} (not finite)")
         if not -MOTOR_RANGE_TOLERANCE <= u <= 1.0 + MOTOR_RANGE_TOLERANCE:
-            u = np.float64(u)  # numpy's repr in the reason, as it always read
             return Rejection("HIL_ACTUATOR_CONTROLS", f"motor {i} command {u!r} outside [0, 1]")
     return ActuatorCommand(
         time_usec=int(msg.time_usec),
-        motors=np.clip(np.array(motors), 0.0, 1.0),
+        motors=np.clip(motors, 0.0, 1.0),
         armed=bool(msg.mode & ACTUATOR_MODE_ARMED),
         lockstep=bool(msg.flags & ACTUATOR_FLAG_LOCKSTEP),
         mode=int(msg.mode),
@@ -535,13 +539,7 @@ def decode_hil_actuator_controls(
 
 
 class HilEncoder:
-    """Packs messages into MAVLink 2 frames from one system/component, counting ``seq``.
-
-    The frames are pymavlink's ``msg.pack(mav)`` byte for byte (tests/unit/test_hil.py),
-    built from the message class's precompiled ``struct.Struct`` and pymavlink's CRC
-    without its per-frame header object and bytearrays (~1.2 us of ~2.8 us per message).
-    Messages with string fields, and signed links, go through ``msg.pack`` itself.
-    """
+    """Packs messages into MAVLink 2 frames from one system/component, counting ``seq``."""
 
     def __init__(
         self, *, system_id: int = SIM_SYSTEM_ID, component_id: int = SIM_COMPONENT_ID
@@ -550,78 +548,9 @@ class HilEncoder:
 
     def pack(self, msg: Message) -> bytes:
         """One frame (bytes) of ``msg``; the sequence number advances by one."""
-        mav = self._mav
-        wire_values = _wire_values(type(msg))
-        if wire_values is None or mav.signing.sign_outgoing:
-            frame = msg.pack(mav)
-        else:
-            frame = self._frame(msg, msg.unpacker.pack(*wire_values(msg)))
-        mav.seq = (mav.seq + 1) % 256
+        frame = msg.pack(self._mav)
+        self._mav.seq = (self._mav.seq + 1) % 256
         return frame
-
-    def _frame(self, msg: Message, payload: bytes) -> bytes:
-        """The unsigned MAVLink 2 frame of ``payload``, as ``MAVLink_message._pack`` makes it."""
-        mav = self._mav
-        payload = payload.rstrip(b"\x00") or payload[:1]  # MAVLink 2 drops trailing zeros
-        msg_id = msg.get_msgId()  # not msg.id: a field of some messages (HIL_SENSOR)
-        header = _HEADER_V2.pack(
-            len(payload),
-            0,
-            0,
-            mav.seq,
-            mav.srcSystem,
-            mav.srcComponent,
-            msg_id & 0xFFFF,
-            msg_id >> 16,
-        )
-        crc = _crc16(header + payload + bytes((msg.crc_extra,)))
-        return _MARKER_V2 + header + payload + _CRC.pack(crc)
-
-
-#: MAVLink 2 header after the start marker: length, flags, seq, system, component, id.
-_HEADER_V2 = struct.Struct("<BBBBBBHB")
-_CRC = struct.Struct("<H")
-_MARKER_V2 = bytes((mavlink.PROTOCOL_MARKER_V2,))
-
-
-def _crc16(data: bytes) -> int:
-    """pymavlink's X.25 CRC of ``data`` (fastcrc's C function directly when installed)."""
-    if mavlink.mcrf4xx is not None:
-        return mavlink.mcrf4xx(data, 0xFFFF)  # what x25crc calls, without its object
-    return mavlink.x25crc(data).crc
-
-
-@functools.cache
-def _wire_values(
-    msg_type: type[Message],
-) -> Callable[[Message], tuple | list] | None:
-    """The field values of a message class in its payload order, flattened (None: strings).
-
-    What the generated ``pack`` passes to ``unpacker.pack``: ``ordered_fieldnames``
-    (extensions last), each array field element by element.
-    """
-    if "s" in msg_type.unpacker.format or "c" in msg_type.unpacker.format:
-        return None
-    names = msg_type.ordered_fieldnames
-    if len(names) < 2:
-        return None  # attrgetter of one name returns the value, not a tuple
-    getter = operator.attrgetter(*names)
-    arrays = [(i, n) for i, n in enumerate(msg_type.array_lengths) if n]
-    if not arrays:
-        return getter
-
-    def flattened(msg: Message) -> list:
-        values = getter(msg)
-        out: list = []
-        start = 0
-        for i, n in arrays:
-            out.extend(values[start:i])
-            out.extend(values[i][:n])
-            start = i + 1
-        out.extend(values[start:])
-        return out
-
-    return flattened
 
 
 _V1 = mavlink.PROTOCOL_MARKER_V1  # 0xFE
@@ -753,8 +682,9 @@ class HilDecoder:
                 inner = self._next_marker(buf, inner + 1)
             return _UNKNOWN, length, None
         crc_at = pos + header_len + payload_len
-        crc = _crc16(bytes(buf[pos + 1 : crc_at]) + bytes((msg_type.crc_extra,)))
-        if crc != buf[crc_at] | buf[crc_at + 1] << 8:
+        crc = mavlink.x25crc(buf[pos + 1 : crc_at])
+        crc.accumulate(bytes([msg_type.crc_extra]))
+        if crc.crc != buf[crc_at] | buf[crc_at + 1] << 8:
             if not probe:
                 self.stats.bad_crc += 1
             return _SKIP_BYTE, 0, None

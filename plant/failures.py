@@ -291,7 +291,6 @@ class FailureState:
         self._rng = np.random.default_rng([seed, 2])
         self._unit: dict[FailureUnit, FailureType] = {}  # single-instance units in failure
         self._rotor = [FailureType.OK] * N_ROTORS
-        self._rotors_ok = True  # no rotor failure in force
         self._last: dict[FailureUnit, object] = {}  # last output, per unit (STUCK's memory)
         self._stuck: dict[FailureUnit, object] = {}
         self._last_thrust_n = np.zeros(N_ROTORS)
@@ -319,7 +318,6 @@ class FailureState:
             for i in rotors:
                 self._rotor[i] = kind
                 self._stuck_thrust_n[i] = self._last_thrust_n[i]
-            self._rotors_ok = all(k is FailureType.OK for k in self._rotor)
             where = "all rotors" if instance == 0 else f"rotor {instance - 1}"
             return Outcome(MavResult.ACCEPTED, f"{unit.name} {kind.name}: {where}")
         if kind is FailureType.OK:
@@ -359,9 +357,6 @@ class FailureState:
     def rotor_thrusts_n(self, commanded_n: Array) -> Array:
         """Thrusts (8,) [N] the rotors produce for the commanded ones (8,): OFF 0, STUCK held."""
         out = np.array(commanded_n, dtype=float)
-        if self._rotors_ok:  # the usual case: skip the per-rotor loop
-            self._last_thrust_n = out.copy()
-            return out
         for i, kind in enumerate(self._rotor):
             if kind is FailureType.OFF:
                 out[i] = 0.0
@@ -380,11 +375,13 @@ class FailureState:
                 [baro.abs_pressure_hpa, baro.pressure_alt_m, baro.temperature_degc]
             ),
         }
-        if self._unit:
-            fields = self._filter_sensors(values)
-        else:  # nothing in force (the usual case): as _filter, without its per-unit calls
-            fields = HIL_SENSOR_ALL
-            self._last.update(values)
+        fields = HIL_SENSOR_ALL
+        for unit, nominal in values.items():
+            out = self._filter(unit, nominal)
+            if out is None:
+                fields &= ~SENSOR_BITS[unit]
+                out = np.full(3, math.nan)  # missing means NaN, for readers ignoring the bits
+            values[unit] = out
         p_hpa, alt_m, temp_c = (float(v) for v in values[FailureUnit.SENSOR_BARO])
         return HilSensorReadings(
             accel_B_m_s2=values[FailureUnit.SENSOR_ACCEL],
@@ -395,17 +392,6 @@ class FailureState:
             temperature_degc=temp_c,
             fields_updated=fields,
         )
-
-    def _filter_sensors(self, values: dict[FailureUnit, Array]) -> int:
-        """Replace each HIL_SENSOR reading by its unit's output (NaN if off); the fields bits."""
-        fields = HIL_SENSOR_ALL
-        for unit, nominal in values.items():
-            out = self._filter(unit, nominal)
-            if out is None:
-                fields &= ~SENSOR_BITS[unit]
-                out = np.full(3, math.nan)  # missing means NaN, for readers ignoring the bits
-            values[unit] = out
-        return fields
 
     def gps(self, fix: GpsSample) -> GpsSample | None:
         """The faulty receiver's fix; None: HIL_GPS is not sent."""
