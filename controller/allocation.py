@@ -15,7 +15,10 @@ A rotor known to have failed (`Allocation.set_failed_rotors`, PX4's
 a zero column: Gamma keeps full row rank with any one rotor (or one coaxial
 pair) gone, so the same right inverse spreads its share over the others. With
 rotor 0 gone the hover needs 9.6 N of the partner (f_max 12.3 N) and the yaw
-torque is balanced by the arm opposite (6.4 / 3.2 N).
+torque is balanced by the arm opposite (6.4 / 3.2 N). A rotor stuck at a
+known thrust f_s (the plant's STUCK) is taken out the same way, and its wrench
+Gamma_s f_s is taken off the demand before the others are allocated: they fly
+the rest, and the stuck rotor's thrust is part of every answer.
 
 When eq. (35) asks for forces out of [0, f_max], `Allocation.forces_yaw_last`
 solves a small box-constrained weighted least squares over the null space of
@@ -27,6 +30,8 @@ maps it), hence f = gamma_t omega^2 = f_max u^2.
 """
 
 from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
 
 import numpy as np
 
@@ -57,48 +62,68 @@ class Allocation:
     @property
     def failed_rotors(self) -> frozenset[int]:
         """Indices (0-7) of the rotors taken out of the allocation."""
-        return self._failed
+        return frozenset(self._held)
 
-    def set_failed_rotors(self, rotors) -> None:
-        """Allocate around ``rotors`` (indices 0-7; empty: all eight), eq. (35) with zero columns.
+    @property
+    def held_thrusts_n(self) -> dict[int, float]:
+        """Thrust [N] each failed rotor is held at (0 off, > 0 stuck), by index."""
+        return dict(self._held)
 
-        Raises ValueError for an index out of range or a set that leaves Gamma rank
-        deficient (no thrust/torque allocation exists); the previous set is kept.
+    def set_failed_rotors(self, rotors: Iterable[int] | Mapping[int, float]) -> None:
+        """Allocate around ``rotors`` (empty: all eight fly), eq. (35) with zero columns.
+
+        ``rotors``: indices 0-7 of rotors that are off, or a mapping index -> the
+        thrust [N] a rotor is stuck at (0: off); the others then fly
+        v - Gamma_s f_s, and the held thrusts are added back to their forces.
+        Raises ValueError for an index or thrust out of range, or a set that leaves
+        Gamma rank deficient (no thrust/torque allocation exists); the previous
+        set is kept.
         """
-        failed = frozenset(int(i) for i in rotors)
-        if not failed <= set(range(self.gamma_all.shape[1])):
-            raise ValueError(f"rotor indices must be 0-{self.gamma_all.shape[1] - 1}: {failed}")
+        n = self.gamma_all.shape[1]
+        items = rotors.items() if isinstance(rotors, Mapping) else ((i, 0.0) for i in rotors)
+        held = {int(i): float(f) for i, f in items}
+        if not set(held) <= set(range(n)):
+            raise ValueError(f"rotor indices must be 0-{n - 1}: {sorted(held)}")
+        if not all(0.0 <= f <= self.max_force_n for f in held.values()):
+            raise ValueError(f"held thrusts must be in [0, {self.max_force_n}] N: {held}")
+        failed = sorted(held)
         gamma = self.gamma_all.copy()
-        gamma[:, sorted(failed)] = 0.0
+        gamma[:, failed] = 0.0
         if np.linalg.matrix_rank(gamma) < 4:
-            raise ValueError(f"without rotors {sorted(failed)} the wrench cannot be allocated")
-        self._failed = failed
+            raise ValueError(f"without rotors {failed} the wrench cannot be allocated")
+        self._held = held
+        self._held_f_n = np.zeros(n)
+        self._held_f_n[failed] = [held[i] for i in failed]
+        self._stuck = any(f > 0.0 for f in held.values())
+        self._held_wrench = self.gamma_all @ self._held_f_n  # [f_z, mu_x, mu_y, mu_z]
         self.gamma = gamma
         self.gamma_inv = gamma.T @ np.linalg.inv(gamma @ gamma.T)
         # The largest thrust alone keeps every rotor <= f_max: 8 f_max with all eight.
         self.max_thrust_n = self.max_force_n / float(np.max(self.gamma_inv[:, 0]))
         # The least squares of `forces_yaw_last`: || A f - b || with A = [W^1/2 S Gamma; lambda^1/2 I].
-        n = gamma.shape[1]
         self._row_weights = np.sqrt(PRIORITY_WEIGHTS) / np.abs(self.gamma_all).max(axis=1)
         self._preference = np.sqrt(PREFERENCE_WEIGHT)
         self._ls_matrix = np.vstack(
             (self._row_weights[:, None] * gamma, self._preference * np.eye(n))
         )
         self._working = np.ones(n, dtype=bool)
-        self._working[sorted(failed)] = False
+        self._working[failed] = False
         self._upper = np.where(self._working, self.max_force_n, 0.0)
         self._pinv_cache: dict[bytes, np.ndarray] = {}
 
     def wrench_from_forces(self, f_n: np.ndarray) -> np.ndarray:
         """[f_z, mu_x, mu_y, mu_z] (4,) [N, N m] of rotor forces f (8,) [N], eq. (13)."""
-        return self.gamma @ f_n
+        return self.gamma_all @ f_n
 
     def forces_from_wrench(self, f_z_n: float, mu_B_nm: np.ndarray) -> np.ndarray:
         """Rotor forces f (8,) [N] producing thrust f_z and body torques mu_b^b (3,), eq. (35).
 
         Not clipped: the caller decides what saturation means (and reports it).
         """
-        return self.gamma_inv @ np.array([f_z_n, mu_B_nm[0], mu_B_nm[1], mu_B_nm[2]])
+        v = np.array([f_z_n, mu_B_nm[0], mu_B_nm[1], mu_B_nm[2]])
+        if self._stuck:
+            return self.gamma_inv @ (v - self._held_wrench) + self._held_f_n
+        return self.gamma_inv @ v
 
     def command_from_force(self, f_n: np.ndarray) -> np.ndarray:
         """Normalised motor commands u = sqrt(f / f_max) in [0, 1] (forces clipped to [0, f_max])."""
@@ -136,14 +161,19 @@ class Allocation:
         optimum is reached in a few iterations (at most `MAX_ITERATIONS`; the last
         iterate is returned if not).
         """
+        if self._stuck:  # the others fly what the stuck rotors do not (module notes)
+            w = self._held_wrench
+            f_z_n, mu_B_nm = f_z_n - w[0], np.asarray(mu_B_nm) - w[1:]
         g = self.gamma_inv  # its columns: the forces of unit thrust, roll, pitch, yaw torque
         f_t = min(max(f_z_n, 0.0), self.max_thrust_n)
         mu_x, mu_y, mu_z = float(mu_B_nm[0]), float(mu_B_nm[1]), float(mu_B_nm[2])
         f_star = g[:, 0] * f_t + (g[:, 1] * mu_x + g[:, 2] * mu_y) + g[:, 3] * mu_z
-        if f_star.min() >= 0.0 and f_star.max() <= self.max_force_n:
-            return f_star
-        b = np.concatenate((self._row_weights * (f_t, mu_x, mu_y, mu_z), self._preference * f_star))
-        return self._active_set(b, f_star.clip(0.0, self._upper))
+        if not (f_star.min() >= 0.0 and f_star.max() <= self.max_force_n):
+            b = np.concatenate(
+                (self._row_weights * (f_t, mu_x, mu_y, mu_z), self._preference * f_star)
+            )
+            f_star = self._active_set(b, f_star.clip(0.0, self._upper))
+        return f_star + self._held_f_n if self._stuck else f_star
 
     def _active_set(self, b: np.ndarray, f: np.ndarray) -> np.ndarray:
         """min || A f - b ||^2 over 0 <= f <= f_max (failed rotors: 0), from the in-range f (8,)."""

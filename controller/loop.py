@@ -141,10 +141,12 @@ class ControlLoop:
         self.started = True
 
     def set_failed_rotors(self, rotors) -> None:
-        """Allocate around ``rotors`` (indices 0-7) from the next step on; () restores all.
+        """Allocate around ``rotors`` from the next step on; () restores all.
 
-        The estimator's model of the applied input follows (the failed rotors' columns
-        are zero), see `controller.allocation.Allocation.set_failed_rotors`.
+        ``rotors``: indices 0-7 of rotors that are off, or a mapping index -> the
+        thrust [N] it is stuck at (`controller.allocation.Allocation.set_failed_rotors`).
+        The estimator's model of the applied input follows (the forces it is given
+        hold the failed rotors at their thrusts).
         """
         self.allocation.set_failed_rotors(rotors)
 

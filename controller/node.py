@@ -44,8 +44,9 @@ are applied before the frame's control step (`mission.flight.FlightPlan`):
   ``failure.inject``): forwarded to the plant on the TCP link before this
   frame's answer, the plant's COMMAND_ACK relayed to the requester, FAILED
   after 1 s without one; DENIED with ``failure_injection`` off
-  (`controller.vehicle_glue`). A motor OFF the plant accepted is taken out of
-  the allocation while ``CA_FAILURE_MODE`` is 1 (`controller.allocation`).
+  (`controller.vehicle_glue`). A motor OFF or STUCK the plant accepted is taken
+  out of the allocation while ``CA_FAILURE_MODE`` is 1 (`controller.allocation`),
+  a stuck one at the thrust of the controls sent last.
 
 The start gate (strict lockstep, on unless ``--autostart`` or ``--no-start-gate``):
 frame 0 is held unanswered, so the plant's world stays at its initial hover at
@@ -398,7 +399,7 @@ class ControllerNode:
         self.gate_open = not config.gated
         self.vehicle = None  # bridge.vehicle.VehicleEndpoint once running
         self.failures = None  # controller.vehicle_glue.FailureForwarder with the vehicle
-        self._motors_off: frozenset[int] = frozenset()  # rotors the plant switched off
+        self._rotors_failed: dict[int, float] = {}  # rotor -> the thrust [N] the plant holds it at
         self.recorder = None  # bridge.rerun_log.RunRecorder with --rerun
         self.figures_sent = ""
         self.stop_reason = ""
@@ -500,27 +501,30 @@ class ControllerNode:
         )
         vehicle.forward_commands = vehicle.forward_commands | {MAV_CMD_INJECT_FAILURE}
 
-    def _on_failure_applied(self, params: tuple[float, float, float]) -> None:
-        from controller.vehicle_glue import motors_off_after
+    def _on_failure_applied(self, params: tuple[float, float, float], forces_n) -> None:
+        from controller.vehicle_glue import motor_failures_after
 
-        off = motors_off_after(self._motors_off, params)
-        if off != self._motors_off:
-            self._motors_off = off
+        failed = motor_failures_after(self._rotors_failed, params, forces_n)
+        if failed != self._rotors_failed:
+            self._rotors_failed = failed
             self._update_allocation()
 
     def _update_allocation(self) -> None:
-        """Allocate around the motors that are off if ``CA_FAILURE_MODE`` is 1 (PX4's)."""
+        """Allocate around the failed motors if ``CA_FAILURE_MODE`` is 1 (PX4's)."""
         mode = self.vehicle.params.get("CA_FAILURE_MODE") if self.vehicle is not None else 1.0
-        rotors = self._motors_off if mode == 1.0 else frozenset()
-        if rotors == self.loop.allocation.failed_rotors:
+        rotors = self._rotors_failed if mode == 1.0 else {}
+        if rotors == self.loop.allocation.held_thrusts_n:
             return
         try:
             self.loop.set_failed_rotors(rotors)
         except ValueError as exc:  # e.g. every motor off: nothing to allocate to
             self._say(f"allocation unchanged: {exc}")
             return
-        names = ", ".join(f"motor {i + 1}" for i in sorted(rotors)) or "none"
-        text = f"allocation: rotors out: {names}"
+        names = ", ".join(
+            f"motor {i + 1}" + (f" (stuck at {f:.2f} N)" if f > 0.0 else "")
+            for i, f in sorted(rotors.items())
+        )
+        text = f"allocation: rotors out: {names or 'none'}"
         self._say(text)
         if self.vehicle is not None:
             self.vehicle.notify(text, mavlink.MAV_SEVERITY_WARNING)
@@ -731,6 +735,11 @@ class ControllerNode:
         self.counters.reanchors += 1
         self._say(f"pose feed back after {self._bad_samples} invalid samples: estimate re-anchored")
 
+    def _sent_forces_n(self) -> np.ndarray:
+        """Rotor forces (8,) [N] of the motor commands `_answer` sent last (as the plant maps them)."""
+        armed = self.armed and self.loop.started
+        return self.loop.allocation.force_from_command(self._motors) if armed else np.zeros(8)
+
     def _answer(self, t_us: int) -> None:
         armed = self.armed and self.loop.started
         motors = self._motors if armed else np.zeros(8)
@@ -786,7 +795,9 @@ class ControllerNode:
 
         if self.failures is not None and isinstance(event, CommandRequest):
             # the only command the endpoint forwards to us (420)
-            self.failures.request(event, now_s=time.monotonic(), t_sim_s=t)
+            self.failures.request(
+                event, now_s=time.monotonic(), t_sim_s=t, forces_n=self._sent_forces_n()
+            )
         elif isinstance(event, ParamEvent):
             self._apply_param(event)
         elif isinstance(event, MissionAcceptedEvent):

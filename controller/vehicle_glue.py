@@ -25,9 +25,15 @@ the queue (marked) until its late ACK arrives, so that ACK is not taken for the
 next request's.
 
 Every injection the plant ACCEPTED, on time or late, is also reported to
-``applied`` (its params 1-3): the controller learns of a failed motor as PX4's
-failure detector does from its ESC telemetry in SITL, and its allocation can
-fly around it (`controller.allocation`, ``CA_FAILURE_MODE``).
+``applied`` (its params 1-3, and the rotor forces the controller had sent last
+when it forwarded it): the controller learns of a failed motor as PX4's failure
+detector does from its ESC telemetry in SITL, and its allocation can fly around
+it (`controller.allocation`, ``CA_FAILURE_MODE``). A motor the plant made STUCK
+keeps the thrust of the last controls before the command (the command goes out
+before the frame's controls, step 2), which are those forces: the allocation
+takes that thrust off the demand and flies the rest with the other rotors.
+PX4 has no such case (its detector sees a stuck ESC as healthy); ours is exact
+to float32 in strict lockstep.
 
 PX4 refuses injection unless ``SYS_FAILURE_EN`` = 1; so does this vehicle, whose
 parameter starts at the controller's ``--failure-injection`` (default on: this is
@@ -41,7 +47,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink
@@ -96,21 +102,29 @@ def plant_command(params: tuple[float, ...]) -> mavlink.MAVLink_command_long_mes
     )
 
 
-def motors_off_after(off: frozenset[int], params: tuple[float, float, float]) -> frozenset[int]:
-    """The rotors (0-7) switched off once an accepted injection ``params`` (1-3) applies.
+def motor_failures_after(
+    held_n: Mapping[int, float], params: tuple[float, float, float], forces_n: Sequence[float]
+) -> dict[int, float]:
+    """The failed rotors (0-7) -> the thrust [N] each is held at, once an accepted injection applies.
 
-    Motor (unit 101) instance i = rotor i - 1, 0 = all: OFF adds, OK removes; STUCK
-    leaves the set alone (a stuck rotor still thrusts); other units change nothing.
+    ``held_n``: the failed rotors before it; ``params``: its params 1-3; ``forces_n``
+    (8,): the rotor forces of the controls sent last before it was forwarded, which
+    the plant's STUCK keeps (`plant.failures`). Motor (unit 101) instance i = rotor
+    i - 1, 0 = all: OFF holds it at 0 N, STUCK at its force (a rotor already failed
+    at what it is held at), OK frees it; other units change nothing.
     """
     unit, kind, instance = (int(x) for x in params)
+    out = dict(held_n)
     if unit != mavlink.FAILURE_UNIT_SYSTEM_MOTOR:
-        return off
-    rotors = frozenset(range(8)) if instance == 0 else frozenset({instance - 1})
-    if kind == mavlink.FAILURE_TYPE_OFF:
-        return off | rotors
-    if kind == mavlink.FAILURE_TYPE_OK:
-        return off - rotors
-    return off
+        return out
+    for i in range(8) if instance == 0 else [instance - 1]:
+        if kind == mavlink.FAILURE_TYPE_OFF:
+            out[i] = 0.0
+        elif kind == mavlink.FAILURE_TYPE_STUCK:
+            out[i] = out.get(i, float(forces_n[i]))
+        elif kind == mavlink.FAILURE_TYPE_OK:
+            out.pop(i, None)
+    return out
 
 
 @dataclass
@@ -119,6 +133,7 @@ class _Pending:
 
     request: object  # bridge.vehicle.CommandRequest
     deadline_s: float
+    forces_n: tuple[float, ...]  # the rotor forces held when it was forwarded
     expired: bool = False  # answered FAILED already; its late ACK is only consumed
 
 
@@ -144,7 +159,8 @@ class FailureForwarder:
     notify : ``(text, severity)``: a STATUSTEXT to every link (`VehicleEndpoint.notify`).
     say : a line for the controller's log.
     timeout_s : wall time for the plant's ACK [s].
-    applied : ``(params 1-3)`` of each injection the plant accepted (module notes).
+    applied : ``(params 1-3, forces_n)`` of each injection the plant accepted, with
+        the rotor forces given to its `request` (module notes).
     """
 
     def __init__(
@@ -156,7 +172,7 @@ class FailureForwarder:
         notify: Callable[[str, int], None],
         say: Callable[[str], None],
         timeout_s: float = ACK_TIMEOUT_S,
-        applied: Callable[[tuple[float, float, float]], None] | None = None,
+        applied: Callable[[tuple[float, float, float], tuple[float, ...]], None] | None = None,
     ) -> None:
         self.enabled = enabled
         self._applied = applied
@@ -173,11 +189,14 @@ class FailureForwarder:
         """Requests in flight (not answered yet)."""
         return sum(not p.expired for p in self._pending)
 
-    def request(self, request, *, now_s: float, t_sim_s: float) -> None:
+    def request(
+        self, request, *, now_s: float, t_sim_s: float, forces_n: Sequence[float] = (0.0,) * 8
+    ) -> None:
         """A client's MAV_CMD_INJECT_FAILURE (a `bridge.vehicle.CommandRequest`).
 
         Forwarded at once (call it before answering the frame of ``t_sim_s``), or
-        refused DENIED when injection is disabled.
+        refused DENIED when injection is disabled. ``forces_n`` (8,) [N]: the rotor
+        forces of the controls sent last, handed back to ``applied``.
         """
         c = self.counters
         c.failure_requests += 1
@@ -203,7 +222,7 @@ class FailureForwarder:
             return
         self._send(plant_command(request.params))
         c.failure_forwarded += 1
-        self._pending.append(_Pending(request, now_s + self.timeout_s))
+        self._pending.append(_Pending(request, now_s + self.timeout_s, tuple(forces_n)))
         self._say(f"failure injection {what} from {who}: forwarded at sim t={t_sim_s:.3f} s")
 
     def on_ack(self, msg: mavlink.MAVLink_message) -> bool:
@@ -233,7 +252,7 @@ class FailureForwarder:
 
     def _report_applied(self, p: _Pending, result: int) -> None:
         if result == mavlink.MAV_RESULT_ACCEPTED and self._applied is not None:
-            self._applied(tuple(float(x) for x in p.request.params[0:3]))
+            self._applied(tuple(float(x) for x in p.request.params[0:3]), p.forces_n)
 
     def poll(self, now_s: float) -> None:
         """Answer FAILED for requests whose ACK is overdue (call it every loop pass)."""

@@ -42,21 +42,29 @@ class Scenario:
     # Model the MAVLink wire of the processes: the pose through ODOMETRY's float32
     # fields and the motor commands u as float32 (what `amsitl sitl` does exactly).
     wire_float32: bool = True
-    rotor_off: RotorOff | None = None  # a motor failure (tests of issue 7); None: none
+    rotor_failure: RotorFailure | None = None  # a motor failure (tests of issue 7); None: none
 
 
 @dataclass(frozen=True)
-class RotorOff:
-    """One rotor switched off from ``t_s`` [s] on (the plant's MAV_CMD_INJECT_FAILURE motor OFF).
+class RotorFailure:
+    """One rotor failed from ``t_s`` [s] on (the plant's MAV_CMD_INJECT_FAILURE motor OFF or STUCK).
 
-    ``known``: the controller is told at once and allocates around the rotor
-    (``CA_FAILURE_MODE`` 1, `controller.loop.ControlLoop.set_failed_rotors`);
-    False: it goes on commanding the dead rotor (``CA_FAILURE_MODE`` 0).
+    ``stuck_n``: None, the rotor is off (thrusts 0 N); a thrust [N], it is stuck
+    there, whatever it is told. ``known``: the controller is told at once (the
+    thrust too) and allocates around the rotor (``CA_FAILURE_MODE`` 1,
+    `controller.loop.ControlLoop.set_failed_rotors`); False: it goes on commanding it
+    (``CA_FAILURE_MODE`` 0).
     """
 
     t_s: float
     rotor: int  # 0-7
     known: bool = True
+    stuck_n: float | None = None
+
+    @property
+    def thrust_n(self) -> float:
+        """What the rotor thrusts from ``t_s`` on [N]."""
+        return 0.0 if self.stuck_n is None else self.stuck_n
 
 
 @dataclass
@@ -211,16 +219,16 @@ def run_in_process(
         if wire is not None:
             xi_meas = wire(t_us, xi_meas)
         true_rates = plant.xi_dot() if scenario.true_velocities else None
-        off = scenario.rotor_off
-        failed = off is not None and t >= off.t_s
-        if failed and off.known and not loop.allocation.failed_rotors:
-            loop.set_failed_rotors({off.rotor})
+        fault = scenario.rotor_failure
+        failed = fault is not None and t >= fault.t_s
+        if failed and fault.known and not loop.allocation.failed_rotors:
+            loop.set_failed_rotors({fault.rotor: fault.thrust_n})
         out = loop.step(t, xi_meas, true_rates=true_rates)
         if out is not None and out.applied:
             forces = out.rotor_forces_n
-            if failed:  # the dead rotor thrusts nothing, whatever it is told
+            if failed:  # the failed rotor thrusts what it is stuck at, whatever it is told
                 forces = forces.copy()
-                forces[off.rotor] = 0.0
+                forces[fault.rotor] = fault.thrust_n
             plant.set_controls(forces, out.joint_torques_nm)
         applied = plant.applied_controls()
         plant.step(steps_per_control)

@@ -47,7 +47,7 @@ from controller.model import RobotModel
 from controller.vehicle_glue import (
     ACK_TIMEOUT_S,
     FailureForwarder,
-    motors_off_after,
+    motor_failures_after,
     plant_command,
 )
 from deploy.sitl import free_instance, merge_records
@@ -269,11 +269,15 @@ def test_one_rotor_stuck_through_mavsdk_is_survived(procs, tmp_path, robot):
     after = run.plant_t_s >= t_fail + 0.005
     held = run.applied[after, 0]
     assert np.all(held == held[0]) and held[0] > 0.0
-    # and the law kept the end-effector within 6 cm to the end (how far depends on the
-    # thrust it stuck at: the rotor commands swing 2-10 N frame to frame; 0.9-3.8 cm measured)
+    # and the controller, told by the ACK, allocates around it at the thrust of the controls
+    # it had sent last (those the plant's STUCK holds; to the float32 of the motor command)
+    stuck = float(held[0])
+    assert f"allocation: rotors out: motor 1 (stuck at {stuck:.2f} N)" in run.controller_text
+    # and flies on as before: in-process 0.42 cm (adaptive) / 0.85 cm (PID) peak, the same
+    # for any thrust from 0 to 12.3 N; unaware of it, 13 cm at 0 N and diverged above 8 N
     before, peak = run.peak_cm(0.1, t_fail), run.peak_cm(t_fail, 99.0)
     assert run.plant_code == 0 and run.controller_code == 0, run.plant_text
-    assert peak < 6.0, (before, peak)
+    assert before < 1.0 and peak < 2.0, (before, peak, stuck)
     FIGURES.append(
         ("rotor 0 STUCK", f"before {before:.2f} cm; after {peak:.2f} cm peak; stuck at "
          f"{held[0]:.2f} N from t={t_fail:.2f} s")
@@ -358,7 +362,7 @@ class _Wire:
             answer=lambda req, result: self.answers.append((req, result)),
             notify=lambda text, _sev: self.notes.append(text),
             say=lambda _text: None,
-            applied=self.applied.append,
+            applied=lambda params, forces_n: self.applied.append((params, forces_n)),
         )
 
 
@@ -432,22 +436,27 @@ def test_a_retry_in_flight_is_not_forwarded_twice() -> None:
 def test_accepted_injections_on_time_or_late_are_reported_as_applied() -> None:
     wire = _Wire()
     fwd = wire.forwarder()
-    fwd.request(_req(101.0, 1.0, 1.0), now_s=0.0, t_sim_s=0.0)
+    held = tuple(float(i) for i in range(8))
+    fwd.request(_req(101.0, 1.0, 1.0), now_s=0.0, t_sim_s=0.0, forces_n=held)
     fwd.on_ack(_plant_ack(mavlink.MAV_RESULT_ACCEPTED))
     fwd.request(_req(101.0, 1.0, 2.0), now_s=0.0, t_sim_s=0.0)
     fwd.on_ack(_plant_ack(mavlink.MAV_RESULT_DENIED))  # refused: nothing applied
     fwd.request(_req(101.0, 1.0, 3.0), now_s=0.0, t_sim_s=0.0)
     fwd.poll(ACK_TIMEOUT_S)  # FAILED to the requester...
     fwd.on_ack(_plant_ack(mavlink.MAV_RESULT_ACCEPTED))  # ...but the plant did apply it
-    assert wire.applied == [(101.0, 1.0, 1.0), (101.0, 1.0, 3.0)]
+    # (each with the rotor forces given when it was forwarded: what a STUCK keeps)
+    assert wire.applied == [((101.0, 1.0, 1.0), held), ((101.0, 1.0, 3.0), (0.0,) * 8)]
 
 
-def test_motors_off_follow_off_and_ok_of_the_motor_unit_only() -> None:
-    off = motors_off_after(frozenset(), (MOTOR, OFF, 1))
-    assert off == {0}
-    assert motors_off_after(off, (MOTOR, OFF, 6)) == {0, 5}
-    assert motors_off_after(off, (MOTOR, STUCK, 2)) == {0}  # a stuck rotor still thrusts
-    assert motors_off_after(off, (VIO, OFF, 0)) == {0}
-    assert motors_off_after(frozenset({0, 5}), (MOTOR, OK, 1)) == {5}
-    assert motors_off_after(frozenset(), (MOTOR, OFF, 0)) == set(range(8))  # 0 = every motor
-    assert motors_off_after(frozenset({0, 5}), (MOTOR, OK, 0)) == set()
+def test_motor_failures_follow_off_stuck_and_ok_of_the_motor_unit_only() -> None:
+    forces = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0]
+    off = motor_failures_after({}, (MOTOR, OFF, 1), forces)
+    assert off == {0: 0.0}  # off: held at 0 N
+    assert motor_failures_after(off, (MOTOR, OFF, 6), forces) == {0: 0.0, 5: 0.0}
+    # stuck: held at the force of the controls sent last (the plant's STUCK keeps those)
+    assert motor_failures_after(off, (MOTOR, STUCK, 2), forces) == {0: 0.0, 1: 2.0}
+    assert motor_failures_after(off, (MOTOR, STUCK, 1), forces) == {0: 0.0}  # off stays at 0
+    assert motor_failures_after(off, (VIO, OFF, 0), forces) == {0: 0.0}
+    assert motor_failures_after({0: 0.0, 5: 6.0}, (MOTOR, OK, 1), forces) == {5: 6.0}
+    assert motor_failures_after({}, (MOTOR, OFF, 0), forces) == dict.fromkeys(range(8), 0.0)
+    assert motor_failures_after({0: 0.0, 5: 6.0}, (MOTOR, OK, 0), forces) == {}

@@ -1,7 +1,7 @@
 """One rotor of eight lost in flight, in-process: allocating around it or not.
 
 The plant's rotor 0 (upper rotor of arm 0) thrusts nothing from ``t_s`` on
-(`deploy.scenario.RotorOff`). ``known``: the controller allocates around it
+(`deploy.scenario.RotorFailure`). ``known``: the controller allocates around it
 from the same step (``CA_FAILURE_MODE`` 1, `controller.allocation`), as it does
 in SITL when the injection it forwarded is accepted; otherwise it goes on
 commanding the dead rotor. Measured (seed 0, end-effector position error from
@@ -32,16 +32,17 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from deploy.scenario import RotorOff, Scenario, run_in_process
+from deploy.scenario import RotorFailure, Scenario, run_in_process
 
 
-def _peak_after_cm(law: str, t_fail_s: float, known: bool, flown_s: float) -> float:
-    log = run_in_process(
-        law, Scenario(duration_s=t_fail_s + flown_s, rotor_off=RotorOff(t_fail_s, 0, known))
-    )
+def _peak_after_cm(
+    law: str, t_fail_s: float, known: bool, flown_s: float, stuck_n: float | None = None
+) -> float:
+    fault = RotorFailure(t_fail_s, 0, known, stuck_n)
+    log = run_in_process(law, Scenario(duration_s=t_fail_s + flown_s, rotor_failure=fault))
     a = log.arrays()
     after = a["t_s"] >= t_fail_s
-    assert np.all(a["rotor_forces_n"][after, 0] == 0.0)  # the plant's rotor 0 is dead
+    assert np.all(a["rotor_forces_n"][after, 0] == fault.thrust_n)  # the plant's rotor 0
     err = a["ee_pos_err_m"][after]
     return 100.0 * float(np.max(np.where(np.isfinite(err), err, np.inf)))
 
@@ -65,3 +66,16 @@ def test_allocating_around_a_dead_rotor_keeps_the_end_effector_on_track(
 def test_the_adaptive_law_flies_on_after_an_early_loss(t_fail_s):
     # Diverged within 1-3 s with the fixed-direction allocation (docs/assumptions.md).
     assert _peak_after_cm("adaptive", t_fail_s, True, 4.0) < 3.0
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")  # the unaware run diverges at 12.3 N
+@pytest.mark.parametrize("stuck_n", [1.0, 6.4, 12.3])
+def test_a_rotor_stuck_at_a_known_thrust_is_flown_around(stuck_n):
+    # Measured, adaptive at 1 s: 0.41-0.42 cm for every thrust from 0 to 12.3 N (hover 6.4 N);
+    # unaware of it, 13 cm at 0 N, 1.5 cm near hover, diverged from 9 N on.
+    known = _peak_after_cm("adaptive", 1.0, True, 2.0, stuck_n)
+    unknown = _peak_after_cm("adaptive", 1.0, False, 2.0, stuck_n)
+    print(f"\nrotor 0 stuck at {stuck_n} N: {known:.2f} cm allocated around, {unknown:.1f} cm not")
+    assert known < 1.0
+    if stuck_n != 6.4:  # near the hover's share, unaware costs little
+        assert unknown > 5.0

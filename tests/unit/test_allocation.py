@@ -212,12 +212,43 @@ def test_around_failed_rotors_every_wrench_is_realised_exactly(own, failed):
         assert np.all((f_prio >= -1e-12) & (f_prio <= own.max_force_n + 1e-12))
 
 
+def test_hover_with_rotor_0_stuck_at_its_share_is_the_uniform_split(own, desc):
+    # By hand: with rotor 0 held at W/8 the others owe 7 W/8 and the torque of rotor 0's
+    # absence; f = W/8 for all seven does it, and it is the minimum-norm answer (the
+    # all-ones vector is Gamma's first row, so it lies in the row space).
+    weight = desc.total_mass_kg * GRAVITY_M_S2
+    own.set_failed_rotors({0: weight / 8})
+    np.testing.assert_allclose(own.forces_from_wrench(weight, np.zeros(3)), weight / 8, atol=1e-12)
+    np.testing.assert_allclose(own.forces_yaw_last(weight, np.zeros(3)), weight / 8, atol=1e-12)
+    assert own.failed_rotors == {0} and own.held_thrusts_n == {0: weight / 8}
+
+
+@pytest.mark.parametrize("stuck_n", [0.5, 6.0, 12.0])
+def test_around_a_stuck_rotor_every_wrench_is_realised_and_its_thrust_kept(own, stuck_n):
+    rng = np.random.default_rng(7)
+    own.set_failed_rotors({3: stuck_n})
+    for _ in range(20):
+        w = rng.normal(size=4) * [20.0, 1.0, 1.0, 0.1] + [50.0, 0.0, 0.0, 0.0]
+        f = own.forces_from_wrench(w[0], w[1:])
+        np.testing.assert_allclose(own.gamma_all @ f, w, atol=1e-12)
+        assert f[3] == stuck_n
+        f_prio = own.forces_yaw_last(w[0] + 50.0, w[1:] * 5.0)  # saturated more often than not
+        assert f_prio[3] == stuck_n
+        assert np.all((f_prio >= -1e-12) & (f_prio <= own.max_force_n + 1e-12))
+        if np.all((f >= 0.0) & (f <= own.max_force_n)):  # in range: eq. (35) itself
+            np.testing.assert_allclose(own.forces_yaw_last(w[0], w[1:]), f, atol=1e-12)
+
+
 def test_an_impossible_set_is_refused_and_the_previous_kept(own):
     own.set_failed_rotors({2})
     with pytest.raises(ValueError, match="cannot be allocated"):
         own.set_failed_rotors(range(8))
     with pytest.raises(ValueError, match="0-7"):
         own.set_failed_rotors({8})
+    with pytest.raises(ValueError, match="held thrusts"):
+        own.set_failed_rotors({1: own.max_force_n + 0.1})
+    with pytest.raises(ValueError, match="held thrusts"):
+        own.set_failed_rotors({1: float("nan")})
     assert own.failed_rotors == {2}
     own.set_failed_rotors(())
     np.testing.assert_array_equal(own.gamma, own.gamma_all)
