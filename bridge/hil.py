@@ -492,6 +492,23 @@ def decode_odometry(msg: mavlink.MAVLink_odometry_message) -> tuple[int, PoseFee
     return int(msg.time_usec), pose
 
 
+def odometry_pose_round_trip(p_WB_W_m: Array, R_WB: Array) -> tuple[Array, Array]:
+    """Position (3,) [m] and R_WB (3, 3) as `decode_odometry` reads `encode_odometry`'s back.
+
+    What the link does to the pose, without building, packing and parsing the
+    frame: ODOMETRY carries the NED position and the FRD -> NED quaternion as
+    float32, the only rounding on the way, so this is the codec's own conversions
+    around a float32 cast (which rounds to nearest, as ``struct``'s ``<f`` does).
+    The in-process run models the wire with it; tests pin it to the codec's bits.
+    """
+    p_N = position_ned_from_world(p_WB_W_m).astype(np.float32)
+    q = quaternion_ned_frd_from_world_body(R_WB).astype(np.float32)
+    return (
+        position_world_from_ned(p_N.astype(float)),
+        rotation_world_body_from_quaternion_ned_frd(q.astype(float)),
+    )
+
+
 def encode_hil_actuator_controls(
     *, time_usec: int, motors: Array, armed: bool, lockstep: bool = True
 ) -> mavlink.MAVLink_hil_actuator_controls_message:

@@ -19,6 +19,7 @@ import numpy as np
 import controller.loop
 from controller.clik import orientation_error
 from controller.config import ControllerConfig
+from controller.coordinates import rotation_from_ypr, ypr_from_rotation
 from controller.loop import ControlLoop
 from controller.model import RobotModel
 from plant.description import RobotDescription
@@ -154,23 +155,40 @@ class PoseWire:
     link's own codec, and the controller decodes them
     (`controller.node.xi_from_pose_message`). The joint positions travel as
     float64 on Zenoh and are exact.
+
+    Calling it applies only the wire's float32 rounding
+    (`bridge.hil.odometry_pose_round_trip`), which gives the same bits as
+    `through_codec`, the processes' whole chain, at a quarter of the cost.
     """
 
     def __init__(self, noise: MeasurementNoise | None) -> None:
-        # The two process shells' codecs (imported here: a run without the wire needs neither).
+        # Imported here: a run without the wire needs no codec (nor pymavlink).
+        from bridge.hil import odometry_pose_round_trip
+
+        self.noise = noise
+        self._round_trip = odometry_pose_round_trip
+
+    def __call__(self, t_us: int, xi_meas: np.ndarray) -> np.ndarray:
+        """What the controller reads (12,) of the plant's noisy pose xi_meas (12,).
+
+        ``t_us`` is the frame time the message carries; it does not change the pose.
+        """
+        p_W, R_WB = self._round_trip(xi_meas[0:3], rotation_from_ypr(xi_meas[3:6]))
+        xi = xi_meas.copy()
+        xi[0:3] = p_W
+        xi[3:6] = ypr_from_rotation(R_WB)
+        return xi
+
+    def through_codec(self, t_us: int, xi_meas: np.ndarray) -> np.ndarray:
+        """`__call__` the processes' way: the message built, packed, parsed and decoded."""
+        # The two process shells' codecs.
         from bridge.hil import HilDecoder, HilEncoder
         from controller.node import xi_from_pose_message
         from plant.node import pose_feed_message
 
-        self.noise = noise
-        self._encoder, self._decoder = HilEncoder(), HilDecoder()
-        self._encode, self._decode = pose_feed_message, xi_from_pose_message
-
-    def __call__(self, t_us: int, xi_meas: np.ndarray) -> np.ndarray:
-        """What the controller reads (12,) of the plant's noisy pose xi_meas (12,)."""
-        data = self._encoder.pack(self._encode(t_us, xi_meas, self.noise))
-        (msg,) = self._decoder.feed(data)
-        return self._decode(msg, xi_meas[6:12])
+        data = HilEncoder().pack(pose_feed_message(t_us, xi_meas, self.noise))
+        (msg,) = HilDecoder().feed(data)
+        return xi_from_pose_message(msg, xi_meas[6:12])
 
 
 def control_steps(duration_s: float, period_us: int) -> int:

@@ -49,6 +49,15 @@ class DisturbanceConfigError(ValueError):
     """A disturbance parameter is non-finite or out of range."""
 
 
+def _norm(v: Array) -> float:
+    """Euclidean norm of a contiguous real vector, `numpy.linalg.norm`'s bits.
+
+    That is ``sqrt(v . v)`` after argument checks that cost twice the sum itself;
+    the plant evaluates eqs. (73)-(74) every physics step.
+    """
+    return math.sqrt(v.dot(v))
+
+
 def aerodynamic_gain_matrix(*, force_gain: float, torque_gain: float) -> Array:
     """K_w = diag{force_gain I_3, torque_gain I_3} of eq. (73), shape (6, 6)."""
     return np.diag([force_gain] * 3 + [torque_gain] * 3).astype(float)
@@ -91,7 +100,7 @@ def aerodynamic_wrench(
         K_w = aerodynamic_gain_matrix(force_gain=AERO_FORCE_GAIN, torque_gain=AERO_TORQUE_GAIN)
     v_b = np.concatenate((np.asarray(v_WB_W_m_s, dtype=float), np.asarray(omega_W_rad_s, float)))
     gust = math.sin(2.0 * math.pi * (t_s - t_w_s) / T_w_s)
-    return np.asarray(K_w, dtype=float) @ v_b * (float(np.linalg.norm(v_b)) * gust)
+    return np.asarray(K_w, dtype=float) @ v_b * (_norm(v_b) * gust)
 
 
 def joint_friction_torque(dq_rad_s: Array, *, F: float | Array = JOINT_FRICTION_GAIN) -> Array:
@@ -110,9 +119,11 @@ def joint_friction_torque(dq_rad_s: Array, *, F: float | Array = JOINT_FRICTION_
     -------
     (n,) torque acting on the joints [N m]; the plant adds it as is (``d_q = -tau_f``).
     """
-    dq = np.asarray(dq_rad_s, dtype=float)
-    F_dq = F * dq if np.ndim(F) == 0 else np.asarray(F, dtype=float) @ dq
-    return -float(np.linalg.norm(dq)) * F_dq
+    dq = np.ascontiguousarray(dq_rad_s, dtype=float)
+    # A Python float F (the plant's, every physics step) skips np.ndim's cost.
+    scalar = isinstance(F, float) or np.ndim(F) == 0
+    F_dq = F * dq if scalar else np.asarray(F, dtype=float) @ dq
+    return -_norm(dq) * F_dq
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -141,12 +141,14 @@ class Plant:
     def step(self, n: int = 1) -> None:
         """Advance ``n`` physics steps."""
         model, data, dist = self.model, self.data, self.disturbances
+        aerodynamic, friction = dist.aerodynamic_enabled, dist.joint_friction_enabled
+        mj_step = mujoco.mj_step  # bound once: the loop runs 1000 times per simulated second
         for _ in range(n):
-            if dist.aerodynamic_enabled:
+            if aerodynamic:
                 self._apply_aerodynamic_wrench(dist)
-            if dist.joint_friction_enabled:
+            if friction:
                 self._apply_joint_friction(dist)
-            mujoco.mj_step(model, data)
+            mj_step(model, data)
 
     def _apply_aerodynamic_wrench(self, dist: DisturbanceConfig) -> None:
         """Apply -d of eq. (73) at the vehicle CoM (world force and torque), d from this state."""
@@ -167,8 +169,10 @@ class Plant:
         more than stop a joint within one step: cap it there (M_ii |dq_i| / h).
         """
         dq = self._dq
-        cap = self._M.take(self._joint_madr) * np.abs(dq) / self._timestep
-        self._qfrc_joints[:] = dist.joint_friction_torque(dq).clip(-cap, cap)
+        cap = self._M.take(self._joint_madr)
+        cap *= np.abs(dq)  # in place: the same products and quotient, fewer temporaries
+        cap /= self._timestep
+        dist.joint_friction_torque(dq).clip(-cap, cap, out=self._qfrc_joints)
 
     # ------------------------------------------------------------------ state
     def xi(self) -> np.ndarray:

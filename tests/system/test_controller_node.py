@@ -74,6 +74,7 @@ def test_the_pose_wire_rounds_only_the_vehicle_pose(desc) -> None:
         xi_w = wire(0, xi)
         np.testing.assert_allclose(xi_w[0:6], xi[0:6], atol=1e-6)  # float32 of ~2 m, of angles
         assert np.array_equal(xi_w[6:12], xi[6:12])  # joints: float64 on Zenoh
+        assert xi_w.tobytes() == wire.through_codec(0, xi).tobytes()  # the processes' bits
 
 
 def test_the_loop_starts_on_its_first_finite_sample(robot) -> None:

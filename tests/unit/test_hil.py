@@ -234,6 +234,26 @@ def test_odometry_unknown_covariance_and_unsupported_frame() -> None:
     assert isinstance(rejected, hil.Rejection) and "frame_id" in rejected.reason
 
 
+_angles = st.floats(-math.pi, math.pi)
+_edge_angles = st.sampled_from([0.0, -0.0, math.pi, -math.pi, math.pi / 2, -math.pi / 2])
+
+
+@settings(max_examples=500, deadline=None, derandomize=True)
+@given(
+    p=st.lists(st.floats(-1e3, 1e3), min_size=3, max_size=3),
+    ypr=st.lists(st.one_of(_angles, _edge_angles), min_size=3, max_size=3),
+)
+def test_odometry_pose_round_trip_gives_the_codecs_bits(p, ypr) -> None:
+    """The in-process wire model (float32 cast) equals building, packing, parsing, decoding."""
+    p_W, R_WB = np.array(p), rotation_from_ypr(np.array(ypr))
+    nan3 = np.full(3, math.nan)
+    pose = hil.PoseFeed(p_WB_W_m=p_W, R_WB=R_WB, v_WB_W_m_s=nan3, omega_B_rad_s=nan3)
+    _, back = hil.decode_odometry(_through_bytes(hil.encode_odometry(time_usec=0, pose=pose)))
+    p_fast, R_fast = hil.odometry_pose_round_trip(p_W, R_WB)
+    assert p_fast.tobytes() == back.p_WB_W_m.tobytes()  # bits, signed zeros included
+    assert R_fast.tobytes() == back.R_WB.tobytes()
+
+
 # ------------------------------------------------------------ HIL_ACTUATOR_CONTROLS
 
 
