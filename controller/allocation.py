@@ -98,6 +98,8 @@ class Allocation:
         self._held_wrench = self.gamma_all @ self._held_f_n  # [f_z, mu_x, mu_y, mu_z]
         self.gamma = gamma
         self.gamma_inv = gamma.T @ np.linalg.inv(gamma @ gamma.T)
+        # Its columns as contiguous arrays, for the per-step sum of `forces_yaw_last`.
+        self._gamma_inv_columns = tuple(np.ascontiguousarray(c) for c in self.gamma_inv.T)
         # The largest thrust alone keeps every rotor <= f_max: 8 f_max with all eight.
         self.max_thrust_n = self.max_force_n / float(np.max(self.gamma_inv[:, 0]))
         # The least squares of `forces_yaw_last`: || A f - b || with A = [W^1/2 S Gamma; lambda^1/2 I].
@@ -120,10 +122,10 @@ class Allocation:
 
         Not clipped: the caller decides what saturation means (and reports it).
         """
-        v = np.array([f_z_n, mu_B_nm[0], mu_B_nm[1], mu_B_nm[2]])
+        v = np.array([f_z_n, *np.asarray(mu_B_nm, dtype=float).tolist()])
         if self._stuck:
-            return self.gamma_inv @ (v - self._held_wrench) + self._held_f_n
-        return self.gamma_inv @ v
+            return self.gamma_inv.dot(v - self._held_wrench) + self._held_f_n
+        return self.gamma_inv.dot(v)  # .dot, not @: cheaper on operands this small
 
     def command_from_force(self, f_n: np.ndarray) -> np.ndarray:
         """Normalised motor commands u = sqrt(f / f_max) in [0, 1] (forces clipped to [0, f_max])."""
@@ -164,11 +166,13 @@ class Allocation:
         if self._stuck:  # the others fly what the stuck rotors do not (module notes)
             w = self._held_wrench
             f_z_n, mu_B_nm = f_z_n - w[0], np.asarray(mu_B_nm) - w[1:]
-        g = self.gamma_inv  # its columns: the forces of unit thrust, roll, pitch, yaw torque
+        # Gamma^+'s columns: the forces of unit thrust, roll, pitch and yaw torque.
+        g_t, g_x, g_y, g_z = self._gamma_inv_columns
         f_t = min(max(f_z_n, 0.0), self.max_thrust_n)
-        mu_x, mu_y, mu_z = float(mu_B_nm[0]), float(mu_B_nm[1]), float(mu_B_nm[2])
-        f_star = g[:, 0] * f_t + (g[:, 1] * mu_x + g[:, 2] * mu_y) + g[:, 3] * mu_z
-        if not (f_star.min() >= 0.0 and f_star.max() <= self.max_force_n):
+        mu_x, mu_y, mu_z = np.asarray(mu_B_nm, dtype=float).tolist()
+        f_star = g_t * f_t + (g_x * mu_x + g_y * mu_y) + g_z * mu_z
+        forces = f_star.tolist()  # Python's min/max: cheaper than two array reductions
+        if not (min(forces) >= 0.0 and max(forces) <= self.max_force_n):
             b = np.concatenate(
                 (self._row_weights * (f_t, mu_x, mu_y, mu_z), self._preference * f_star)
             )

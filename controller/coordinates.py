@@ -70,6 +70,67 @@ def rot_z(a_rad: float) -> Array:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
+def _cos_sin(
+    yaw: float, pitch: float, roll: float
+) -> tuple[float, float, float, float, float, float]:
+    """(c_psi, s_psi, c_theta, s_theta, c_phi, s_phi) of the ZYX angles [rad]."""
+    return (
+        math.cos(yaw),
+        math.sin(yaw),
+        math.cos(pitch),
+        math.sin(pitch),
+        math.cos(roll),
+        math.sin(roll),
+    )
+
+
+# The closed forms below take the sines and cosines, so that the callers that need
+# several of R_b, T, E and their derivatives at one attitude evaluate them once.
+
+
+def _rotation(cy: float, sy: float, cp: float, sp: float, cr: float, sr: float) -> Array:
+    """R_b of eq. (1) from the cosines and sines of yaw, pitch and roll."""
+    return np.array(
+        [
+            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+            [-sp, cp * sr, cp * cr],
+        ]
+    )
+
+
+def _euler_rate(cy: float, sy: float, cp: float, sp: float) -> Array:
+    """T(phi_b) of eq. (9) from the cosines and sines of yaw and pitch."""
+    return np.array([[0.0, -sy, cy * cp], [0.0, cy, sy * cp], [1.0, 0.0, -sp]])
+
+
+def _euler_rate_dot(cy: float, sy: float, cp: float, sp: float, dy: float, dp: float) -> Array:
+    """dT/dt from the cosines and sines of yaw and pitch and their rates dy, dp [rad/s]."""
+    return np.array(
+        [
+            [0.0, -cy * dy, -sy * cp * dy - cy * sp * dp],
+            [0.0, -sy * dy, cy * cp * dy - sy * sp * dp],
+            [0.0, 0.0, -cp * dp],
+        ]
+    )
+
+
+def _body_rate(cp: float, sp: float, cr: float, sr: float) -> Array:
+    """E = R_b^T T of eq. (9) from the cosines and sines of pitch and roll."""
+    return np.array([[-sp, 0.0, 1.0], [cp * sr, cr, 0.0], [cp * cr, -sr, 0.0]])
+
+
+def _body_rate_dot(cp: float, sp: float, cr: float, sr: float, dp: float, dr: float) -> Array:
+    """dE/dt from the cosines and sines of pitch and roll and their rates dp, dr [rad/s]."""
+    return np.array(
+        [
+            [-cp * dp, 0.0, 0.0],
+            [cp * cr * dr - sp * sr * dp, -sr * dr, 0.0],
+            [-cp * sr * dr - sp * cr * dp, -cr * dr, 0.0],
+        ]
+    )
+
+
 def rotation_from_ypr(ypr_rad: Array) -> Array:
     """Rotation matrix R_b(phi_b) = Rz(psi) Ry(theta) Rx(phi), eq. (1).
 
@@ -81,17 +142,7 @@ def rotation_from_ypr(ypr_rad: Array) -> Array:
     -------
     (3, 3) rotation from body to world axes.
     """
-    yaw, pitch, roll = _floats(ypr_rad)
-    cy, sy = math.cos(yaw), math.sin(yaw)
-    cp, sp = math.cos(pitch), math.sin(pitch)
-    cr, sr = math.cos(roll), math.sin(roll)
-    return np.array(
-        [
-            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-            [-sp, cp * sr, cp * cr],
-        ]
-    )
+    return _rotation(*_cos_sin(*_floats(ypr_rad)))
 
 
 def ypr_from_rotation(R: Array) -> Array:
@@ -108,17 +159,19 @@ def ypr_from_rotation(R: Array) -> Array:
 
 def quat_wxyz_from_ypr(ypr_rad: Array) -> Array:
     """Unit quaternion [w, x, y, z] of Rz(psi) Ry(theta) Rx(phi)."""
-    yaw, pitch, roll = _floats(ypr_rad)
+    return np.array(_quat_wxyz(*_floats(ypr_rad)))
+
+
+def _quat_wxyz(yaw: float, pitch: float, roll: float) -> tuple[float, float, float, float]:
+    """(w, x, y, z) of `quat_wxyz_from_ypr` from the ZYX angles [rad]."""
     cy, sy = math.cos(0.5 * yaw), math.sin(0.5 * yaw)
     cp, sp = math.cos(0.5 * pitch), math.sin(0.5 * pitch)
     cr, sr = math.cos(0.5 * roll), math.sin(0.5 * roll)
-    return np.array(
-        [
-            cr * cp * cy + sr * sp * sy,
-            sr * cp * cy - cr * sp * sy,
-            cr * sp * cy + sr * cp * sy,
-            cr * cp * sy - sr * sp * cy,
-        ]
+    return (
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
     )
 
 
@@ -152,8 +205,9 @@ def quat_wxyz_from_rotation(R: Array) -> Array:
     else:
         s = 2.0 * math.sqrt(1.0 + r22 - r00 - r11)
         q = [(r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s]
-    qa = np.array(q)
-    return -qa if qa[0] < 0.0 else qa
+    if q[0] < 0.0:  # the sign flip on the Python floats: one array less per call
+        q = [-c for c in q]
+    return np.array(q)
 
 
 def euler_rate_matrix(ypr_rad: Array) -> Array:
@@ -161,24 +215,31 @@ def euler_rate_matrix(ypr_rad: Array) -> Array:
 
     Singular at theta = +-pi/2 (Remark 5.1).
     """
-    yaw, pitch, _ = _floats(ypr_rad)
-    cy, sy = math.cos(yaw), math.sin(yaw)
-    cp, sp = math.cos(pitch), math.sin(pitch)
-    return np.array([[0.0, -sy, cy * cp], [0.0, cy, sy * cp], [1.0, 0.0, -sp]])
+    cy, sy, cp, sp, _, _ = _cos_sin(*_floats(ypr_rad))
+    return _euler_rate(cy, sy, cp, sp)
 
 
 def euler_rate_matrix_dot(ypr_rad: Array, ypr_dot_rad_s: Array) -> Array:
     """Time derivative dT/dt of eq. (9) along the rates ``ypr_dot_rad_s``, shape (3, 3)."""
-    yaw, pitch, _ = _floats(ypr_rad)
+    cy, sy, cp, sp, _, _ = _cos_sin(*_floats(ypr_rad))
     dy, dp, _ = _floats(ypr_dot_rad_s)
-    cy, sy = math.cos(yaw), math.sin(yaw)
-    cp, sp = math.cos(pitch), math.sin(pitch)
-    return np.array(
-        [
-            [0.0, -cy * dy, -sy * cp * dy - cy * sp * dp],
-            [0.0, -sy * dy, cy * cp * dy - sy * sp * dp],
-            [0.0, 0.0, -cp * dp],
-        ]
+    return _euler_rate_dot(cy, sy, cp, sp, dy, dp)
+
+
+def rotation_and_euler_rate_matrices(
+    ypr_rad: Array, ypr_dot_rad_s: Array
+) -> tuple[Array, Array, Array]:
+    """R_b (eq. 1), T (eq. 9) and dT/dt along ``ypr_dot_rad_s``, each (3, 3), at one attitude.
+
+    `rotation_from_ypr`, `euler_rate_matrix` and `euler_rate_matrix_dot` with one
+    evaluation of the sines and cosines.
+    """
+    cy, sy, cp, sp, cr, sr = _cos_sin(*_floats(ypr_rad))
+    dy, dp, _ = _floats(ypr_dot_rad_s)
+    return (
+        _rotation(cy, sy, cp, sp, cr, sr),
+        _euler_rate(cy, sy, cp, sp),
+        _euler_rate_dot(cy, sy, cp, sp, dy, dp),
     )
 
 
@@ -188,25 +249,15 @@ def body_rate_matrix(ypr_rad: Array) -> Array:
     In closed form (ZYX angles: psi, theta, phi):
     E = [[-s_theta, 0, 1], [c_theta s_phi, c_phi, 0], [c_theta c_phi, -s_phi, 0]].
     """
-    _, pitch, roll = _floats(ypr_rad)
-    cp, sp = math.cos(pitch), math.sin(pitch)
-    cr, sr = math.cos(roll), math.sin(roll)
-    return np.array([[-sp, 0.0, 1.0], [cp * sr, cr, 0.0], [cp * cr, -sr, 0.0]])
+    _, _, cp, sp, cr, sr = _cos_sin(*_floats(ypr_rad))
+    return _body_rate(cp, sp, cr, sr)
 
 
 def body_rate_matrix_dot(ypr_rad: Array, ypr_dot_rad_s: Array) -> Array:
     """dE/dt (3, 3) of `body_rate_matrix` along the rates ``ypr_dot_rad_s``."""
-    _, pitch, roll = _floats(ypr_rad)
+    _, _, cp, sp, cr, sr = _cos_sin(*_floats(ypr_rad))
     _, dp, dr = _floats(ypr_dot_rad_s)
-    cp, sp = math.cos(pitch), math.sin(pitch)
-    cr, sr = math.cos(roll), math.sin(roll)
-    return np.array(
-        [
-            [-cp * dp, 0.0, 0.0],
-            [cp * cr * dr - sp * sr * dp, -sr * dr, 0.0],
-            [-cp * sr * dr - sp * cr * dp, -cr * dr, 0.0],
-        ]
-    )
+    return _body_rate_dot(cp, sp, cr, sr, dp, dr)
 
 
 def body_rate_matrix_inverse(ypr_rad: Array) -> Array:
@@ -304,25 +355,32 @@ class PinocchioFreeFlyerMap:
         self.J = np.eye(12)
         self.J_dot = np.zeros((12, 12))
         self.R = np.eye(3)
+        # Views of the blocks `update` writes: assigning through them skips the
+        # slicing of the buffers, twice per update.
+        self._J_R, self._J_E = self.J[0:3, 0:3], self.J[3:6, 3:6]
+        self._J_dot_R, self._J_dot_E = self.J_dot[0:3, 0:3], self.J_dot[3:6, 3:6]
 
     def update(self, xi: Array, xi_dot: Array | None = None) -> None:
         """Refresh the buffers at configuration xi (12,) and, if given, rates dxi (12,)."""
-        ypr = xi[3:6]
-        R = rotation_from_ypr(ypr)
+        # One evaluation of the angles' sines and cosines for R, E and dE/dt, and Python
+        # floats for the scalar work: this runs once or twice per control step.
+        x = _floats(xi)
+        yaw, pitch, roll = x[3:6]
+        cy, sy, cp, sp, cr, sr = _cos_sin(yaw, pitch, roll)
+        R = _rotation(cy, sy, cp, sp, cr, sr)
         Rt = R.T
-        E = body_rate_matrix(ypr)
-        q = self.q
-        q[0:3] = xi[0:3]
-        q[3:7] = quat_wxyz_from_ypr(ypr)[[1, 2, 3, 0]]  # Pinocchio stores [x, y, z, w]
-        q[7:] = xi[6:]
+        E = _body_rate(cp, sp, cr, sr)
+        qw, qx, qy, qz = _quat_wxyz(yaw, pitch, roll)
+        self.q[:] = [*x[0:3], qx, qy, qz, qw, *x[6:]]  # Pinocchio stores [x, y, z, w]
         self.R = R
-        self.J[0:3, 0:3] = Rt
-        self.J[3:6, 3:6] = E
+        self._J_R[...] = Rt
+        self._J_E[...] = E
         if xi_dot is not None:
             ypr_dot = xi_dot[3:6]
             # d(R^T)/dt = -S(omega_B) R^T; .dot, not @: half the cost on 3x3 operands
-            self.J_dot[0:3, 0:3] = skew(-E.dot(ypr_dot)).dot(Rt)
-            self.J_dot[3:6, 3:6] = body_rate_matrix_dot(ypr, ypr_dot)
+            self._J_dot_R[...] = skew(-E.dot(ypr_dot)).dot(Rt)
+            _, dp, dr = _floats(ypr_dot)
+            self._J_dot_E[...] = _body_rate_dot(cp, sp, cr, sr, dp, dr)
 
 
 def pinocchio_q_from_xi(xi: Array) -> Array:

@@ -25,14 +25,10 @@ from typing import Protocol
 
 import numpy as np
 
-from controller.coordinates import (
-    euler_rate_matrix,
-    euler_rate_matrix_dot,
-    rotation_from_ypr,
-    ypr_from_rotation,
-)
+from controller.coordinates import rotation_and_euler_rate_matrices, ypr_from_rotation
 
 Array = np.ndarray
+Vec3 = tuple[float, float, float] | list[float]
 
 #: Tolerance on ||R^T R - I|| and |det R - 1| for a start orientation to count as a rotation.
 _ROTATION_TOL = 1e-6
@@ -126,30 +122,46 @@ def smooth_step(t_s: float, duration_s: float) -> tuple[float, float, float]:
 
 def _reference_on_path(
     *,
-    p_W_m: Array,
-    dp_ds_W_m: Array,
-    d2p_ds2_W_m: Array,
-    ypr_rad: Array,
-    dypr_ds_rad: Array,
+    p_W_m: Vec3,
+    dp_ds_W_m: Vec3,
+    d2p_ds2_W_m: Vec3,
+    ypr_rad: Vec3,
+    dypr_ds_rad: Vec3,
     s_dot: float,
     s_ddot: float,
 ) -> EndEffectorReference:
     """Pose, twist and acceleration of a path x(s(t)) with ZYX angles linear in s.
 
     Chain rule on the position, and eq. (9) on the orientation; ``d2ypr/ds2 = 0``
-    for every path in this module, so ddypr = dypr/ds * d2s/dt2.
+    for every path in this module, so ddypr = dypr/ds * d2s/dt2. Each vector is three
+    floats: position [m] and its s-derivatives [m], ZYX angles [rad] and their
+    s-derivative [rad]; s_dot [1/s], s_ddot [1/s^2].
     """
-    ypr_dot = dypr_ds_rad * s_dot
-    ypr_ddot = dypr_ds_rad * s_ddot
-    T = euler_rate_matrix(ypr_rad)
-    # .dot, not @: half the cost on 3x3 operands, and this runs every control step.
+    # This runs every control step: the element-wise products in Python floats (the
+    # roundings of numpy's element-wise ones) and one array for all the vectors.
+    dx, dy, dz = dp_ds_W_m
+    ddx, ddy, ddz = d2p_ds2_W_m
+    dyaw, dpitch, droll = dypr_ds_rad
+    s_dot2 = s_dot**2
+    p, v, a, ypr, ypr_dot, ypr_ddot = np.array(
+        [
+            p_W_m,
+            (dx * s_dot, dy * s_dot, dz * s_dot),
+            (ddx * s_dot2 + dx * s_ddot, ddy * s_dot2 + dy * s_ddot, ddz * s_dot2 + dz * s_ddot),
+            ypr_rad,
+            (dyaw * s_dot, dpitch * s_dot, droll * s_dot),
+            (dyaw * s_ddot, dpitch * s_ddot, droll * s_ddot),
+        ]
+    )
+    R, T, T_dot = rotation_and_euler_rate_matrices(ypr, ypr_dot)
+    # .dot, not @: half the cost on 3x3 operands.
     return EndEffectorReference(
-        p_W_m=p_W_m,
-        R_WE=rotation_from_ypr(ypr_rad),
-        v_W_m_s=dp_ds_W_m * s_dot,
+        p_W_m=p,
+        R_WE=R,
+        v_W_m_s=v,
         omega_W_rad_s=T.dot(ypr_dot),
-        a_W_m_s2=d2p_ds2_W_m * s_dot**2 + dp_ds_W_m * s_ddot,
-        alpha_W_rad_s2=T.dot(ypr_ddot) + euler_rate_matrix_dot(ypr_rad, ypr_dot).dot(ypr_dot),
+        a_W_m_s2=a,
+        alpha_W_rad_s2=T.dot(ypr_ddot) + T_dot.dot(ypr_dot),
     )
 
 
@@ -309,12 +321,15 @@ class HelixTrajectory:
         dz_ds = self.rise_per_turn_m * self.turns
         a = self.start_angle_rad + da_ds * s
         ca, sa = math.cos(a), math.sin(a)
+        cx, cy, cz = self._c_W_m.tolist()
+        yaw0, pitch0, roll0 = self._ypr0_rad.tolist()
+        dypr_ds = dyaw, dpitch, droll = self._dypr_ds_rad.tolist()
         return _reference_on_path(
-            p_W_m=self._c_W_m + np.array([r * ca, r * sa, dz_ds * s]),
-            dp_ds_W_m=np.array([-r * da_ds * sa, r * da_ds * ca, dz_ds]),
-            d2p_ds2_W_m=np.array([-r * da_ds**2 * ca, -r * da_ds**2 * sa, 0.0]),
-            ypr_rad=self._ypr0_rad + s * self._dypr_ds_rad,
-            dypr_ds_rad=self._dypr_ds_rad,
+            p_W_m=(cx + r * ca, cy + r * sa, cz + dz_ds * s),
+            dp_ds_W_m=(-r * da_ds * sa, r * da_ds * ca, dz_ds),
+            d2p_ds2_W_m=(-r * da_ds**2 * ca, -r * da_ds**2 * sa, 0.0),
+            ypr_rad=(yaw0 + s * dyaw, pitch0 + s * dpitch, roll0 + s * droll),
+            dypr_ds_rad=dypr_ds,
             s_dot=s_dot,
             s_ddot=s_ddot,
         )
@@ -419,11 +434,11 @@ class PoseWaypointTrajectory:
         dp = b.p_W_m - a.p_W_m
         dypr = b.ypr_rad - a.ypr_rad
         return _reference_on_path(
-            p_W_m=a.p_W_m + s * dp,
-            dp_ds_W_m=dp,
-            d2p_ds2_W_m=np.zeros(3),
-            ypr_rad=a.ypr_rad + s * dypr,
-            dypr_ds_rad=dypr,
+            p_W_m=(a.p_W_m + s * dp).tolist(),
+            dp_ds_W_m=dp.tolist(),
+            d2p_ds2_W_m=(0.0, 0.0, 0.0),
+            ypr_rad=(a.ypr_rad + s * dypr).tolist(),
+            dypr_ds_rad=dypr.tolist(),
             s_dot=s_dot,
             s_ddot=s_ddot,
         )
