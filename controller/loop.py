@@ -14,7 +14,9 @@ One control step (``ControlLoop.step(t_us, xi_meas)``):
    controller knows no more than its own model and its first sample;
 2. the estimator predicts with the input applied over the last period and
    corrects with ``xi_meas`` (a non-finite sample is skipped: prediction only,
-   `controller.observer`);
+   `controller.observer`); the first finite sample after `MAX_PREDICTED_STEPS`
+   or more skipped ones re-anchors the estimate at it (``reanchor``: the pose
+   taken, the predicted rates kept);
 3. the law runs on the estimate and the reference at t;
 4. unless the law reports non-finite inputs (outputs then held), the rotor
    forces go through the actuator channel: with ``float32_motor_commands`` the
@@ -39,6 +41,10 @@ from controller.observer import generalized_input, make_estimator
 from mission.trajectory import EndEffectorReference, HelixTrajectory
 
 Array = np.ndarray
+
+#: Invalid samples (prediction only) after which a valid one re-anchors the estimate:
+#: 0.1 s at 200 Hz. Shorter gaps are corrected as usual (measured harmless).
+MAX_PREDICTED_STEPS = 20
 
 
 def sim_time_s(t_us: int) -> float:
@@ -127,6 +133,8 @@ class ControlLoop:
         self._motors: Array | None = None
         self._tau: Array | None = None
         self.started = False
+        self.invalid_samples = 0  # consecutive non-finite samples, up to this step
+        self.reanchors = 0  # estimate re-anchored after an outage (monotonic)
 
     # ------------------------------------------------------------------ start
     def applied_input(self, xi: Array, rotor_forces_n: Array, tau_nm: Array) -> Array:
@@ -162,10 +170,15 @@ class ControlLoop:
         Returns None while there is nothing to command yet (no finite measurement,
         or the first steps' inputs were not finite).
         """
+        valid = bool(np.isfinite(xi_meas).all())
         if not self.started:
-            if not np.all(np.isfinite(xi_meas)):
+            if not valid:
                 return None
             self.reset(xi_meas)
+        if valid and self.invalid_samples >= MAX_PREDICTED_STEPS:
+            self.estimator.reanchor(xi_meas)
+            self.reanchors += 1
+        self.invalid_samples = 0 if valid else self.invalid_samples + 1
         xi_hat, xi_dot = self.estimator.update(xi_meas)
         if true_rates is not None:
             xi_hat, xi_dot = xi_meas, true_rates

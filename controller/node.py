@@ -80,7 +80,7 @@ from bridge.hil import encode_hil_actuator_controls as _encode_actuators
 from controller.clik import orientation_error
 from controller.config import DEFAULT_PATH, ControllerConfig
 from controller.coordinates import body_rate_from_euler_rates, rotation_from_ypr, ypr_from_rotation
-from controller.loop import ControlLoop, LoopOutput, sim_time_s
+from controller.loop import MAX_PREDICTED_STEPS, ControlLoop, LoopOutput, sim_time_s
 from controller.model import RobotModel
 from mission.flight import LAND_EE_HEIGHT_M, FlightPlan, figures_text
 
@@ -94,8 +94,6 @@ AUTOPILOT_COMPONENT_ID = 1
 _WAIT_SLICE_S = 0.05
 _CONNECT_RETRY_S = 0.01
 LAWS = ("adaptive", "model_based", "pid")
-#: Consecutive invalid pose samples after which the state estimate is not valid.
-_MAX_BAD_SAMPLES = 20
 _NAN3 = np.full(3, math.nan)
 _NAN3.flags.writeable = False
 
@@ -412,7 +410,6 @@ class ControllerNode:
         self._held: tuple[int, np.ndarray, JointState | None] | None = None
         self._xi_meas = np.full(12, math.nan)
         self._last_ref = None
-        self._bad_samples = 0
         self._last_t_us = -1
         self._next_control_us = 0
         self._seq: int | None = None
@@ -692,15 +689,15 @@ class ControllerNode:
             c.missing_joint_state += 1
         if not np.all(np.isfinite(xi_meas[0:6])):
             c.invalid_pose += 1
-        valid = bool(np.all(np.isfinite(xi_meas)))
-        if valid and self._bad_samples >= _MAX_BAD_SAMPLES and self.loop.started:
-            self._reanchor(xi_meas)
-        self._bad_samples = 0 if valid else self._bad_samples + 1
         # Control instants on simulated time; not re-anchored, so the rate holds on average.
         self._next_control_us = max(self._next_control_us + self.loop.period_us, t_us + 1)
         t = sim_time_s(t_us)
+        invalid, reanchors = self.loop.invalid_samples, self.loop.reanchors
         out = self.loop.step(t, xi_meas)
         c.control_steps += 1
+        if self.loop.reanchors > reanchors:  # the pose feed is back (`controller.loop`)
+            c.reanchors += 1
+            self._say(f"pose feed back after {invalid} invalid samples: estimate re-anchored")
         if out is None:
             return
         c.guard_steps += int(out.status != 0)
@@ -715,25 +712,6 @@ class ControllerNode:
                 self._save_log()
         self._last_ref = out.ref
         self._report(t, out)
-
-    def _reanchor(self, xi_meas: np.ndarray) -> None:
-        """The pose feed is back after an outage: restart the estimate's position from it.
-
-        After ``_MAX_BAD_SAMPLES`` predicted-only steps the observer's estimate has
-        drifted; its correction gains are tuned for one sample's noise, and a whole
-        outage's innovation at once kicks the rate and unmodelled-acceleration states,
-        which the law turns into saturated rotors (measured: 0.5 s without a pose,
-        then 30 cm of error and a diverged plant). The estimate restarts at rest at
-        the sample: its rates are zeroed, not kept, and converge at the observer's
-        bandwidth. That soft start is deliberate: restarting with the true rates (or
-        the predicted ones, or rates fitted to the outage's innovation) hands the law
-        the whole drift at once and kicks harder or diverges (docs/assumptions.md,
-        "A pose-feed outage").
-        """
-        est = self.loop.estimator
-        est.reset(np.array(xi_meas, dtype=float), self.loop.robot.gravity(xi_meas))
-        self.counters.reanchors += 1
-        self._say(f"pose feed back after {self._bad_samples} invalid samples: estimate re-anchored")
 
     def _sent_forces_n(self) -> np.ndarray:
         """Rotor forces (8,) [N] of the motor commands `_answer` sent last (as the plant maps them)."""
@@ -903,7 +881,9 @@ class ControllerNode:
             ypr = xi[3:6]
             self.vehicle.publish(
                 VehicleState(
-                    valid=bool(np.all(np.isfinite(xi)) and self._bad_samples < _MAX_BAD_SAMPLES),
+                    valid=bool(
+                        np.all(np.isfinite(xi)) and self.loop.invalid_samples < MAX_PREDICTED_STEPS
+                    ),
                     p_WB_W_m=xi[0:3],
                     R_WB=rotation_from_ypr(ypr),
                     v_WB_W_m_s=xi_dot[0:3],

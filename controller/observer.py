@@ -98,6 +98,18 @@ class ModelObserver:
         self._u = np.array(u0, dtype=float)
         self._started = True
 
+    def reanchor(self, xi_meas: np.ndarray) -> None:
+        """Take the configuration xi_meas (12,) as the estimate; keep the predicted rates.
+
+        After an outage the prediction has drifted from the pose, and the correction
+        gains, tuned for one sample's noise, would turn the whole drift into a kick of
+        the rate and unmodelled-acceleration states at once. The pose is taken as is;
+        the rates and accelerations predicted through the outage are kept (zeroing
+        them instead is a velocity error of the vehicle's whole speed, 0.3-0.8 m/s on
+        the helix: docs/assumptions.md, "A pose-feed outage").
+        """
+        self.xi = np.array(xi_meas, dtype=float)
+
     def set_input(self, u: np.ndarray) -> None:
         """The generalised input (12,) applied from now until the next sample."""
         self._u = np.array(u, dtype=float)
@@ -142,6 +154,10 @@ class FilteredDifferentiatorEstimator:
     def reset(self, xi0: np.ndarray, u0: np.ndarray) -> None:
         """Start at rest at xi0 (u0 unused)."""
         self._filter.reset(xi0)
+
+    def reanchor(self, xi_meas: np.ndarray) -> None:
+        """Restart the filter at xi_meas (12,), at rest: it has no prediction to keep."""
+        self._filter.reset(xi_meas)
 
     def set_input(self, u: np.ndarray) -> None:
         """Unused: the filter knows no model."""

@@ -44,6 +44,9 @@ class Scenario:
     # fields and the motor commands u as float32 (what `amsitl sitl` does exactly).
     wire_float32: bool = True
     rotor_failure: RotorFailure | None = None  # a motor failure (tests of issue 7); None: none
+    # The pose feed off over [start, end) [s]: position and attitude NaN, as the plant's
+    # pose feed (unit 6) OFF sends them; the joints stay measured. None: never.
+    pose_outage_s: tuple[float, float] | None = None
 
 
 @dataclass(frozen=True)
@@ -228,6 +231,7 @@ def run_in_process(
     )
     noise = PoseFeedNoise(scenario.noise, scenario.seed)
     wire = PoseWire(scenario.noise) if scenario.wire_float32 else None
+    outage = scenario.pose_outage_s
     log = RunLog()
     for k in range(control_steps(duration, loop.period_us)):
         t_us = k * loop.period_us
@@ -236,6 +240,9 @@ def run_in_process(
         xi_meas = noise.sample(xi_true)
         if wire is not None:
             xi_meas = wire(t_us, xi_meas)
+        if outage is not None and outage[0] <= t < outage[1]:
+            xi_meas = xi_meas.copy()  # after the draws: the noise stream stays aligned
+            xi_meas[0:6] = np.nan
         true_rates = plant.xi_dot() if scenario.true_velocities else None
         fault = scenario.rotor_failure
         failed = fault is not None and t >= fault.t_s

@@ -89,6 +89,37 @@ def test_the_loop_starts_on_its_first_finite_sample(robot) -> None:
     assert np.array_equal(loop.estimator.xi_dot, np.zeros(12))
 
 
+@pytest.mark.parametrize(("invalid", "reanchored"), [(19, False), (20, True)])
+def test_the_loop_reanchors_at_the_pose_after_a_tenth_of_a_second_without_it(
+    robot, invalid, reanchored
+) -> None:
+    # Given a loop flying (a hover: the estimate settles near rest)
+    loop = ControlLoop("adaptive", robot=robot, config=ControllerConfig.load())
+    xi0 = robot.desc.initial_xi()
+    for k in range(10):
+        loop.step(0.005 * k, xi0)
+    # When the pose is NaN for `invalid` steps (the joints still measured)
+    blind = xi0.copy()
+    blind[0:6] = math.nan
+    for k in range(10, 10 + invalid):
+        loop.step(0.005 * k, blind)
+    assert loop.invalid_samples == invalid
+    # and comes back 2 cm away (the drift the prediction could not see)
+    back = xi0 + np.r_[0.02, 0.0, 0.0, np.zeros(9)]
+    predicted_rates = loop.estimator.xi_dot.copy()
+    est = loop.estimator
+    corrected = est.xi + est.dt_s * predicted_rates  # what update alone would start from
+    loop.step(0.005 * (10 + invalid), back)
+    assert loop.invalid_samples == 0 and loop.reanchors == int(reanchored)
+    if reanchored:
+        # Then from 0.1 s on the estimate restarts at the pose, its predicted rates kept:
+        # the whole 2 cm are taken at once (to one step of those rates)
+        np.testing.assert_allclose(est.xi[0], back[0] + est.dt_s * predicted_rates[0], atol=1e-4)
+    else:
+        # Shorter gaps are corrected as usual: the estimate moves by a fraction L0 of 2 cm
+        assert abs(est.xi[0] - corrected[0]) < 0.5 * 0.02
+
+
 @pytest.mark.parametrize(
     ("law", "path", "value"),
     [

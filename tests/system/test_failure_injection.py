@@ -285,9 +285,9 @@ def test_one_rotor_stuck_through_mavsdk_is_survived(procs, tmp_path, robot):
 
 
 def test_pose_feed_off_for_a_quarter_second_is_flown_on_prediction(procs, tmp_path, robot):
-    # When the pose feed (unit 6) is off from about 1 s to 1.25 s (0.25 s: flown from every
-    # placement tried in-process; 0.5 s kicks the error to 9-10 cm on the return and
-    # diverges from 2 placements of 5, docs/assumptions.md "A pose-feed outage")
+    # When the pose feed (unit 6) is off from about 1 s to 1.25 s (0.25 s: flown from each of
+    # 5 placements in-process, tests/system/test_pose_outage.py; 0.5 s is lost from 2 of 5,
+    # docs/assumptions.md "A pose-feed outage")
     run = run_scenario(
         procs, tmp_path, robot, duration_s=3.0,
         schedule=[(T_FAIL_S, VIO, OFF, 0), (T_FAIL_S + 0.25, VIO, OK, 0)],
@@ -300,8 +300,8 @@ def test_pose_feed_off_for_a_quarter_second_is_flown_on_prediction(procs, tmp_pa
     assert abs(run.counters["invalid_pose"] - steps) <= 2, (run.counters, steps)
     # and the estimate was re-anchored once when the feed came back
     assert run.counters["reanchors"] == 1 and "estimate re-anchored" in run.controller_text
-    # and the error grows over the outage (0.4-1.4 cm in-process), the return kicks it
-    # (2.0-3.4 cm in-process: the law answering the drift it could not see) and it settles
+    # and the error grows over the outage, the return kicks it (1.2-2.9 cm in-process: the
+    # law answering the drift it could not see) and it settles
     before = run.peak_cm(0.1, t_off)
     outage = run.peak_cm(t_off, t_ok)
     during = run.peak_cm(t_off, t_ok + 1.0)

@@ -138,3 +138,28 @@ def test_make_estimator_follows_the_config(robot):
     assert isinstance(obs, ModelObserver)
     with pytest.raises(ValueError):
         ModelObserver(robot, dt_s=0.0, bandwidth_rad_s=1.0)
+
+
+def test_reanchor_takes_the_pose_and_keeps_the_predicted_rates(robot):
+    obs = ModelObserver(robot, dt_s=DT, bandwidth_rad_s=20.0)
+    xi0 = robot.desc.initial_xi()
+    obs.reset(xi0, robot.gravity(xi0) + np.r_[1.0, np.zeros(11)])  # 1 N along x: accelerating
+    blind = np.full(12, math.nan)
+    for _ in range(20):
+        obs.update(blind)  # prediction only
+    rates, unmodelled = obs.xi_dot.copy(), obs.unmodelled.copy()
+    assert rates[0] > 0.0
+    back = xi0 + 0.01
+    obs.reanchor(back)
+    assert np.array_equal(obs.xi, back)
+    assert np.array_equal(obs.xi_dot, rates) and np.array_equal(obs.unmodelled, unmodelled)
+
+
+def test_the_filter_reanchors_at_rest(robot):
+    est = FilteredDifferentiatorEstimator(tau_s=0.03, dt_s=DT)
+    xi0 = robot.desc.initial_xi()
+    est.reset(xi0, np.zeros(12))
+    est.update(xi0 + 0.01)
+    est.reanchor(xi0 + 0.5)
+    xi, xi_dot = est.update(xi0 + 0.5)
+    assert np.array_equal(xi, xi0 + 0.5) and np.array_equal(xi_dot, np.zeros(12))
