@@ -677,13 +677,19 @@ class ControllerNode:
             self._publish_measured(xi_meas)  # keeps the state fresh for arming
 
     def _fly(self, t_us: int, xi_meas: np.ndarray, joint_state: JointState | None) -> None:
+        out = None
         if self.armed and t_us >= self._next_control_us:
-            self._control(t_us, xi_meas, joint_state)
+            out = self._control(t_us, xi_meas, joint_state)
         elif not self.armed:
             self._publish_measured(xi_meas)
         self._answer(t_us)
+        if out is not None:  # after the answer: the plant steps while this is logged
+            self._log_step(t_us, out)
 
-    def _control(self, t_us: int, xi_meas: np.ndarray, joint_state: JointState | None) -> None:
+    def _control(
+        self, t_us: int, xi_meas: np.ndarray, joint_state: JointState | None
+    ) -> LoopOutput | None:
+        """One control step on this frame: the commands `_answer` sends (None: none new)."""
         c = self.counters
         if joint_state is None:
             c.missing_joint_state += 1
@@ -699,9 +705,13 @@ class ControllerNode:
             c.reanchors += 1
             self._say(f"pose feed back after {invalid} invalid samples: estimate re-anchored")
         if out is None:
-            return
+            return None
         c.guard_steps += int(out.status != 0)
         self._motors, self._tau = out.motor_commands, out.joint_torques_nm
+        return out
+
+    def _log_step(self, t_us: int, out: LoopOutput) -> None:
+        """The step's record, telemetry, mission figures and Rerun log."""
         if self.record is not None:
             self.record.add(t_us, out)
             now = time.monotonic()
@@ -711,7 +721,7 @@ class ControllerNode:
                 self._next_checkpoint_s = now + self.config.checkpoint_s
                 self._save_log()
         self._last_ref = out.ref
-        self._report(t, out)
+        self._report(sim_time_s(t_us), out)
 
     def _sent_forces_n(self) -> np.ndarray:
         """Rotor forces (8,) [N] of the motor commands `_answer` sent last (as the plant maps them)."""
