@@ -140,8 +140,8 @@ class Allocation:
         """Rotor forces in [0, f_max]: thrust first, then roll/pitch torque, yaw torque last.
 
         Eq. (35), f* = Gamma^+ v with v = [f_z, mu_b^b], whenever f* is in range (each
-        rotor in [0, f_max], a failed one at 0): nominal flight is the exact inverse,
-        bit for bit. Otherwise the box-constrained weighted least squares
+        rotor in [0, f_max], a failed one at its held thrust): nominal flight is the
+        exact inverse, bit for bit. Otherwise the box-constrained weighted least squares
 
             min_f  || W^(1/2) S (Gamma f - v) ||^2 + lambda || f - f* ||^2,  0 <= f <= f_max,
 
@@ -155,7 +155,9 @@ class Allocation:
         directions, this uses the null space of Gamma (4-dimensional with eight rotors, 3 with one out) to move
         load off the saturated rotors: with rotor 0 out it gives about 1.5 times the
         roll/pitch and yaw authority at hover. The thrust target is clipped to
-        [0, ``max_thrust_n``] (8 f_max, less with a rotor out).
+        [0, ``max_thrust_n``] (8 f_max, less with a rotor out); with stuck rotors,
+        v is what they leave to the others (v - Gamma_s f_s, module notes), and that
+        remainder's thrust is the one clipped.
 
         Solved by the primal active-set method of Härkegård ("Efficient active set
         algorithms for solving constrained least squares problems in aircraft control

@@ -147,6 +147,7 @@ class ControlLoop:
         self.estimator.reset(xi0, self.robot.gravity(xi0) if u0 is None else u0)
         self.law.reset(xi0)
         self.started = True
+        self.invalid_samples = 0  # a fresh start is no return from an outage
 
     def set_failed_rotors(self, rotors) -> None:
         """Allocate around ``rotors`` from the next step on; () restores all.

@@ -397,7 +397,8 @@ class ControllerNode:
         self.gate_open = not config.gated
         self.vehicle = None  # bridge.vehicle.VehicleEndpoint once running
         self.failures = None  # controller.vehicle_glue.FailureForwarder with the vehicle
-        self._rotors_failed: dict[int, float] = {}  # rotor -> the thrust [N] the plant holds it at
+        self._held_thrusts_n: dict[int, float] = {}  # failed rotor -> the thrust [N] it is held at
+        self._answered_forces_n = np.zeros(8)  # what the plant produces for the last answer
         self.recorder = None  # bridge.rerun_log.RunRecorder with --rerun
         self.figures_sent = ""
         self.stop_reason = ""
@@ -501,21 +502,24 @@ class ControllerNode:
     def _on_failure_applied(self, params: tuple[float, float, float], forces_n) -> None:
         from controller.vehicle_glue import motor_failures_after
 
-        failed = motor_failures_after(self._rotors_failed, params, forces_n)
-        if failed != self._rotors_failed:
-            self._rotors_failed = failed
+        failed = motor_failures_after(self._held_thrusts_n, params, forces_n)
+        if failed != self._held_thrusts_n:
+            self._held_thrusts_n = failed
             self._update_allocation()
 
     def _update_allocation(self) -> None:
         """Allocate around the failed motors if ``CA_FAILURE_MODE`` is 1 (PX4's)."""
         mode = self.vehicle.params.get("CA_FAILURE_MODE") if self.vehicle is not None else 1.0
-        rotors = self._rotors_failed if mode == 1.0 else {}
+        rotors = self._held_thrusts_n if mode == 1.0 else {}
         if rotors == self.loop.allocation.held_thrusts_n:
             return
         try:
             self.loop.set_failed_rotors(rotors)
         except ValueError as exc:  # e.g. every motor off: nothing to allocate to
-            self._say(f"allocation unchanged: {exc}")
+            text = f"allocation unchanged: {exc}"
+            self._say(text)
+            if self.vehicle is not None:
+                self.vehicle.notify(text, mavlink.MAV_SEVERITY_CRITICAL)
             return
         names = ", ".join(
             f"motor {i + 1}" + (f" (stuck at {f:.2f} N)" if f > 0.0 else "")
@@ -723,14 +727,15 @@ class ControllerNode:
         self._last_ref = out.ref
         self._report(sim_time_s(t_us), out)
 
-    def _sent_forces_n(self) -> np.ndarray:
-        """Rotor forces (8,) [N] of the motor commands `_answer` sent last (as the plant maps them)."""
-        armed = self.armed and self.loop.started
-        return self.loop.allocation.force_from_command(self._motors) if armed else np.zeros(8)
-
     def _answer(self, t_us: int) -> None:
         armed = self.armed and self.loop.started
         motors = self._motors if armed else np.zeros(8)
+        # The thrusts the plant makes of this answer (the float32 wire, the motor map,
+        # the failed rotors held): what a STUCK injected before the next one keeps.
+        produced = self.loop.allocation.force_from_command(motors.astype(np.float32).astype(float))
+        for i, held in self._held_thrusts_n.items():
+            produced[i] = held
+        self._answered_forces_n = produced
         tau = self._tau if armed else np.zeros(6)
         self._link.send(TorqueCmd(seq=self._seq, t_us=t_us, tau_arm_nm=tau))
         self._seq = (self._seq + 1) % SEQ_MODULO
@@ -784,7 +789,7 @@ class ControllerNode:
         if self.failures is not None and isinstance(event, CommandRequest):
             # the only command the endpoint forwards to us (420)
             self.failures.request(
-                event, now_s=time.monotonic(), t_sim_s=t, forces_n=self._sent_forces_n()
+                event, now_s=time.monotonic(), t_sim_s=t, forces_n=self._answered_forces_n
             )
         elif isinstance(event, ParamEvent):
             self._apply_param(event)

@@ -103,7 +103,8 @@ class ModelObserver:
 
         After an outage the prediction has drifted from the pose, and the correction
         gains, tuned for one sample's noise, would turn the whole drift into a kick of
-        the rate and unmodelled-acceleration states at once. The pose is taken as is;
+        the rate and unmodelled-acceleration states at once. The pose is taken (the
+        next `update` predicts one step on from it and corrects with the same sample);
         the rates and accelerations predicted through the outage are kept (zeroing
         them instead is a velocity error of the vehicle's whole speed, 0.3-0.8 m/s on
         the helix: docs/assumptions.md, "A pose-feed outage").

@@ -25,15 +25,16 @@ the queue (marked) until its late ACK arrives, so that ACK is not taken for the
 next request's.
 
 Every injection the plant ACCEPTED, on time or late, is also reported to
-``applied`` (its params 1-3, and the rotor forces the controller had sent last
-when it forwarded it): the controller learns of a failed motor as PX4's failure
-detector does from its ESC telemetry in SITL, and its allocation can fly around
-it (`controller.allocation`, ``CA_FAILURE_MODE``). A motor the plant made STUCK
-keeps the thrust of the last controls before the command (the command goes out
-before the frame's controls, step 2), which are those forces: the allocation
-takes that thrust off the demand and flies the rest with the other rotors.
-PX4 has no such case (its detector sees a stuck ESC as healthy); ours is exact
-to float32 in strict lockstep.
+``applied`` (its params 1-3, and the rotor thrusts the plant produced for the
+controls the controller had sent last when it forwarded it): the controller
+learns of a failed motor as PX4's failure detector does from its ESC telemetry
+in SITL, and its allocation can fly around it (`controller.allocation`,
+``CA_FAILURE_MODE``). A motor the plant made STUCK keeps the thrust of the last
+controls before the command (the command goes out before the frame's controls,
+step 2), which are those thrusts: the allocation takes that thrust off the
+demand and flies the rest with the other rotors. PX4 has no such case (its
+detector sees a stuck ESC as healthy); ours holds the plant's thrust bit for bit
+in strict lockstep.
 
 PX4 refuses injection unless ``SYS_FAILURE_EN`` = 1; so does this vehicle, whose
 parameter starts at the controller's ``--failure-injection`` (default on: this is
@@ -108,10 +109,11 @@ def motor_failures_after(
     """The failed rotors (0-7) -> the thrust [N] each is held at, once an accepted injection applies.
 
     ``held_n``: the failed rotors before it; ``params``: its params 1-3; ``forces_n``
-    (8,): the rotor forces of the controls sent last before it was forwarded, which
-    the plant's STUCK keeps (`plant.failures`). Motor (unit 101) instance i = rotor
-    i - 1, 0 = all: OFF holds it at 0 N, STUCK at its force (a rotor already failed
-    at what it is held at), OK frees it; other units change nothing.
+    (8,): the thrusts the plant produced over the last frame before it (those of the
+    last answer, with the rotors failed then at their held thrusts), which the
+    plant's STUCK keeps (`plant.failures`). Motor (unit 101) instance i = rotor
+    i - 1, 0 = all: OFF holds it at 0 N, STUCK at that thrust, OK frees it; other
+    units change nothing.
     """
     unit, kind, instance = (int(x) for x in params)
     out = dict(held_n)
@@ -121,7 +123,7 @@ def motor_failures_after(
         if kind == mavlink.FAILURE_TYPE_OFF:
             out[i] = 0.0
         elif kind == mavlink.FAILURE_TYPE_STUCK:
-            out[i] = out.get(i, float(forces_n[i]))
+            out[i] = float(forces_n[i])
         elif kind == mavlink.FAILURE_TYPE_OK:
             out.pop(i, None)
     return out
@@ -189,14 +191,12 @@ class FailureForwarder:
         """Requests in flight (not answered yet)."""
         return sum(not p.expired for p in self._pending)
 
-    def request(
-        self, request, *, now_s: float, t_sim_s: float, forces_n: Sequence[float] = (0.0,) * 8
-    ) -> None:
+    def request(self, request, *, now_s: float, t_sim_s: float, forces_n: Sequence[float]) -> None:
         """A client's MAV_CMD_INJECT_FAILURE (a `bridge.vehicle.CommandRequest`).
 
         Forwarded at once (call it before answering the frame of ``t_sim_s``), or
         refused DENIED when injection is disabled. ``forces_n`` (8,) [N]: the rotor
-        forces of the controls sent last, handed back to ``applied``.
+        thrusts the plant produces for the controls sent last, handed back to ``applied``.
         """
         c = self.counters
         c.failure_requests += 1

@@ -120,6 +120,21 @@ def test_the_loop_reanchors_at_the_pose_after_a_tenth_of_a_second_without_it(
         assert abs(est.xi[0] - corrected[0]) < 0.5 * 0.02
 
 
+def test_a_restarted_loop_is_not_a_return_from_an_outage(robot) -> None:
+    # Given a loop that lost the pose for 0.15 s and is then restarted (re-armed by the node)
+    loop = ControlLoop("adaptive", robot=robot, config=ControllerConfig.load())
+    xi0 = robot.desc.initial_xi()
+    blind = xi0.copy()
+    blind[0:6] = math.nan
+    loop.step(0.0, xi0)
+    for k in range(1, 31):
+        loop.step(0.005 * k, blind)
+    loop.started = False
+    # When the pose comes back: a fresh start at it, no re-anchor counted
+    loop.step(0.16, xi0)
+    assert loop.started and loop.reanchors == 0 and loop.invalid_samples == 0
+
+
 @pytest.mark.parametrize(
     ("law", "path", "value"),
     [
@@ -457,3 +472,49 @@ def test_no_plant_is_a_clear_error(run) -> None:
     assert code == EXIT_NO_PLANT, err
     assert f"no plant on 127.0.0.1:{4560 + n} within 1.0 s" in err
     assert time.monotonic() - t0 < 15.0
+
+
+def test_a_stuck_motor_is_held_at_what_the_plant_produced_for_the_last_answer(desc) -> None:
+    # Given a flying controller whose last answer the plant turned into thrusts
+    from bridge.hil import HilDecoder
+    from bridge.vehicle import CommandRequest
+    from bridge.vehicle_state import ArmEvent, Peer
+    from controller.node import ControllerNode, ControllerNodeConfig
+    from plant.failures import FailureState
+
+    class _Sink:  # the plant's links: what is sent, kept
+        def __init__(self) -> None:
+            self.data = b""
+
+        def send(self, msg) -> None:
+            pass
+
+        def sendall(self, data: bytes) -> None:
+            self.data += data
+
+    class _Forwarder:  # FailureForwarder.request: what the node hands over
+        def __init__(self) -> None:
+            self.forces_n: list = []
+
+        def request(self, request, *, now_s, t_sim_s, forces_n) -> None:
+            self.forces_n.append(np.array(forces_n))
+
+    node = ControllerNode(ControllerNodeConfig(vehicle=False, start_gate=False))
+    node._link, node._sock, node._seq = _Sink(), _Sink(), 0
+    node.failures = forward = _Forwarder()
+    node.armed, node.loop.started = True, True
+    node._motors = np.random.default_rng(4).uniform(0.3, 0.9, size=8)
+    node._answer(5000)
+    (msg,) = HilDecoder().feed(node._sock.data)
+    command = HilDecoder().decode_actuator_controls(msg)
+    plant = FailureState(seed=0)
+    produced = plant.rotor_thrusts_n(RotorMotors(desc).forces_n(command.motors, armed=True))
+    # When one poll brings a disarm and then the injection of a stuck motor 1 (rotor 0)
+    node._apply(ArmEvent(False, forced=True), 0.005)
+    node._apply(
+        CommandRequest(420, (101.0, 2.0, 1.0, 0.0, 0.0, 0.0, 0.0), Peer(0, 255, 190)), 0.005
+    )
+    # Then the thrusts handed on are the ones the plant holds a stuck rotor at, bit for bit
+    # (the answer's, not the disarmed controller's zeros)
+    (forces_n,) = forward.forces_n
+    assert np.array_equal(forces_n, produced) and forces_n[0] > 0.0

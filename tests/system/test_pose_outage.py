@@ -38,7 +38,7 @@ def _after_return_cm(t_off_s: float, length_s: float, flown_s: float = 3.0) -> f
 
 @pytest.mark.filterwarnings("ignore::RuntimeWarning")  # a lost run overflows on its way out
 @pytest.mark.parametrize("t_off_s", [1.0, 5.0, 12.0, 25.0, 40.0])
-def test_a_quarter_second_without_the_pose_is_flown_from_anywhere_on_the_helix(t_off_s):
+def test_a_quarter_second_without_the_pose_is_flown_from_five_placements_on_the_helix(t_off_s):
     peak = _after_return_cm(t_off_s, 0.25)
     print(f"\npose feed off {t_off_s}-{t_off_s + 0.25} s: {peak:.2f} cm peak after the return")
     assert peak < 4.0

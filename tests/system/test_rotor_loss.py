@@ -42,7 +42,7 @@ def _peak_after_cm(
     log = run_in_process(law, Scenario(duration_s=t_fail_s + flown_s, rotor_failure=fault))
     a = log.arrays()
     after = a["t_s"] >= t_fail_s
-    assert np.all(a["rotor_forces_n"][after, 0] == fault.thrust_n)  # the plant's rotor 0
+    assert np.all(a["rotor_forces_n"][after, 0] == fault.thrust_n)  # the failure took effect
     err = a["ee_pos_err_m"][after]
     return 100.0 * float(np.max(np.where(np.isfinite(err), err, np.inf)))
 
