@@ -13,6 +13,7 @@ as much (ufunc dispatch, index machinery).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -203,7 +204,17 @@ def arm_inverse(J: np.ndarray, damping: float) -> np.ndarray:
     of eq. (7)-(10).
     """
     J_q = J[:, 6:12]
-    return J_q.T.dot(np.linalg.inv(J_q.dot(J_q.T) + damping * damping * _I6))
+    A = J_q.dot(J_q.T)
+    A += _damped_identity(damping)
+    return J_q.T.dot(np.linalg.inv(A))
+
+
+@functools.lru_cache(maxsize=8)
+def _damped_identity(damping: float) -> np.ndarray:
+    """damping^2 I (6, 6), read-only: `arm_inverse` runs every step, with one damping."""
+    D = damping * damping * _I6
+    D.flags.writeable = False
+    return D
 
 
 def wrap_angle(a: float) -> float:

@@ -92,6 +92,11 @@ def body_torque_from_u_mu(ypr: np.ndarray, u_mu: np.ndarray) -> np.ndarray:
     return body_rate_matrix_inverse(ypr).T.dot(u_mu)
 
 
+#: The CLIK's roll/pitch acceleration input (`Clik.acceleration`'s sigma_ddot): zero, shared.
+_NO_SIGMA_DDOT = np.zeros(2)
+_NO_SIGMA_DDOT.flags.writeable = False
+
+
 def _finite_reference(ref) -> bool:
     """Every field of an end-effector reference is finite (sums of squares: NaN and inf propagate)."""
     p, v, w, a, dw = ref.p_W_m, ref.v_W_m_s, ref.omega_W_rad_s, ref.a_W_m_s2, ref.alpha_W_rad_s2
@@ -161,8 +166,9 @@ class _HierarchicalLaw:
             return Status.NUMERICAL_FAILURE
 
     def _step(self, xi, xi_dot, ref, dt_s: float) -> Status:
+        gains = self.clik.gains
         clik_rates = xi_dot
-        if self.clik.gains.rates_from_reference:
+        if gains.rates_from_reference:
             # J_dot along [dzeta_r, dsigma]: no measured zeta rate in the CLIK's rate terms.
             clik_rates = xi_dot.copy()
             clik_rates[ZETA_IDX] = self.clik.zeta_r_dot
@@ -175,7 +181,7 @@ class _HierarchicalLaw:
         else:  # one pass: M, g and the kinematics do not depend on the rates
             terms = clik_terms = self.robot.terms(xi, clik_rates, with_coriolis=self.with_coriolis)
         zeta_r, zeta_r_dot, zeta_r_ddot = self.clik.update(
-            terms=clik_terms, xi_dot=clik_rates, sigma_ddot=np.zeros(2), ref=ref, dt_s=dt_s
+            terms=clik_terms, xi_dot=clik_rates, sigma_ddot=_NO_SIGMA_DDOT, ref=ref, dt_s=dt_s
         )
         if not math.isfinite(
             zeta_r.dot(zeta_r) + zeta_r_dot.dot(zeta_r_dot) + zeta_r_ddot.dot(zeta_r_ddot)
@@ -184,7 +190,7 @@ class _HierarchicalLaw:
             self.clik.reset(xi[ZETA_IDX])
             self.output.status = Status.NONFINITE_REFERENCE
             return Status.NONFINITE_REFERENCE
-        damping = self.clik.gains.tilt_compensation_damping
+        damping = gains.tilt_compensation_damping
         if damping > 0.0:
             # The tilt the vehicle needs (against the disturbance, to accelerate) swings the
             # end-effector 0.47 m below it; the arm takes it out as a feedforward on the joint
@@ -193,16 +199,17 @@ class _HierarchicalLaw:
             P = arm_inverse(J, damping)
             A = -P.dot(J[:, 4:6])  # dq = A dsigma cancels the tilt's end-effector motion
             zeta_r, zeta_r_dot = zeta_r.copy(), zeta_r_dot.copy()
-            zeta_r[4:10] += A.dot(xi[4:6])
-            zeta_r_dot[4:10] += A.dot(xi_dot[4:6])
-            if self.clik.gains.vehicle_error_compensation:
+            q_r, q_r_dot = zeta_r[4:10], zeta_r_dot[4:10]  # views: the += below write through
+            q_r += A.dot(xi[4:6])
+            q_r_dot += A.dot(xi_dot[4:6])
+            if gains.vehicle_error_compensation:
                 # Where the vehicle lags its reference the end-effector moves by -J_v e_v;
                 # the arm puts it back (the vehicle error itself is left to the inner loop).
                 B = P.dot(J[:, 0:4])
                 e_v = zeta_r[0:4] - xi[0:4]
                 e_v[3] = wrap_angle(e_v[3])
-                zeta_r[4:10] += B.dot(e_v)
-                zeta_r_dot[4:10] += B.dot(zeta_r_dot[0:4] - xi_dot[0:4])
+                q_r += B.dot(e_v)
+                q_r_dot += B.dot(zeta_r_dot[0:4] - xi_dot[0:4])
         out = self.output
         out.ee_error = self.clik.e
         status, f_z, mu_B, tau = self._bottom(terms, zeta_r, zeta_r_dot, zeta_r_ddot, dt_s)
@@ -303,6 +310,8 @@ class ModelBasedLaw(_HierarchicalLaw):
         xi, xi_dot = self._xi, self._xi_dot
         M = terms.M
         out = self.output
+        adaptive = self.adaptive
+        adapting = adaptive.enabled
         # Auxiliary inputs eq. (23)-(25): p, psi, q (indices of zeta in xi). The roll/pitch
         # entries hold the measured state (zero error) until their references exist, below.
         xi_r = xi.copy()
@@ -311,12 +320,13 @@ class ModelBasedLaw(_HierarchicalLaw):
         xi_r_dot[ZETA_IDX] = zeta_r_dot
         err = xi_r - xi
         err[3] = wrap_angle(err[3])
+        err_dot = xi_r_dot - xi_dot  # its roll/pitch rows too are zero until set below
         alpha = np.zeros(12)
         alpha[ZETA_IDX] = zeta_r_ddot
-        alpha += self.K_V * (xi_r_dot - xi_dot) + self.K_P * err
+        alpha += self.K_V * err_dot + self.K_P * err
         # g + C dxi + r, eq. (26), (33), (36) (C dxi is zero unless compensate_coriolis).
         bias = terms.g + terms.c if self.with_coriolis else terms.g
-        if self.adaptive.enabled:
+        if adapting:
             bias = bias + M.dot(self._delta_hat)
         # Position controller eq. (26) with M_bar: alpha's roll/pitch rows are still zero, so
         # M[0:3] alpha uses only the psi column of M_pphi.
@@ -324,28 +334,26 @@ class ModelBasedLaw(_HierarchicalLaw):
         status, f_z, theta_r, phi_r = self._attitude_reference(u_f, float(zeta_r[3]))
         # Attitude controller eq. (31)-(32) with Taylor-differentiated references [36].
         est = self.sigma_r_filter.update(np.array([theta_r, phi_r]))
-        sigma_r_dot, sigma_r_ddot = est[1].copy(), est[2].copy()
-        self._sigma_r_ddot = sigma_r_ddot
+        # Rows of est are read before the filter's next update, which may overwrite them.
+        sigma_r_dot, sigma_r_ddot = est[1], est[2]
+        self._sigma_r_ddot = sigma_r_ddot.copy()
         # With the command filter its state is the (smooth) roll/pitch reference.
         xi_r[4:6] = est[0] if self._command_filter else (theta_r, phi_r)
         xi_r_dot[4:6] = sigma_r_dot
         err[4:6] = xi_r[4:6] - xi[4:6]
-        alpha[4:6] = (
-            sigma_r_ddot + self.K_V[4:6] * (sigma_r_dot - xi_dot[4:6]) + self.K_P[4:6] * err[4:6]
-        )
+        err_dot[4:6] = sigma_r_dot - xi_dot[4:6]
+        alpha[4:6] = sigma_r_ddot + self.K_V[4:6] * err_dot[4:6] + self.K_P[4:6] * err[4:6]
         # eq. (33) and (36): the lower rows of M alpha + C dxi + g + r (full M there).
         u_rest = M[3:12].dot(alpha) + bias[3:12]
         mu_B = body_torque_from_u_mu(xi[3:6], u_rest[0:3])  # eq. (34)
         tau = u_rest[3:9]
         # Adaptive update eq. (47)/(56) with this step's errors; used next step.
-        if self.adaptive.enabled:
+        if adapting:
             z = self._z
             z[:12], z[12:] = xi, xi_dot
-            delta_hat = self.adaptive.update(
-                z=z, xi_err=err, xi_dot_err=xi_r_dot - xi_dot, dt_s=dt_s
-            )
+            delta_hat = adaptive.update(z=z, xi_err=err, xi_dot_err=err_dot, dt_s=dt_s)
             self._delta_hat = delta_hat.copy()  # the update returns a view of its buffer
-            out.chi_hat_norm = self.adaptive.chi_norm
+            out.chi_hat_norm = adaptive.chi_norm
         out.delta_hat_norm = math.sqrt(self._delta_hat.dot(self._delta_hat))
         out.xi_r, out.xi_r_dot, out.alpha, out.u_f_W_n = xi_r, xi_r_dot, alpha, u_f
         return status, f_z, mu_B, tau
