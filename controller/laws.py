@@ -120,7 +120,6 @@ class _HierarchicalLaw:
         self._xi: np.ndarray | None = None
         self._xi_dot: np.ndarray | None = None
         self._ref = None
-        self._sigma_r_ddot = np.zeros(2)
         self._started = False
         self._allocation_mode = config.model_based.allocation
 
@@ -136,7 +135,6 @@ class _HierarchicalLaw:
     def reset(self, xi0: np.ndarray) -> None:
         """Start at rest in xi0: references at the measured pose, integrators settled at hover."""
         self.clik.reset(xi0[ZETA_IDX])
-        self._sigma_r_ddot = np.zeros(2)
         self._reset_bottom(xi0)
         self._started = True
 
@@ -336,7 +334,6 @@ class ModelBasedLaw(_HierarchicalLaw):
         est = self.sigma_r_filter.update(np.array([theta_r, phi_r]))
         # Rows of est are read before the filter's next update, which may overwrite them.
         sigma_r_dot, sigma_r_ddot = est[1], est[2]
-        self._sigma_r_ddot = sigma_r_ddot.copy()
         # With the command filter its state is the (smooth) roll/pitch reference.
         xi_r[4:6] = est[0] if self._command_filter else (theta_r, phi_r)
         xi_r_dot[4:6] = sigma_r_dot
