@@ -13,7 +13,6 @@ as much (ufunc dispatch, index machinery).
 
 from __future__ import annotations
 
-import functools
 import math
 from dataclasses import dataclass
 
@@ -109,10 +108,6 @@ def null_space_projector_dot_times(
     return -(dJ_pinv_Jx + J_pinv.dot(J_dot.dot(x)))
 
 
-_I6 = np.eye(6)
-_I6.flags.writeable = False
-
-
 class Clik:
     """Second-order CLIK with null-space damping, eq. (19), and its reference integrator.
 
@@ -205,16 +200,8 @@ def arm_inverse(J: np.ndarray, damping: float) -> np.ndarray:
     """
     J_q = J[:, 6:12]
     A = J_q.dot(J_q.T)
-    A += _damped_identity(damping)
+    A.flat[::7] += damping * damping  # + damping^2 I, on the diagonal of the (6, 6) A
     return J_q.T.dot(np.linalg.inv(A))
-
-
-@functools.lru_cache(maxsize=8)
-def _damped_identity(damping: float) -> np.ndarray:
-    """damping^2 I (6, 6), read-only: `arm_inverse` runs every step, with one damping."""
-    D = damping * damping * _I6
-    D.flags.writeable = False
-    return D
 
 
 def wrap_angle(a: float) -> float:

@@ -398,7 +398,7 @@ class ControllerNode:
         self.vehicle = None  # bridge.vehicle.VehicleEndpoint once running
         self.failures = None  # controller.vehicle_glue.FailureForwarder with the vehicle
         self._held_thrusts_n: dict[int, float] = {}  # failed rotor -> the thrust [N] it is held at
-        self._answered_forces_n = np.zeros(8)  # what the plant produces for the last answer
+        self._answered_motors = np.zeros(8)  # the motor commands of the last answer
         self.recorder = None  # bridge.rerun_log.RunRecorder with --rerun
         self.figures_sent = ""
         self.stop_reason = ""
@@ -727,15 +727,24 @@ class ControllerNode:
         self._last_ref = out.ref
         self._report(sim_time_s(t_us), out)
 
+    def _answered_thrusts_n(self) -> np.ndarray:
+        """Thrusts (8,) [N] the plant produced for the last answer (what a STUCK holds).
+
+        Its motor commands through the float32 wire and the motor map, the failed rotors
+        at their held thrusts. Taken when an injection is forwarded, not per frame: by
+        then (strict lockstep) the ACK of every injection the plant applied before that
+        answer's frame has arrived, so the held thrusts are those it flew with.
+        """
+        wire = self._answered_motors.astype(np.float32).astype(float)
+        produced = self.loop.allocation.force_from_command(wire)
+        for i, held in self._held_thrusts_n.items():
+            produced[i] = held
+        return produced
+
     def _answer(self, t_us: int) -> None:
         armed = self.armed and self.loop.started
         motors = self._motors if armed else np.zeros(8)
-        # The thrusts the plant makes of this answer (the float32 wire, the motor map,
-        # the failed rotors held): what a STUCK injected before the next one keeps.
-        produced = self.loop.allocation.force_from_command(motors.astype(np.float32).astype(float))
-        for i, held in self._held_thrusts_n.items():
-            produced[i] = held
-        self._answered_forces_n = produced
+        self._answered_motors = motors  # what a STUCK injected before the next answer keeps
         tau = self._tau if armed else np.zeros(6)
         self._link.send(TorqueCmd(seq=self._seq, t_us=t_us, tau_arm_nm=tau))
         self._seq = (self._seq + 1) % SEQ_MODULO
@@ -789,7 +798,7 @@ class ControllerNode:
         if self.failures is not None and isinstance(event, CommandRequest):
             # the only command the endpoint forwards to us (420)
             self.failures.request(
-                event, now_s=time.monotonic(), t_sim_s=t, forces_n=self._answered_forces_n
+                event, now_s=time.monotonic(), t_sim_s=t, forces_n=self._answered_thrusts_n()
             )
         elif isinstance(event, ParamEvent):
             self._apply_param(event)

@@ -135,7 +135,7 @@ class _Pending:
 
     request: object  # bridge.vehicle.CommandRequest
     deadline_s: float
-    forces_n: tuple[float, ...]  # the rotor forces held when it was forwarded
+    forces_n: tuple[float, ...]  # the thrusts of the last answer when it was forwarded
     expired: bool = False  # answered FAILED already; its late ACK is only consumed
 
 

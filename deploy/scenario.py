@@ -165,7 +165,7 @@ class PoseWire:
     """
 
     def __init__(self, noise: MeasurementNoise | None) -> None:
-        # Imported here: a run without the wire needs no codec (nor pymavlink).
+        # Imported here: a run without the wire does not load pymavlink (bridge.hil does).
         from bridge.hil import odometry_pose_round_trip
 
         self.noise = noise
