@@ -239,7 +239,7 @@ class Rejection:
 
 @dataclass
 class DecoderStats:
-    """Counters of a `HilDecoder` (monotonic over its lifetime)."""
+    """Counters of a `HilDecoder` (monotonic over its lifetime, across `HilDecoder.restart`)."""
 
     bytes_in: int = 0
     frames: int = 0  # frames decoded and returned
@@ -590,6 +590,10 @@ class HilDecoder:
         self._mav = mavlink.MAVLink(None)
         self._buf = bytearray()
         self.stats = DecoderStats()
+
+    def restart(self) -> None:
+        """A new stream (a reconnection): drop any half frame; `stats` keep counting."""
+        self._buf.clear()
 
     def feed(self, data: bytes) -> list[Message]:
         """Append stream bytes; return the messages completed by them, in order."""

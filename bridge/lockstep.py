@@ -103,7 +103,8 @@ class LockstepConfig:
     timeout_s : wall-clock limit of a stall (strict) or a brake (px4) [s].
     start_timeout_s : strict mode: wall-clock limit for the first answer of a run
         (frame 0), which a controller may hold back until it is armed and told to fly;
-        None = ``timeout_s``.
+        None = ``timeout_s``; ``math.inf`` = wait as long as it takes (nothing is lost
+        at t = 0: no simulated time passes while frame 0 waits).
     max_unanswered : px4 mode: frames without an actuator message before the brake.
     require_torques : strict mode: also wait for the arm torques.
     on_timeout : strict mode: exit or failsafe.
@@ -131,12 +132,8 @@ class LockstepConfig:
             raise LockstepConfigError("px4 mode is paced: give a finite speed_factor")
         if not (math.isfinite(self.timeout_s) and self.timeout_s > 0.0):
             raise LockstepConfigError(f"timeout_s must be finite and > 0, got {self.timeout_s}")
-        if self.start_timeout_s is not None and not (
-            math.isfinite(self.start_timeout_s) and self.start_timeout_s > 0.0
-        ):
-            raise LockstepConfigError(
-                f"start_timeout_s must be finite and > 0, got {self.start_timeout_s}"
-            )
+        if self.start_timeout_s is not None and not self.start_timeout_s > 0.0:
+            raise LockstepConfigError(f"start_timeout_s must be > 0, got {self.start_timeout_s}")
         if self.max_unanswered < 1:
             raise LockstepConfigError(f"max_unanswered must be >= 1, got {self.max_unanswered}")
         if not self.max_lag_s >= 0.0:
@@ -283,10 +280,8 @@ class Lockstep:
             # failsafe free run: at least real time when unpaced
             return self._pace(wall_s, fallback_period_s=self.config.frame_period_us * 1e-6)
         limit = self.config.timeout_s
-        f = self._f
-        first = f.actuators_t_us < 0 or (self.config.require_torques and f.torques_t_us < 0)
-        if first and self.config.start_timeout_s is not None:
-            limit = self.config.start_timeout_s  # no frame answered yet: the start gate's wait
+        if self.stats.frames == 1 and self.config.start_timeout_s is not None:
+            limit = self.config.start_timeout_s  # frame 0 of the run: the start gate's wait
         deadline = self._f.sent_wall_s + limit
         if wall_s >= deadline and not self._stall_reported:
             return self._timeout()

@@ -65,7 +65,7 @@ def _cmd_plant(args: argparse.Namespace) -> int:
                 frame_period_us=round(args.frame_period_ms * 1000),
                 speed_factor=speed,
                 timeout_s=args.timeout,
-                start_timeout_s=args.start_timeout,
+                start_timeout_s=args.start_timeout or math.inf,
                 max_unanswered=args.max_unanswered,
                 require_torques=not args.no_arm_lockstep,
                 on_timeout=args.on_timeout,
@@ -75,6 +75,7 @@ def _cmd_plant(args: argparse.Namespace) -> int:
             stale_after_us=round(args.stale_after_ms * 1000),
             stale_action=args.stale_action,
             connect_timeout_s=args.connect_timeout or None,
+            hello_timeout_s=args.hello_timeout or math.inf,
             health_period_s=args.health_period,
             zenoh_config=args.zenoh_config,
             zenoh_credentials=args.zenoh_credentials,
@@ -133,8 +134,9 @@ def _add_plant_parser(sub) -> argparse.ArgumentParser:
     p.add_argument(
         "--start-timeout",
         type=float,
-        default=None,
-        help="strict: wall timeout for the first answer (a gated controller arms first) [s]",
+        default=0.0,
+        help="strict: wall timeout for frame 0's answer, which a gated controller holds until "
+        "it is armed and started [s]; 0 = wait as long as it takes (default)",
     )
     p.add_argument(
         "--on-timeout", choices=["exit", "failsafe"], default="exit", help="strict mode stall"
@@ -150,6 +152,12 @@ def _add_plant_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--stale-action", choices=["hold", "limp"], default="hold")
     p.add_argument(
         "--connect-timeout", type=float, default=30.0, help="wait for an autopilot [s]; 0 = forever"
+    )
+    p.add_argument(
+        "--hello-timeout",
+        type=float,
+        default=5.0,
+        help="drop a connection that sends no valid MAVLink frame within this [s]; 0 = never",
     )
     p.add_argument("--health-period", type=float, default=2.0, help="health line period [s]")
     p.add_argument(

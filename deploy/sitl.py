@@ -211,8 +211,8 @@ class SitlConfig:
         cmd = [self.python, "-m", "deploy.cli", "plant", "--instance", str(self.instance)]
         cmd += ["--lockstep", "strict", "--duration", repr(self.sim_duration_s)]
         cmd += ["--seed", str(self.seed), "--timeout", repr(self.lockstep_timeout_s)]
-        if self.mission is not None:
-            cmd += ["--start-timeout", repr(self.start_timeout_s)]
+        start_s = self.start_timeout_s if self.mission is not None else self.lockstep_timeout_s
+        cmd += ["--start-timeout", repr(start_s)]
         cmd += ["--connect-timeout", repr(self.connect_timeout_s)]
         cmd += ["--record", str(self.out_dir / PLANT_RECORD)]
         if self.speed_factor is not None:

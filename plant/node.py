@@ -104,6 +104,7 @@ from plant.failures import (
     FailureState,
     physics_fault,
 )
+from plant.hil_port import HELLO_TIMEOUT_S, HilPort
 from plant.motor import HOLD_BANDWIDTH_RAD_S, HoldGains, RotorMotors, hold_torque_nm
 from plant.physics import MeasurementNoise, Plant, PoseFeedNoise
 from plant.sensors import (
@@ -123,6 +124,8 @@ EXIT_DIVERGED = 6  # MuJoCo's state went NaN/Inf/huge (and MuJoCo reset it): res
 EXIT_CRASHED = 7  # the vehicle crashed and on_crash is "exit"
 #: Longest single wait [s]: bounds the reaction to a signal or a new connection.
 _WAIT_SLICE_S = 0.05
+#: Refused connections said in the log one by one (the rest only counted): no log flood.
+_REFUSALS_LOGGED = 5
 
 
 class PlantConfigError(ValueError):
@@ -157,6 +160,8 @@ class PlantNodeConfig:
     stale_action : hold or limp.
     hold_bandwidth_rad_s : bandwidth of the hold failsafe.
     connect_timeout_s : wall time to wait for the first autopilot; None = forever.
+    hello_timeout_s : wall time a connection has to deliver its first valid MAVLink
+        frame before it is dropped (`plant.hil_port`); inf = no limit.
     ready_timeout_s : strict mode: wall time to wait for the controller's Zenoh
         subscription before frame 0 (a joint state put before it is lost).
     health_period_s : wall time between health lines.
@@ -187,6 +192,7 @@ class PlantNodeConfig:
     stale_action: StaleAction = StaleAction.HOLD
     hold_bandwidth_rad_s: float = HOLD_BANDWIDTH_RAD_S
     connect_timeout_s: float | None = 30.0
+    hello_timeout_s: float = HELLO_TIMEOUT_S
     ready_timeout_s: float = 10.0
     health_period_s: float = 2.0
     record_path: str | None = None
@@ -210,6 +216,8 @@ class PlantNodeConfig:
             )
         if self.duration_s is not None and not self.duration_s >= 0.0:
             raise PlantConfigError(f"duration_s must be >= 0, got {self.duration_s}")
+        if not self.hello_timeout_s > 0.0:
+            raise PlantConfigError(f"hello timeout must be > 0 s, got {self.hello_timeout_s}")
         if self.stale_after_us < 0:
             raise PlantConfigError(f"stale_after_us must be >= 0, got {self.stale_after_us}")
         if self.rerun is not None:
@@ -451,8 +459,8 @@ class PeerInput:
         self.counters = InputCounters()
 
     def new_stream(self) -> None:
-        """A new connection: a fresh parser (the old one may hold half a frame)."""
-        self.decoder = HilDecoder()
+        """A new connection: the parser drops any half frame and keeps its counters."""
+        self.decoder.restart()
 
     def feed(self, data: bytes, *, last_frame_t_us: int) -> Inbound:
         """Parse ``data``; ``last_frame_t_us`` is the time of the last frame sent [us]."""
@@ -508,13 +516,6 @@ class PeerInput:
 # ------------------------------------------------------------------ the shell
 
 
-@dataclass
-class _Peer:
-    """The connected autopilot (one at a time)."""
-
-    sock: socket.socket
-
-
 class PlantNode:
     """The plant process: owns the sockets, the Zenoh link, the clock and the signals.
 
@@ -558,8 +559,8 @@ class PlantNode:
         self.k = 0
         self.stop_reason = ""
         self._stop = False
-        self._listener: socket.socket | None = None
-        self._peer: _Peer | None = None
+        self.hil_port: HilPort | None = None  # the HIL TCP listener and its one slot
+        self._resend_joint_state = False  # a new peer needs the last joint state once matched
         self._link = None
         self._motors: np.ndarray | None = None
         self._armed = False
@@ -569,8 +570,6 @@ class PlantNode:
         self._last_frame = b""
         self._wall0 = self._cpu0 = math.nan
         self._next_health = math.inf
-        self.connections = 0
-        self.dropped_connections = 0
         self.dropped_torques = 0  # torque commands the failed servo bus did not deliver
         self.diverged = ""  # why the physics stopped being trustworthy, if it did
         self._last_joint_state: JointState | None = None
@@ -600,7 +599,11 @@ class PlantNode:
         cfg = self.config
         try:
             try:
-                self._listener = socket.create_server((cfg.host, cfg.tcp_port), backlog=1)
+                self.hil_port = HilPort(
+                    socket.create_server((cfg.host, cfg.tcp_port), backlog=4),
+                    hello_timeout_s=cfg.hello_timeout_s,
+                    send_timeout_s=cfg.lockstep.timeout_s,  # bounds a blocked send
+                )
                 self._link = ArmLink.open(
                     instance=cfg.instance,
                     role=Role.PLANT,
@@ -630,10 +633,8 @@ class PlantNode:
                 self.recorder.close()
 
     def _close(self) -> None:
-        self._drop_peer(quiet=True)
-        if self._listener is not None:
-            self._listener.close()
-            self._listener = None
+        if self.hil_port is not None:
+            self.hil_port.close()
         if self._link is not None:
             self._link.close()
             self._link = None
@@ -649,7 +650,7 @@ class PlantNode:
         if (
             cfg.lockstep.mode is Mode.STRICT
             and cfg.lockstep.require_torques
-            and not self._link.wait_ready(cfg.ready_timeout_s)
+            and not self._wait_subscriber()
         ):
             self._say("warning: no arm torque subscriber yet; the first joint states may be lost")
         self._wall0, self._cpu0 = time.monotonic(), time.process_time()
@@ -681,6 +682,21 @@ class PlantNode:
         self._say(f"stopping: {self.stop_reason}")
         return EXIT_OK
 
+    def _wait_subscriber(self) -> bool:
+        """Wait for the peer's Zenoh subscription (strict, before frame 0), serving the port.
+
+        False after ``ready_timeout_s``; a peer dropped meanwhile ends the wait (its
+        successor is sent frame 0 when it connects).
+        """
+        deadline = time.monotonic() + self.config.ready_timeout_s
+        while not self._link.wait_ready(0.0):
+            if self._stop or self.hil_port.peer is None:
+                return True
+            if time.monotonic() >= deadline:
+                return False
+            self._wait_io(min(deadline, time.monotonic() + 0.01), Reason.READY)
+        return True
+
     def _timeout_is_fatal(self) -> bool:
         lk = self.config.lockstep
         t_s = self.lock.stats.sim_time_us * 1e-6
@@ -688,7 +704,7 @@ class PlantNode:
             self._say(
                 f"error: strict lockstep timeout: frame t={t_s:.3f} s missing "
                 f"{self.lock.missing()} after {lk.timeout_s} s (peer "
-                f"{'connected' if self._peer else 'gone'}); exiting"
+                f"{'connected' if self.hil_port.peer else 'gone'}); exiting"
             )
             return True
         self._say(f"warning: lockstep timeout at t={t_s:.3f} s: failsafe until the peer answers")
@@ -698,7 +714,7 @@ class PlantNode:
         """Apply the controls for frame k and simulate to frame k+1; an exit code to stop."""
         t_us = self.lock.stats.sim_time_us
         data = self.plant.data
-        lost = self.lock.degraded or self._peer is None
+        lost = self.lock.degraded or self.hil_port.peer is None
         forces = self.motors.forces_n(None if lost else self._motors, armed=self._armed)
         forces = self.failures.rotor_thrusts_n(forces)  # a stuck rotor ignores arming and links
         episodes = self.watchdog.episodes
@@ -774,92 +790,91 @@ class PlantNode:
 
     # -------------------------------------------------------------------- I/O
     def _write(self, data: bytes) -> None:
-        if self._peer is None:
-            return
-        try:
-            self._peer.sock.sendall(data)
-        except OSError as exc:  # timeout or reset: the peer is gone
-            self._say(f"autopilot send failed ({exc}); dropping it")
-            self._drop_peer()
+        if not self.hil_port.send(data):
+            self._say("autopilot send failed; dropping it")
+            self._peer_lost()
 
     def _wait_first_peer(self) -> bool:
         timeout = self.config.connect_timeout_s
         deadline = math.inf if timeout is None else time.monotonic() + timeout
-        while not self._stop and self._peer is None:
+        while not self._stop and self.hil_port.peer is None:
             now = time.monotonic()
             if now >= deadline:
                 return False
             readable, _, _ = select.select(
-                [self._listener], [], [], min(_WAIT_SLICE_S, deadline - now)
+                [self.hil_port.listener], [], [], min(_WAIT_SLICE_S, deadline - now)
             )
             if readable:
                 self._accept()
-        return self._peer is not None
+        return self.hil_port.peer is not None
 
     def _accept(self) -> None:
-        conn, addr = self._listener.accept()
+        port = self.hil_port
         for _ in range(16):  # the old peer may have closed just before: read up to its EOF
-            if self._peer is None or not select.select([self._peer.sock], [], [], 0.0)[0]:
+            if port.peer is None or not select.select([port.peer], [], [], 0.0)[0]:
                 break
             self._read_peer()
-        if self._peer is not None:  # one autopilot at a time
-            self._say(f"refusing a second autopilot from {addr[0]}:{addr[1]}")
-            conn.close()
+        refused = port.counters.refused
+        addr = port.accept(time.monotonic())
+        if port.counters.refused > refused and refused < _REFUSALS_LOGGED:
+            more = "; further refusals only counted" if refused + 1 == _REFUSALS_LOGGED else ""
+            self._say(f"refused a connection: the autopilot slot is taken{more}")
+        if addr is None:
             return
-        conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        conn.settimeout(self.config.lockstep.timeout_s)  # bounds a blocked send
-        self._peer = _Peer(conn)
         self.input.new_stream()
-        self.connections += 1
         self.lock.reset()
         self._motors, self._armed = None, False
         self._say(f"autopilot connected from {addr[0]}:{addr[1]}")
         if self._last_frame:  # a reconnecting peer needs the frame it must answer
             self._write(self._last_frame)
-            # ... and its joint state: the first was published before the peer subscribed
-            self._link.wait_ready(min(self.config.ready_timeout_s, 1.0))
-            self._link.send(self._last_joint_state)
+            # ... and its joint state, once it subscribes (sent from the wait, never waited for)
+            self._resend_joint_state = True
 
-    def _drop_peer(self, *, quiet: bool = False) -> None:
-        if self._peer is None:
-            return
-        self._peer.sock.close()
-        self._peer = None
+    def _peer_lost(self) -> None:
+        """The port dropped the peer: no more motor commands from it."""
         self._motors, self._armed = None, False
-        if not quiet:  # quiet: our own close at exit, not a peer lost
-            self.dropped_connections += 1
-            self._say("autopilot disconnected")
+        self._resend_joint_state = False
+        self._say("autopilot disconnected")
 
     def _wait_io(self, until_s: float, reason: Reason) -> None:
         """Wait (at most one slice) for what ``reason`` says is missing, reading everything."""
-        timeout = max(0.0, min(until_s - time.monotonic(), _WAIT_SLICE_S))
+        port = self.hil_port
+        now = time.monotonic()
+        timeout = max(0.0, min(until_s - now, port.hello_deadline_s - now, _WAIT_SLICE_S))
         self._drain_torques()
+        if self._resend_joint_state and self._link.wait_ready(0.0):
+            self._resend_joint_state = False
+            self._link.send(self._last_joint_state)
         if reason is Reason.TORQUES:
             msg = self._link.recv(timeout)
             if msg is not None:
                 self._on_torque(msg)
             timeout = 0.0
-        socks = [self._listener] + ([self._peer.sock] if self._peer else [])
-        readable, _, _ = select.select(socks, [], [], timeout)
+        readable, _, _ = select.select(port.sockets(), [], [], timeout)
         for s in readable:
-            if s is self._listener:
+            if s is port.listener:
                 self._accept()
-            elif self._peer is not None and s is self._peer.sock:  # not one dropped meanwhile
+            elif s is port.peer:  # not one dropped or replaced meanwhile
                 self._read_peer()
+        if port.silent_overdue(time.monotonic()):
+            self._say(
+                f"dropped a connection that sent no valid MAVLink frame within "
+                f"{port.hello_timeout_s} s"
+            )
+            self._peer_lost()
         self._drain_torques()
 
     def _read_peer(self) -> None:
-        peer = self._peer
-        try:
-            data = peer.sock.recv(65536)
-        except (BlockingIOError, TimeoutError):
+        data = self.hil_port.recv()  # never blocks
+        if data is None:
+            self._peer_lost()
             return
-        except OSError:
-            data = b""
         if not data:
-            self._drop_peer()
             return
+        frames = self.input.decoder.stats.frames
         inbound = self.input.feed(data, last_frame_t_us=self.lock.stats.sim_time_us)
+        if self.input.decoder.stats.frames > frames:
+            self.hil_port.delivered()  # a valid frame: the peer holds the slot from now
         for t_us in inbound.actuator_times_us:
             self.lock.actuators_received(t_us)  # every path resets the brake
         if inbound.command is not None:
@@ -889,19 +904,16 @@ class PlantNode:
         wall = time.monotonic() - self._wall0 if math.isfinite(self._wall0) else 0.0
         sim = s.sim_time_us * 1e-6
         ratio = sim / wall if wall > 0 else 0.0
-        dec = self.input.decoder.stats if self._peer else None
-        junk = (
-            f" garbage={dec.garbage_bytes} bad_crc={dec.bad_crc} unknown_id={dec.unknown_id}"
-            if dec
-            else ""
-        )
+        dec, port = self.input.decoder.stats, self.hil_port.counters
         return (
             f"health sim={sim:.3f}s wall={wall:.3f}s ratio={ratio:.2f}x frames={s.frames} "
             f"answers={s.answers} torques={s.torque_answers} brakes={s.brakes} "
             f"timeouts={s.timeouts} stale_arm={self.watchdog.episodes} "
             f"rejected_actuators={self.input.counters.rejected_actuators} "
             f"failures={len(self.failures.active())} crashed={int(self.crash.crash is not None)} "
-            f"connections={self.connections}{junk}"
+            f"connections={port.connections} refused={port.refused} "
+            f"silent_dropped={port.silent_dropped} garbage={dec.garbage_bytes} "
+            f"bad_crc={dec.bad_crc} unknown_id={dec.unknown_id}"
         )
 
     def health_counters(self) -> dict:
@@ -928,8 +940,15 @@ class PlantNode:
             "crash": "" if self.crash.crash is None else self.crash.crash.reason,
             "crash_t_s": None if self.crash.crash is None else self.crash.crash.t_us * 1e-6,
             "diverged": self.diverged,
-            "connections": self.connections,
-            "dropped_connections": self.dropped_connections,
+            "connections": self.hil_port.counters.connections,
+            "dropped_connections": self.hil_port.counters.dropped,
+            "refused_connections": self.hil_port.counters.refused,
+            "silent_connections_dropped": self.hil_port.counters.silent_dropped,
+            # the HIL parser's counters, over every connection (`bridge.hil.DecoderStats`)
+            "hil_frames": self.input.decoder.stats.frames,
+            "hil_garbage_bytes": self.input.decoder.stats.garbage_bytes,
+            "hil_bad_crc": self.input.decoder.stats.bad_crc,
+            "hil_unknown_id": self.input.decoder.stats.unknown_id,
             "stop_reason": self.stop_reason,
             # CPU time [s] of all threads (Zenoh's included) since frame 0, for the benchmark
             "cpu_loop_s": time.process_time() - self._cpu0 if math.isfinite(self._cpu0) else 0.0,

@@ -327,3 +327,17 @@ def test_watchdog_age_is_inclusive_and_older_commands_do_not_refresh() -> None:
 def test_watchdog_refuses_a_negative_age() -> None:
     with pytest.raises(LockstepConfigError, match="max_age_us"):
         ArmWatchdog(max_age_us=-1)
+
+
+def test_strict_unlimited_start_wait_holds_frame_0_only() -> None:
+    # Given a plant that waits for frame 0's answer as long as it takes (a hand-started plant)
+    lock = strict(timeout_s=1.0, start_timeout_s=math.inf)
+    lock.frame_sent(t_us=0, wall_s=0.0)
+    # Then a day later it still waits, without a timeout
+    assert lock.poll(86_400.0) == Decision(Action.WAIT, Reason.ANSWERS, math.inf)
+    assert lock.stats.timeouts == 0
+    answer(lock, 0)
+    # and once frame 0 is answered, a reconnecting peer gets the ordinary timeout
+    lock.frame_sent(t_us=DT_US, wall_s=86_400.0)
+    lock.reset()
+    assert lock.poll(86_401.0) == Decision(Action.TIMEOUT, Reason.STALL)
