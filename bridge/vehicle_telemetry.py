@@ -13,8 +13,11 @@ HEARTBEAT (0)              1 Hz    MAV_TYPE_OCTOROTOR, MAV_AUTOPILOT_PX4, armed
                                    system_status UNINIT (no state), STANDBY,
                                    ACTIVE (armed), CRITICAL (armed, state bad)
 SYS_STATUS (1)             1 Hz    IMU/mag/baro/GPS/control bits present and
-                                   enabled, healthy with a valid state;
-                                   PREARM_CHECK healthy when arming would pass
+                                   enabled, healthy with a valid state; every
+                                   absent component (geofence, battery, RC, ...)
+                                   not present, not enabled and healthy (no error,
+                                   PX4's rule); PREARM_CHECK healthy when arming
+                                   would pass; battery unknown (UINT16_MAX, -1)
 GPS_RAW_INT (24)           2 Hz    3D fix at the vehicle position, 10 satellites
 ATTITUDE_QUATERNION (31)   10 Hz   q FRD -> NED (w, x, y, z), rates FRD
 LOCAL_POSITION_NED (32)    10 Hz   position and velocity NED
@@ -87,6 +90,9 @@ _SENSORS = (
     | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
     | mavlink.MAV_SYS_STATUS_AHRS
 )
+
+#: Every component bit of SYS_STATUS's 32-bit fields (bit 31 says "extended fields used").
+_ALL_BITS = 0xFFFF_FFFF & ~mavlink.MAV_SYS_STATUS_EXTENSION_USED
 
 
 @dataclass(frozen=True)
@@ -168,8 +174,17 @@ def autopilot_version(c: TelemetryContext) -> list[Message]:
 
 
 def sys_status(c: TelemetryContext) -> list[Message]:
-    health = _SENSORS if c.state_ok else 0
+    """SYS_STATUS as PX4 fills it (``mavlink/streams/SYS_STATUS.hpp``).
+
+    PX4 sets a component's health bit when it reports no error for it, present or
+    not; so does this, for the components we lack: the geofence is not implemented
+    and reported not present, not enabled and healthy (MAVProxy's fence module
+    reads the health bit alone and says "fence breach" when it is clear).
+    """
     present = _SENSORS | mavlink.MAV_SYS_STATUS_PREARM_CHECK
+    health = _ALL_BITS & ~present  # absent: no error to report
+    if c.state_ok:
+        health |= _SENSORS
     if c.armable:
         health |= mavlink.MAV_SYS_STATUS_PREARM_CHECK
     return [

@@ -428,18 +428,38 @@ def _cmd_mission(args: argparse.Namespace) -> int:
     return fly(items, options)
 
 
+def _cmd_mission_export(args: argparse.Namespace) -> int:
+    from mission.client import EXIT_USAGE
+    from mission.encoding import decode
+    from mission.export import write_waypoints
+
+    try:
+        items = _mission_items(args)
+        mission = decode(items)
+        path = write_waypoints(items, args.out, station=args.station)
+    except (ValueError, OSError) as exc:  # bad mission or file: nothing half-written matters
+        print(f"amsitl mission: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    print(
+        f"wrote {len(items)} items ({mission.kind.name.lower()}, {mission.duration_s:.1f} s) "
+        f"to {path} for {args.station}"
+    )
+    return 0
+
+
+_WHAT_HELP = (
+    "WHAT is 'helix' (the paper's, options below) or a pose-waypoint CSV "
+    "file with the header t_s,x_m,y_m,z_m,yaw_deg,pitch_deg,roll_deg (see README)."
+)
+
+
 def _add_mission_parser(sub) -> None:
-    import math
-
-    from mission.trajectory import HELIX_DURATION_S, HELIX_HOVER_S, HELIX_TURNS
-
-    m = sub.add_parser("mission", help="end-effector missions over MAVSDK")
+    m = sub.add_parser("mission", help="end-effector missions: fly over MAVSDK, export to a GCS")
     msub = m.add_subparsers(dest="mission_command", required=True)
     p = msub.add_parser(
         "fly",
         help="upload, verify, arm, start and watch a mission; print its tracking figures",
-        description="WHAT is 'helix' (the paper's, options below) or a pose-waypoint CSV "
-        "file with the header t_s,x_m,y_m,z_m,yaw_deg,pitch_deg,roll_deg (see README).",
+        description=_WHAT_HELP,
     )
     p.add_argument("what", metavar="WHAT", help="helix | FILE")
     p.add_argument("--connect", default="udpin://127.0.0.1:14540", help="MAVSDK connection URL")
@@ -448,6 +468,30 @@ def _add_mission_parser(sub) -> None:
         "--timeout", type=float, default=None, help="wall time to completion [s] (3x + 30 s)"
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _add_helix_arguments(p)
+    p.set_defaults(func=_cmd_mission)
+    e = msub.add_parser(
+        "export",
+        help="write a mission as a QGC WPL 110 file for a ground station (MAVProxy wp load, QGC)",
+        description=_WHAT_HELP,
+    )
+    e.add_argument("what", metavar="WHAT", help="helix | FILE")
+    e.add_argument("--out", required=True, help="the .waypoints file to write")
+    e.add_argument(
+        "--station",
+        choices=["mavproxy", "qgc"],
+        default="mavproxy",
+        help="qgc: a planned-home line first, which QGC's import takes and does not upload",
+    )
+    _add_helix_arguments(e)
+    e.set_defaults(func=_cmd_mission_export)
+
+
+def _add_helix_arguments(p: argparse.ArgumentParser) -> None:
+    import math
+
+    from mission.trajectory import HELIX_DURATION_S, HELIX_HOVER_S, HELIX_TURNS
+
     h = p.add_argument_group("helix (WHAT = helix)")
     h.add_argument("--radius", type=float, default=1.0, help="radius [m] (1)")
     h.add_argument("--pitch", type=float, default=math.pi / 3, help="rise per turn [m] (pi/3)")
@@ -468,7 +512,6 @@ def _add_mission_parser(sub) -> None:
         "--start-ypr-deg", type=float, nargs=3, metavar=("YAW", "PITCH", "ROLL"), default=None,
         help="start orientation, ZYX [deg] (default: the case study's)",
     )  # fmt: skip
-    p.set_defaults(func=_cmd_mission)
 
 
 def build_parser() -> argparse.ArgumentParser:

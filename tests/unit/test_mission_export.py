@@ -27,7 +27,8 @@ def _helix_items():
 
 def _waypoint_items():
     p0, _ = case_study_start_pose()
-    rows = [(2.0 * k, p0 + [0.1 * k, -0.05 * k, 0.02 * k], [0.1 * k, 0.0, -0.1]) for k in range(4)]
+    step = np.array([0.1, -0.05, 0.02])
+    rows = [(2.0 * k, p0 + k * step, [0.1 * k, 0.0, -0.1]) for k in range(4)]
     return encode(PoseWaypointTrajectory(rows))
 
 

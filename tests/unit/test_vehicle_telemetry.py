@@ -161,3 +161,22 @@ def test_long_statustext_is_chunked_and_terminated() -> None:
     assert [(m.id, m.chunk_seq, len(m.text)) for m in msgs] == [(7, 0, 50), (7, 1, 50), (7, 2, 0)]
     msgs = statustext_messages(Note("y" * 70), 8)
     assert "".join(m.text for m in msgs) == "y" * 70 and len(msgs) == 2
+
+
+def test_sys_status_reports_no_geofence_and_no_fence_breach() -> None:
+    # MAVProxy's fence module says "fence breach" when the GEOFENCE health bit is clear,
+    # present or not; we have no geofence: not present, not enabled, and no error.
+    fence = mavlink.MAV_SYS_STATUS_GEOFENCE
+    for c in (ctx(), ctx(ok=False), ctx(state=None), ctx(armed=True)):
+        (m,) = sys_status(c)
+        assert not m.onboard_control_sensors_present & fence
+        assert not m.onboard_control_sensors_enabled & fence
+        assert m.onboard_control_sensors_health & fence
+    # the components we have are healthy only with a valid state; absent ones always
+    (ok,), (bad,) = sys_status(ctx()), sys_status(ctx(ok=False))
+    gyro, rc = mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO, mavlink.MAV_SYS_STATUS_SENSOR_RC_RECEIVER
+    assert (
+        ok.onboard_control_sensors_health & gyro and not bad.onboard_control_sensors_health & gyro
+    )
+    assert bad.onboard_control_sensors_health & rc and not bad.onboard_control_sensors_present & rc
+    assert ok.voltage_battery == 65535 and ok.battery_remaining == -1  # no battery, as PX4
