@@ -307,6 +307,7 @@ def _cmd_sitl(args: argparse.Namespace) -> int:
             lockstep_timeout_s=args.timeout,
             mission=_sitl_mission(args),
             start_timeout_s=args.start_timeout,
+            gcs=args.gcs,
             api_port=args.api_port,
             gcs_port=args.gcs_port,
             rerun="" if args.no_rerun else args.rerun,
@@ -322,7 +323,18 @@ def _cmd_sitl(args: argparse.Namespace) -> int:
 
 
 def _sitl_mission(args: argparse.Namespace) -> tuple[str, ...] | None:
-    """The ``amsitl mission fly`` arguments of a ``sitl`` run (None: --no-mission)."""
+    """The ``amsitl mission fly`` arguments of a ``sitl`` run (None: --no-mission, --gcs)."""
+    if args.gcs:
+        from deploy.sitl import SitlConfigError
+
+        helix = (args.mission_file, args.turns, args.helix_duration, args.hover)
+        if args.no_mission or any(v is not None for v in helix):
+            raise SitlConfigError(
+                "--gcs flies what the ground station uploads: no --mission-file / --turns / "
+                "--helix-duration / --hover / --no-mission (export the mission for the station: "
+                "amsitl mission export helix ... --out plan.waypoints)"
+            )
+        return None
     if args.no_mission:
         return None
     if args.mission_file is not None:
@@ -345,7 +357,10 @@ def _add_sitl_parser(sub) -> None:
     )
     p.add_argument("--law", choices=["adaptive", "model_based", "pid"], default="adaptive")
     p.add_argument(
-        "--speed-factor", type=float, default=None, help="sim/wall pace (default: unpaced)"
+        "--speed-factor",
+        type=float,
+        default=None,
+        help="sim/wall pace (default: unpaced; with --gcs: 1, real time)",
     )
     p.add_argument("--duration", type=float, default=None, help="sim seconds (default: 60)")
     p.add_argument("--out", default="sitl_out", help="output directory (results.json)")
@@ -357,6 +372,12 @@ def _add_sitl_parser(sub) -> None:
         "--no-mission",
         action="store_true",
         help="no mission client: the controller --autostarts the helix (--duration applies)",
+    )
+    p.add_argument(
+        "--gcs",
+        action="store_true",
+        help="for a ground station: no mission client, the vehicle waits disarmed; paced at "
+        "real time (--speed-factor); GCS link UDP 14550; runs until Ctrl-C (or --duration)",
     )
     p.add_argument("--mission-file", default=None, help="fly this pose-waypoint CSV file")
     p.add_argument("--turns", type=float, default=None, help="helix turns (default 3.25)")

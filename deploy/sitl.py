@@ -107,6 +107,9 @@ class SitlConfig:
         ``--autostart``s.
     start_timeout_s : with a mission, the plant's lockstep timeout while frame 0
         waits at the controller's start gate (``amsitl plant --start-timeout``) [s].
+    gcs : ground-station mode (``amsitl sitl --gcs``, `deploy.sitl_gcs`): no mission
+        client, the controller disarmed at its start gate for as long as the operator
+        needs, ``duration_s`` None = until Ctrl-C, which is the run's normal end.
     api_port, gcs_port : the controller's MAVLink UDP ports; None = 14540 + N, 14550.
     rerun : Rerun sink spec; None = the default (module notes); "" = off.
     zenoh_config, zenoh_credentials : the controller's Zenoh files.
@@ -125,6 +128,7 @@ class SitlConfig:
     connect_timeout_s: float = 30.0
     mission: tuple[str, ...] | None = DEFAULT_MISSION
     start_timeout_s: float = 60.0
+    gcs: bool = False
     api_port: int | None = None
     gcs_port: int | None = None
     rerun: str | None = None
@@ -143,11 +147,18 @@ class SitlConfig:
             raise SitlConfigError(f"law must be one of {LAWS}, got {self.law!r}")
         if self.duration_s is not None and not self.duration_s > 0.0:
             raise SitlConfigError(f"duration must be > 0 s, got {self.duration_s}")
+        if self.gcs and self.mission is not None:
+            raise SitlConfigError(
+                "--gcs flies what the ground station uploads: no mission client "
+                "(write a mission file for the station with `amsitl mission export`)"
+            )
         if self.mission is not None and self.duration_s is not None:
             raise SitlConfigError(
                 "--duration is for --no-mission: a mission lasts as long as it says "
                 "(shorten the helix with --turns / --helix-duration / --hover)"
             )
+        if self.gcs and self.speed_factor is None:
+            object.__setattr__(self, "speed_factor", 1.0)  # a person flies it: real time
         if self.speed_factor is not None and not self.speed_factor > 0.0:
             raise SitlConfigError(f"speed factor must be > 0, got {self.speed_factor}")
         if self.instance < 0:
@@ -173,6 +184,8 @@ class SitlConfig:
             return self._mission_s
         if self.duration_s is not None:
             return self.duration_s
+        if self.gcs:
+            return math.inf  # whatever the operator flies, until Ctrl-C
         return HELIX_DURATION_S + HELIX_HOVER_S
 
     @property
@@ -209,9 +222,14 @@ class SitlConfig:
         # connect, upload, download, arm and start: the plant's start timeout covers that,
         # and every later stall gets the ordinary lockstep timeout.
         cmd = [self.python, "-m", "deploy.cli", "plant", "--instance", str(self.instance)]
-        cmd += ["--lockstep", "strict", "--duration", repr(self.sim_duration_s)]
+        cmd += ["--lockstep", "strict", *self._duration_args()]
         cmd += ["--seed", str(self.seed), "--timeout", repr(self.lockstep_timeout_s)]
-        start_s = self.start_timeout_s if self.mission is not None else self.lockstep_timeout_s
+        if self.gcs:
+            start_s = 0.0  # no limit: the operator arms and starts when ready
+        elif self.mission is not None:
+            start_s = self.start_timeout_s
+        else:
+            start_s = self.lockstep_timeout_s  # --autostart answers at once
         cmd += ["--start-timeout", repr(start_s)]
         cmd += ["--connect-timeout", repr(self.connect_timeout_s)]
         cmd += ["--record", str(self.out_dir / PLANT_RECORD)]
@@ -226,8 +244,8 @@ class SitlConfig:
     def controller_command(self) -> list[str]:
         """The controller's command line."""
         cmd = [self.python, "-m", "deploy.cli", "controller", "--instance", str(self.instance)]
-        cmd += ["--law", self.law, "--duration", repr(self.sim_duration_s)]
-        if self.mission is None:
+        cmd += ["--law", self.law, *self._duration_args()]
+        if self.mission is None and not self.gcs:
             cmd += ["--autostart"]
         cmd += ["--connect-timeout", repr(self.connect_timeout_s)]
         # the plant's stall bound, for its joint states and its frames
@@ -245,6 +263,10 @@ class SitlConfig:
         if self.zenoh_credentials:
             cmd += ["--zenoh-credentials", self.zenoh_credentials]
         return cmd + self._rerun_args()
+
+    def _duration_args(self) -> list[str]:
+        s = self.sim_duration_s
+        return [] if math.isinf(s) else ["--duration", repr(s)]
 
     def mission_command(self) -> list[str] | None:
         """The mission client's command line (None without a mission)."""
@@ -449,6 +471,7 @@ class SitlOutcome:
     pids: list[int] = field(default_factory=list)
     client_lines: list[tuple[float, str]] = field(default_factory=list)
     error: str | None = None  # why the run failed, as the launcher said it
+    stopped_by: str | None = None  # --gcs: the signal that ended the run (its normal end)
 
 
 class Launcher:
@@ -554,6 +577,10 @@ class Launcher:
         while True:
             if self._signal is not None:
                 name = signal.Signals(self._signal).name
+                if cfg.gcs:  # the operator's end of the run
+                    outcome.stopped_by = name
+                    self._say(f"{name}: the run ends; stopping the plant and the controller")
+                    return EXIT_OK
                 outcome.error = f"stopped by {name}"
                 self._say(f"{name}: stopping the plant and the controller")
                 return 128 + self._signal
@@ -561,6 +588,14 @@ class Launcher:
                 announced = True
                 outcome.connect_wall_s = time.monotonic() - t0
                 self._say(f"plant and controller connected after {outcome.connect_wall_s:.2f} s")
+                if cfg.gcs:
+                    from deploy.sitl_gcs import GCS_PORT, banner
+
+                    port = GCS_PORT if cfg.gcs_port is None else cfg.gcs_port
+                    for text in banner(
+                        gcs_port=port, api_port=cfg.api_udp_port, speed_factor=cfg.speed_factor
+                    ):
+                        self._say(text)
             elif not announced and time.monotonic() - t0 > cfg.connect_timeout_s + 5.0:
                 outcome.error = f"no connection within {cfg.connect_timeout_s} s"
                 self._say(f"error: {outcome.error}")
@@ -615,11 +650,12 @@ class Launcher:
             self._say(f"no results.json: the records cannot be merged ({exc})")
             return
         if not log.t_s:
-            if complete:
+            if complete and not cfg.gcs:
                 raise ValueError("the records of a complete run share no control step")
             self._say("no results.json: nothing was flown")
             return
         m = metrics(log)
+        window, flown = cfg.mission_window_s, log.t_s[-1]
         results = {
             cfg.law: m,  # the layout of `amsitl reproduce`'s results.json, one law
             "run": {
@@ -628,7 +664,10 @@ class Launcher:
                 "error": outcome.error,
                 "flown_s": log.t_s[-1],
             },
-            "scenario": {"seed": cfg.seed, "duration_s": cfg.mission_window_s},
+            "scenario": {
+                "seed": cfg.seed,
+                "duration_s": window if math.isfinite(window) else flown,
+            },
             "health": health,
             "sitl": {
                 "lockstep": "strict",
@@ -637,6 +676,12 @@ class Launcher:
                 "wall_s": outcome.wall_s,
             },
         }
+        if cfg.gcs:
+            from deploy.sitl_gcs import missions_flown
+
+            results["run"]["stopped_by"] = outcome.stopped_by
+            ctrl = next((c for c in self.children if c.name == "controller"), None)
+            results["missions"] = missions_flown(ctrl.lines if ctrl else [])
         if cfg.mission is not None:
             figures = None
             for _, line in outcome.client_lines:
