@@ -80,6 +80,9 @@ def test_an_operator_flies_the_exported_helix_from_mavproxy(procs, tmp_path) -> 
         # Then the vehicle flies it and reports completion and its figures
         mavproxy.expect(r"AP: mission complete", 120)
         figures_text = mavproxy.expect(r"AP: (EE pk [^\r\n]+)", 10)[1]
+        mavproxy.send("long NAV_LAND")  # and lands after it
+        mavproxy.expect(r"NAV_LAND: ACCEPTED", 30)
+        mavproxy.expect(r"Mode LAND", 30)
         mavproxy.settle(1.0)
         t_stop = time.monotonic()
         launcher.send_signal(signal.SIGINT)  # the operator's Ctrl-C

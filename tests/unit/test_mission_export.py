@@ -126,3 +126,17 @@ def test_the_file_is_tab_separated_with_the_110_header(tmp_path) -> None:
 def test_an_unknown_station_is_refused() -> None:
     with pytest.raises(ExportError, match="station"):
         waypoint_lines(_helix_items(), station="missionplanner")
+
+
+def test_the_cli_exports_for_either_station(tmp_path, capsys) -> None:
+    from deploy.cli import main
+
+    args = ["mission", "export", "helix", "--turns", "0.5", "--duration", "8", "--hover", "2"]
+    assert main([*args, "--out", str(tmp_path / "m.waypoints")]) == 0
+    assert "wrote 5 items (helix, 10.0 s)" in capsys.readouterr().out
+    assert main([*args, "--station", "qgc", "--out", str(tmp_path / "q.waypoints")]) == 0
+    m = (tmp_path / "m.waypoints").read_text().splitlines()
+    q = (tmp_path / "q.waypoints").read_text().splitlines()
+    assert len(q) == len(m) + 1 and q[1].split("\t")[3] == "16"  # the planned-home line
+    assert main([*args, "--turns", "-1", "--out", str(tmp_path / "bad.waypoints")]) == 2
+    assert not (tmp_path / "bad.waypoints").exists()
