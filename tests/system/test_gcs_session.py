@@ -128,3 +128,25 @@ def test_an_operator_flies_the_exported_helix_from_mavproxy(procs, tmp_path) -> 
     for key in ("ee_pos_err_rms_m", "ee_pos_err_max_m", "ee_ori_err_rms_rad", "thrust_max_n"):
         assert truth[key] == ref[key], key
     assert re.search(r"Loaded 5 waypoints", text)
+
+
+def test_a_hand_started_plant_waits_for_a_gated_controller(procs) -> None:  # noqa: F811
+    # Given `amsitl plant` with its defaults and a controller holding frame 0 at its gate
+    n = free_instance()
+    (gcs_port,) = free_udp_ports(1, start=_random_port())
+    plant = procs.start("plant", "--instance", str(n), "--health-period", "0.5")
+    plant_lines = Lines(plant)
+    controller = procs.start(
+        "controller", "--instance", str(n), "--gcs-link", f"udpout:127.0.0.1:{gcs_port}"
+    )
+    Lines(controller).wait_for("holding the plant at its first frame", 60)
+    plant_lines.wait_for("autopilot connected", 30)
+    # When the operator takes longer than the lockstep timeout (1 s) to arm: 3 s here
+    time.sleep(3.0)
+    # Then the plant is still there, at frame 0 (before: exit 3 one second after connecting)
+    assert plant.poll() is None, plant_lines.text()
+    assert "strict lockstep timeout" not in plant_lines.text()
+    # and it stops cleanly when asked, never having timed out
+    plant.send_signal(signal.SIGTERM)
+    assert plant.wait(10.0) == 0
+    plant_lines.wait_for(r"final health sim=0\.000s .*timeouts=0", 10)
