@@ -701,11 +701,23 @@ class Launcher:
             return
         outcome.results, outcome.log = results, log
         p = health["plant"]
+        pace = (
+            "the wall time includes the wait at the start gate"
+            if cfg.gcs
+            else f"{p['sim_wall_ratio']:.1f}x real time"
+        )
         self._say(
             f"{cfg.law}: {p['sim_time_s']:.2f} s simulated in {p['wall_s']:.2f} s "
-            f"({p['sim_wall_ratio']:.1f}x real time), {p['frames']} frames, "
+            f"({pace}), {p['frames']} frames, "
             f"timeouts {p['timeouts']}, stale arm {p['stale_arm']}"
         )
+        if cfg.gcs:
+            for k, flown in enumerate(results["missions"]):
+                end = flown["complete_sim_t_s"]
+                self._say(
+                    f"mission {k + 1}: {flown['kind']}, {flown['duration_s']:.1f} s, "
+                    + ("not completed" if end is None else f"completed at sim t={end:.3f} s")
+                )
         if cfg.mission is not None:
             self._say(f"mission complete {outcome.mission_wall_s:.1f} s after launch")
         self._say("truth over the mission (plant record):")
