@@ -65,7 +65,7 @@ def _cmd_plant(args: argparse.Namespace) -> int:
                 frame_period_us=round(args.frame_period_ms * 1000),
                 speed_factor=speed,
                 timeout_s=args.timeout,
-                start_timeout_s=args.start_timeout,
+                start_timeout_s=args.start_timeout or math.inf,
                 max_unanswered=args.max_unanswered,
                 require_torques=not args.no_arm_lockstep,
                 on_timeout=args.on_timeout,
@@ -75,6 +75,7 @@ def _cmd_plant(args: argparse.Namespace) -> int:
             stale_after_us=round(args.stale_after_ms * 1000),
             stale_action=args.stale_action,
             connect_timeout_s=args.connect_timeout or None,
+            hello_timeout_s=args.hello_timeout or math.inf,
             health_period_s=args.health_period,
             zenoh_config=args.zenoh_config,
             zenoh_credentials=args.zenoh_credentials,
@@ -133,8 +134,9 @@ def _add_plant_parser(sub) -> argparse.ArgumentParser:
     p.add_argument(
         "--start-timeout",
         type=float,
-        default=None,
-        help="strict: wall timeout for the first answer (a gated controller arms first) [s]",
+        default=0.0,
+        help="strict: wall timeout for frame 0's answer, which a gated controller holds until "
+        "it is armed and started [s]; 0 = wait as long as it takes (default)",
     )
     p.add_argument(
         "--on-timeout", choices=["exit", "failsafe"], default="exit", help="strict mode stall"
@@ -150,6 +152,12 @@ def _add_plant_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--stale-action", choices=["hold", "limp"], default="hold")
     p.add_argument(
         "--connect-timeout", type=float, default=30.0, help="wait for an autopilot [s]; 0 = forever"
+    )
+    p.add_argument(
+        "--hello-timeout",
+        type=float,
+        default=5.0,
+        help="drop a connection that sends no valid MAVLink frame within this [s]; 0 = never",
     )
     p.add_argument("--health-period", type=float, default=2.0, help="health line period [s]")
     p.add_argument(
@@ -299,6 +307,7 @@ def _cmd_sitl(args: argparse.Namespace) -> int:
             lockstep_timeout_s=args.timeout,
             mission=_sitl_mission(args),
             start_timeout_s=args.start_timeout,
+            gcs=args.gcs,
             api_port=args.api_port,
             gcs_port=args.gcs_port,
             rerun="" if args.no_rerun else args.rerun,
@@ -314,7 +323,18 @@ def _cmd_sitl(args: argparse.Namespace) -> int:
 
 
 def _sitl_mission(args: argparse.Namespace) -> tuple[str, ...] | None:
-    """The ``amsitl mission fly`` arguments of a ``sitl`` run (None: --no-mission)."""
+    """The ``amsitl mission fly`` arguments of a ``sitl`` run (None: --no-mission, --gcs)."""
+    if args.gcs:
+        from deploy.sitl import SitlConfigError
+
+        helix = (args.mission_file, args.turns, args.helix_duration, args.hover)
+        if args.no_mission or any(v is not None for v in helix):
+            raise SitlConfigError(
+                "--gcs flies what the ground station uploads: no --mission-file / --turns / "
+                "--helix-duration / --hover / --no-mission (export the mission for the station: "
+                "amsitl mission export helix ... --out plan.waypoints)"
+            )
+        return None
     if args.no_mission:
         return None
     if args.mission_file is not None:
@@ -337,7 +357,10 @@ def _add_sitl_parser(sub) -> None:
     )
     p.add_argument("--law", choices=["adaptive", "model_based", "pid"], default="adaptive")
     p.add_argument(
-        "--speed-factor", type=float, default=None, help="sim/wall pace (default: unpaced)"
+        "--speed-factor",
+        type=float,
+        default=None,
+        help="sim/wall pace (default: unpaced; with --gcs: 1, real time)",
     )
     p.add_argument("--duration", type=float, default=None, help="sim seconds (default: 60)")
     p.add_argument("--out", default="sitl_out", help="output directory (results.json)")
@@ -349,6 +372,12 @@ def _add_sitl_parser(sub) -> None:
         "--no-mission",
         action="store_true",
         help="no mission client: the controller --autostarts the helix (--duration applies)",
+    )
+    p.add_argument(
+        "--gcs",
+        action="store_true",
+        help="for a ground station: no mission client, the vehicle waits disarmed; paced at "
+        "real time (--speed-factor); GCS link UDP 14550; runs until Ctrl-C (or --duration)",
     )
     p.add_argument("--mission-file", default=None, help="fly this pose-waypoint CSV file")
     p.add_argument("--turns", type=float, default=None, help="helix turns (default 3.25)")
@@ -420,18 +449,38 @@ def _cmd_mission(args: argparse.Namespace) -> int:
     return fly(items, options)
 
 
+def _cmd_mission_export(args: argparse.Namespace) -> int:
+    from mission.client import EXIT_USAGE
+    from mission.encoding import decode
+    from mission.export import write_waypoints
+
+    try:
+        items = _mission_items(args)
+        mission = decode(items)
+        path = write_waypoints(items, args.out, station=args.station)
+    except (ValueError, OSError) as exc:  # bad mission or file: nothing half-written matters
+        print(f"amsitl mission: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    print(
+        f"wrote {len(items)} items ({mission.kind.name.lower()}, {mission.duration_s:.1f} s) "
+        f"to {path} for {args.station}"
+    )
+    return 0
+
+
+_WHAT_HELP = (
+    "WHAT is 'helix' (the paper's, options below) or a pose-waypoint CSV "
+    "file with the header t_s,x_m,y_m,z_m,yaw_deg,pitch_deg,roll_deg (see README)."
+)
+
+
 def _add_mission_parser(sub) -> None:
-    import math
-
-    from mission.trajectory import HELIX_DURATION_S, HELIX_HOVER_S, HELIX_TURNS
-
-    m = sub.add_parser("mission", help="end-effector missions over MAVSDK")
+    m = sub.add_parser("mission", help="end-effector missions: fly over MAVSDK, export to a GCS")
     msub = m.add_subparsers(dest="mission_command", required=True)
     p = msub.add_parser(
         "fly",
         help="upload, verify, arm, start and watch a mission; print its tracking figures",
-        description="WHAT is 'helix' (the paper's, options below) or a pose-waypoint CSV "
-        "file with the header t_s,x_m,y_m,z_m,yaw_deg,pitch_deg,roll_deg (see README).",
+        description=_WHAT_HELP,
     )
     p.add_argument("what", metavar="WHAT", help="helix | FILE")
     p.add_argument("--connect", default="udpin://127.0.0.1:14540", help="MAVSDK connection URL")
@@ -440,6 +489,30 @@ def _add_mission_parser(sub) -> None:
         "--timeout", type=float, default=None, help="wall time to completion [s] (3x + 30 s)"
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _add_helix_arguments(p)
+    p.set_defaults(func=_cmd_mission)
+    e = msub.add_parser(
+        "export",
+        help="write a mission as a QGC WPL 110 file for a ground station (MAVProxy wp load, QGC)",
+        description=_WHAT_HELP,
+    )
+    e.add_argument("what", metavar="WHAT", help="helix | FILE")
+    e.add_argument("--out", required=True, help="the .waypoints file to write")
+    e.add_argument(
+        "--station",
+        choices=["mavproxy", "qgc"],
+        default="mavproxy",
+        help="qgc: a planned-home line first, which QGC's import takes and does not upload",
+    )
+    _add_helix_arguments(e)
+    e.set_defaults(func=_cmd_mission_export)
+
+
+def _add_helix_arguments(p: argparse.ArgumentParser) -> None:
+    import math
+
+    from mission.trajectory import HELIX_DURATION_S, HELIX_HOVER_S, HELIX_TURNS
+
     h = p.add_argument_group("helix (WHAT = helix)")
     h.add_argument("--radius", type=float, default=1.0, help="radius [m] (1)")
     h.add_argument("--pitch", type=float, default=math.pi / 3, help="rise per turn [m] (pi/3)")
@@ -460,7 +533,6 @@ def _add_mission_parser(sub) -> None:
         "--start-ypr-deg", type=float, nargs=3, metavar=("YAW", "PITCH", "ROLL"), default=None,
         help="start orientation, ZYX [deg] (default: the case study's)",
     )  # fmt: skip
-    p.set_defaults(func=_cmd_mission)
 
 
 def build_parser() -> argparse.ArgumentParser:
