@@ -8,25 +8,38 @@ standard MAVLink message for joint torques, see ARCHITECTURE.md):
 - ``torque_cmd`` (controller -> plant) on ``am/<N>/arm/torque_cmd``: the six
   joint torques [N m] answering a frame.
 
+A third, ``hello``, opens the link (`bridge.arm_handshake`): each end sends it
+on the key it publishes, so receiving one proves that path works.
+
 The layout is defined once, here, with :mod:`struct` (little-endian, no
 padding) so that a C, C++ or Rust client can speak it from the table below::
 
     offset size type      field       value / meaning
     0      2    u8[2]     magic       0x41 0x4D ("AM")
-    2      1    u8        version     1
-    3      1    u8        kind        1 = joint_state, 2 = torque_cmd
+    2      1    u8        version     2
+    3      1    u8        kind        1 = joint_state, 2 = torque_cmd, 3 = hello
     4      4    u32       seq         sequence number of the stream, +1 per message, wraps
     8      8    u64       time_usec   simulator frame time [us] the message belongs to / answers
     16     48   f64[6]    q / tau     joint_state: positions [rad]; torque_cmd: torques [N m]
     64     48   f64[6]    dq          joint_state only: velocities [rad/s]; all six NaN = not provided
 
+    hello (32 bytes; after magic, version, kind):
+    4      1    u8        role        1 = plant, 2 = controller (the sender)
+    5      1    u8        flags       bit 0 = ready (the sender heard its own nonce echoed)
+    6      2    u16       reserved    0
+    8      4    u32       instance    the sender's vehicle instance N
+    12     4    u32       reserved    0
+    16     8    u64       nonce       the sender's per-run nonce, never 0
+    24     8    u64       echo        the nonce of the last hello the sender heard, 0 = none
+
 joint_state is 112 bytes and torque_cmd 64 bytes. Joints are ordered
 ``joint1..joint6`` (the MuJoCo actuator order). A receiver checks, in this
 order, and rejects the whole message on the first failure: at least 4 bytes,
 magic, version, kind, exact size for that kind, then values (every q and tau
-finite; dq either all finite or all NaN). The version is checked before the
-size so that a longer future version is reported as a version mismatch, not
-as garbage.
+finite; dq either all finite or all NaN; a hello's role known, reserved bits
+and bytes zero, nonce not 0). The version is checked before the size so that
+a longer future version is reported as a version mismatch, not as garbage.
+Version 1 had no hello; a version-1 peer is refused as ``bad_version``.
 """
 
 from __future__ import annotations
@@ -41,7 +54,7 @@ import numpy as np
 
 N_JOINTS = 6
 MAGIC = b"AM"
-VERSION = 1
+VERSION = 2  # 2: the hello handshake (version 1 had none)
 SEQ_MODULO = 1 << 32  # seq is a u32 on the wire
 _U64_MAX = (1 << 64) - 1
 
@@ -50,9 +63,13 @@ _U64_MAX = (1 << 64) - 1
 _HEADER = struct.Struct("<2sBBIQ")
 _JOINT_STATE = struct.Struct(f"<2sBBIQ{N_JOINTS}d{N_JOINTS}d")
 _TORQUE_CMD = struct.Struct(f"<2sBBIQ{N_JOINTS}d")
+_HELLO = struct.Struct("<2sBBBBHIIQQ")
 HEADER_SIZE = _HEADER.size
 JOINT_STATE_SIZE = _JOINT_STATE.size
 TORQUE_CMD_SIZE = _TORQUE_CMD.size
+HELLO_SIZE = _HELLO.size
+_U32_MAX = (1 << 32) - 1
+_HELLO_READY = 0x01  # flags bit 0
 
 
 class MessageKind(enum.IntEnum):
@@ -60,9 +77,21 @@ class MessageKind(enum.IntEnum):
 
     JOINT_STATE = 1
     TORQUE_CMD = 2
+    HELLO = 3
 
 
-_SIZE_OF_KIND = {MessageKind.JOINT_STATE: JOINT_STATE_SIZE, MessageKind.TORQUE_CMD: TORQUE_CMD_SIZE}
+class HelloRole(enum.IntEnum):
+    """The ``role`` byte of a hello: which end sent it."""
+
+    PLANT = 1
+    CONTROLLER = 2
+
+
+_SIZE_OF_KIND = {
+    MessageKind.JOINT_STATE: JOINT_STATE_SIZE,
+    MessageKind.TORQUE_CMD: TORQUE_CMD_SIZE,
+    MessageKind.HELLO: HELLO_SIZE,
+}
 
 
 class PayloadReason(enum.StrEnum):
@@ -73,6 +102,7 @@ class PayloadReason(enum.StrEnum):
     BAD_VERSION = "bad_version"
     WRONG_KIND = "wrong_kind"
     NON_FINITE = "non_finite"
+    BAD_FIELD = "bad_field"  # a hello's role, reserved bits/bytes or nonce
     WRONG_SHAPE = "wrong_shape"  # encoding only: an array that is not (6,)
     OUT_OF_RANGE = "out_of_range"  # encoding only: seq or time_usec outside u32 / u64
 
@@ -217,6 +247,51 @@ class TorqueCmd:
 ArmMessage = JointState | TorqueCmd
 
 
+@dataclass(frozen=True)
+class Hello:
+    """One end's handshake message (see `bridge.arm_handshake`).
+
+    Parameters
+    ----------
+    role : HelloRole
+        The sender's end of the link.
+    instance : int
+        The sender's vehicle instance N, u32.
+    nonce : int
+        The sender's per-run nonce, u64, not 0.
+    echo : int
+        The nonce of the last hello the sender heard from its peer; 0 = none yet.
+    ready : bool
+        The sender has heard its own nonce echoed (its side of the handshake is done).
+
+    Raises
+    ------
+    PayloadError
+        BAD_FIELD on an unknown role or a zero nonce, OUT_OF_RANGE on a field
+        outside its integer type.
+    """
+
+    role: HelloRole
+    instance: int
+    nonce: int
+    echo: int = 0
+    ready: bool = False
+
+    def __post_init__(self) -> None:
+        try:
+            object.__setattr__(self, "role", HelloRole(self.role))
+        except ValueError:
+            raise PayloadError(PayloadReason.BAD_FIELD, f"unknown role {self.role!r}") from None
+        for name, top in (("instance", _U32_MAX), ("nonce", _U64_MAX), ("echo", _U64_MAX)):
+            value = operator.index(getattr(self, name))
+            if not 0 <= value <= top:
+                raise PayloadError(PayloadReason.OUT_OF_RANGE, f"{name} {value} out of range")
+            object.__setattr__(self, name, value)
+        if self.nonce == 0:
+            raise PayloadError(PayloadReason.BAD_FIELD, "nonce 0 is reserved for 'none'")
+        object.__setattr__(self, "ready", bool(self.ready))
+
+
 # ------------------------------------------------------------------ encoding
 
 
@@ -234,12 +309,22 @@ def encode_torque_cmd(msg: TorqueCmd) -> bytes:
     )
 
 
-def encode(msg: ArmMessage) -> bytes:
-    """The wire form of either message."""
+def encode_hello(msg: Hello) -> bytes:
+    """The 32-byte wire form of ``msg`` (already validated by its constructor)."""
+    flags = _HELLO_READY if msg.ready else 0
+    return _HELLO.pack(
+        MAGIC, VERSION, MessageKind.HELLO, msg.role, flags, 0, msg.instance, 0, msg.nonce, msg.echo
+    )
+
+
+def encode(msg: ArmMessage | Hello) -> bytes:
+    """The wire form of any of the three messages."""
     if isinstance(msg, JointState):
         return encode_joint_state(msg)
     if isinstance(msg, TorqueCmd):
         return encode_torque_cmd(msg)
+    if isinstance(msg, Hello):
+        return encode_hello(msg)
     raise TypeError(f"not an arm message: {type(msg).__name__}")
 
 
@@ -296,6 +381,26 @@ def decode_torque_cmd(payload: bytes | bytearray | memoryview) -> TorqueCmd:
     return TorqueCmd(seq=seq, t_us=t_us, tau_arm_nm=values)
 
 
+def decode_hello(payload: bytes | bytearray | memoryview) -> Hello:
+    """Decode and validate a hello payload.
+
+    Raises
+    ------
+    PayloadError
+        With the first failed check; never returns a partly valid message.
+    """
+    _check_header(payload, MessageKind.HELLO)
+    _, _, _, role, flags, pad16, instance, pad32, nonce, echo = _HELLO.unpack_from(payload, 0)
+    if flags & ~_HELLO_READY or pad16 or pad32:
+        raise PayloadError(PayloadReason.BAD_FIELD, "reserved bits or bytes not zero")
+    return Hello(role=role, instance=instance, nonce=nonce, echo=echo, ready=flags & _HELLO_READY)
+
+
+def is_hello(payload: bytes) -> bool:
+    """True when ``payload``'s kind byte says hello (a cheap dispatch, not a validation)."""
+    return len(payload) > 3 and payload[3] == MessageKind.HELLO
+
+
 DECODERS = {MessageKind.JOINT_STATE: decode_joint_state, MessageKind.TORQUE_CMD: decode_torque_cmd}
 
 
@@ -307,15 +412,19 @@ class SeqVerdict(enum.StrEnum):
 
     FIRST = "first"  # the first message seen: accepted
     IN_ORDER = "in_order"  # last + 1: accepted
-    GAP = "gap"  # ahead by more than 1: accepted, the skipped ones counted as lost
+    GAP = "gap"  # ahead by at most max_gap + 1: accepted, the skipped ones counted as lost
+    JUMP = "seq_jump"  # ahead by more than that: rejected (not a loss a link makes)
     DUPLICATE = "duplicate"  # equal to the last accepted: rejected
     OUT_OF_ORDER = "out_of_order"  # older than the last accepted: rejected
-    RESYNC = "resync"  # older, but after too many rejects in a row: the sender restarted
+    RESYNC = "resync"  # any reject, after too many rejects in a row: the sender restarted
 
     @property
     def accepted(self) -> bool:
         """True when the message should be used."""
-        return self not in (SeqVerdict.DUPLICATE, SeqVerdict.OUT_OF_ORDER)
+        return self not in _REJECTED_VERDICTS
+
+
+_REJECTED_VERDICTS = frozenset((SeqVerdict.JUMP, SeqVerdict.DUPLICATE, SeqVerdict.OUT_OF_ORDER))
 
 
 class SequenceTracker:
@@ -331,14 +440,23 @@ class SequenceTracker:
     resync_after : int
         A restarted sender begins again at a low number, which would read as
         "older" forever. After this many rejected messages in a row the next
-        older one is accepted as a restart (:attr:`SeqVerdict.RESYNC`). At
-        1 kHz the default loses 10 ms after a restart.
+        rejected one is accepted instead, as a restart
+        (:attr:`SeqVerdict.RESYNC`). At 1 kHz the default loses 10 ms after a
+        restart.
+    max_gap : int, optional
+        Most messages a gap may skip; a message further ahead is a
+        :attr:`SeqVerdict.JUMP`, rejected without moving the stream, so that
+        one forged number cannot make the sender's next ones look old. None =
+        any gap below 2**31 (RFC 1982).
     """
 
-    def __init__(self, *, resync_after: int = 10) -> None:
+    def __init__(self, *, resync_after: int = 10, max_gap: int | None = None) -> None:
         if resync_after < 1:
             raise ValueError(f"resync_after must be >= 1, got {resync_after}")
+        if max_gap is not None and not 0 <= max_gap < SEQ_MODULO // 2 - 1:
+            raise ValueError(f"max_gap must be in [0, 2**31 - 1), got {max_gap}")
         self.resync_after = resync_after
+        self._ahead_limit = SEQ_MODULO // 2 if max_gap is None else max_gap + 2
         self.reset()
 
     def reset(self) -> None:
@@ -347,9 +465,15 @@ class SequenceTracker:
         self.accepted = 0
         self.duplicates = 0
         self.out_of_order = 0
+        self.jumps = 0
         self.gaps = 0  # GAP events
         self.lost = 0  # messages skipped over by the GAP events
         self.resyncs = 0
+        self._rejects_in_row = 0
+
+    def restart(self) -> None:
+        """A new sender (a new peer): its first number is FIRST; the counters go on."""
+        self.last = None
         self._rejects_in_row = 0
 
     def classify(self, seq: int) -> SeqVerdict:
@@ -362,7 +486,7 @@ class SequenceTracker:
             d = (seq - self.last) % SEQ_MODULO
             if d == 1:
                 verdict = SeqVerdict.IN_ORDER
-            elif 1 < d < SEQ_MODULO // 2:
+            elif 1 < d < self._ahead_limit:
                 verdict = SeqVerdict.GAP
                 self.gaps += 1
                 self.lost += d - 1
@@ -371,6 +495,8 @@ class SequenceTracker:
                 self.resyncs += 1
             elif d == 0:
                 verdict = SeqVerdict.DUPLICATE
+            elif d < SEQ_MODULO // 2:
+                verdict = SeqVerdict.JUMP
             else:
                 verdict = SeqVerdict.OUT_OF_ORDER
         if verdict.accepted:
@@ -381,6 +507,8 @@ class SequenceTracker:
             self._rejects_in_row += 1
             if verdict is SeqVerdict.DUPLICATE:
                 self.duplicates += 1
+            elif verdict is SeqVerdict.JUMP:
+                self.jumps += 1
             else:
                 self.out_of_order += 1
         return verdict

@@ -1,41 +1,33 @@
-"""Zenoh link for the arm: session set-up on loopback, typed publish/subscribe.
-
-The plant and the controller find each other with no multicast: peer mode,
-multicast and gossip scouting off, one side *listens* on an explicit endpoint
-(by default ``tcp/127.0.0.1:<7447 + instance>``) and the other *connects* to
-it. Which side starts first does not matter: a connecting peer whose listener
-is not up yet keeps retrying in the background. ``zenoh.open`` on the
-connecting side then returns after Zenoh's 500 ms scouting delay; with the
-listener up it usually returns within a few ms, but eclipse-zenoh 1.10.2
-sometimes misses its own start condition and also waits the 500 ms (log:
-"Scouting delay elapsed before start conditions are met"). Neither matters
-for correctness: wait for :meth:`ArmLink.wait_ready` before the first
-message, since a put made before the other side's subscription is known is
-dropped, not queued.
+"""Zenoh link for the arm: typed publish/subscribe, the readiness handshake, the answer gate.
 
 :class:`ArmLink` is one process's end: the plant publishes ``joint_state``
-and receives ``torque_cmd``, the controller the reverse. Received payloads are
-decoded and validated in the Zenoh callback thread (:mod:`bridge.arm_messages`);
-only valid, in-sequence messages reach the bounded inbox, every other payload
-is counted by reason and dropped.
+and receives ``torque_cmd``, the controller the reverse. Sessions come from
+:mod:`bridge.zenoh_config` (loopback peers, no scouting, optional security
+files); its names are re-exported here.
 
-Security (authentication, TLS, access control) comes from a Zenoh
-configuration file, JSON5, given to :func:`open_session` (``config_file``);
-``deploy/zenoh/`` ships one per role. The file is merged with the defaults
-above (see :func:`build_config`): scouting stays off whatever it says, and its
-relative file paths are read relative to the file's own folder.
+Received payloads are decoded and validated in the Zenoh callback thread
+(:mod:`bridge.arm_messages`); only valid messages reach the bounded inbox,
+every other payload is counted by reason (:data:`REJECT_REASONS`) and dropped:
+
+- before the handshake (:mod:`bridge.arm_handshake`) has identified a peer,
+  no data message is taken (``unidentified``); :meth:`ArmLink.wait_ready`
+  runs it, and a ``hello`` is answered at any time;
+- at the plant, a ``torque_cmd`` must answer a frame the plant has sent and
+  that still waits for an answer (:mod:`bridge.arm_gate`);
+- its sequence number must be in order, or ahead by at most ``max_gap``.
+
+A put made before the other side's subscription is known is dropped, not
+queued: wait for :meth:`ArmLink.wait_ready` before the first message.
 """
 
 from __future__ import annotations
 
 import collections
+import dataclasses
 import enum
-import json
-import random
-import socket
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -44,9 +36,12 @@ from typing import Self
 import zenoh
 import zenoh.handlers
 
+from bridge.arm_gate import GATE_REJECTS, AnswerGate, AnswerPolicy, GateVerdict
+from bridge.arm_handshake import Handshake
 from bridge.arm_messages import (
     DECODERS,
     ArmMessage,
+    HelloRole,
     JointState,
     MessageKind,
     PayloadError,
@@ -54,30 +49,27 @@ from bridge.arm_messages import (
     SequenceTracker,
     SeqVerdict,
     TorqueCmd,
+    decode_hello,
     encode,
+    encode_hello,
+    is_hello,
     joint_state_key,
     torque_cmd_key,
 )
-
-DEFAULT_HOST = "127.0.0.1"
-DEFAULT_BASE_PORT = 7447  # Zenoh's usual port; instance N listens on base + N
-MODES = ("peer", "client", "router")
-
-#: Keys of a Zenoh configuration that hold file paths (eclipse-zenoh 1.10): a
-#: relative one in a configuration file is resolved against that file's folder.
-PATH_KEYS: tuple[str, ...] = (
-    "transport/auth/usrpwd/dictionary_file",
-    "transport/auth/pubkey/public_key_file",
-    "transport/auth/pubkey/private_key_file",
-    "transport/auth/pubkey/known_keys_file",
-    "transport/link/tls/root_ca_certificate",
-    "transport/link/tls/listen_private_key",
-    "transport/link/tls/listen_certificate",
-    "transport/link/tls/connect_private_key",
-    "transport/link/tls/connect_certificate",
+from bridge.zenoh_config import (  # noqa: F401  (re-exported: the link's public names)
+    DEFAULT_BASE_PORT,
+    DEFAULT_HOST,
+    MODES,
+    PATH_KEYS,
+    LinkConfigError,
+    build_config,
+    config_dict,
+    default_endpoint,
+    free_local_port,
+    open_session,
+    read_credentials,
+    wait_for_peers,
 )
-# Never discover anyone: forced on every configuration, from a file or not.
-_NO_SCOUTING = {"scouting/multicast/enabled": False, "scouting/gossip/enabled": False}
 
 #: Reasons a received payload is refused, as counted in :attr:`LinkStats.rejected`.
 REJECT_REASONS: tuple[str, ...] = (
@@ -86,274 +78,19 @@ REJECT_REASONS: tuple[str, ...] = (
     PayloadReason.BAD_VERSION.value,
     PayloadReason.WRONG_KIND.value,
     PayloadReason.NON_FINITE.value,
+    PayloadReason.BAD_FIELD.value,  # a malformed hello
+    "wrong_peer",  # a hello from another role or instance
+    "unidentified",  # a data message before any peer completed the handshake
+    *GATE_REJECTS,  # plant: a torque_cmd answering no frame waiting for it
+    SeqVerdict.JUMP.value,
     SeqVerdict.DUPLICATE.value,
     SeqVerdict.OUT_OF_ORDER.value,
     "not_put",  # a Zenoh DELETE sample on the key: carries no message
 )
-
-
-class LinkConfigError(ValueError):
-    """An impossible link configuration (bad mode, endpoint, instance or capacity)."""
-
-
-# -------------------------------------------------------------------- config
-
-
-def default_endpoint(
-    instance: int, *, host: str = DEFAULT_HOST, base_port: int = DEFAULT_BASE_PORT
-) -> str:
-    """The TCP endpoint of arm instance ``instance``: ``tcp/<host>:<base_port + instance>``."""
-    if instance < 0 or not 0 < base_port + instance < 65536:
-        raise LinkConfigError(f"no TCP port for instance {instance} with base {base_port}")
-    return f"tcp/{host}:{base_port + instance}"
-
-
-def config_dict(
-    *, mode: str = "peer", listen: Sequence[str] = (), connect: Sequence[str] = ()
-) -> dict:
-    """The Zenoh configuration (as JSON-able dict) for explicit endpoints, no scouting.
-
-    Parameters
-    ----------
-    mode : {"peer", "client", "router"}
-        Zenoh node mode; the arm link uses ``"peer"``.
-    listen, connect : sequence of str
-        Zenoh locators such as ``"tcp/127.0.0.1:7447"``. Both are written even
-        when empty: Zenoh's default for a peer is to listen on ``tcp/[::]:0``
-        (every interface, a random port), which we do not want.
-
-    Raises
-    ------
-    LinkConfigError
-        On an unknown mode, a malformed endpoint, or a peer with neither
-        listen nor connect endpoints (with scouting off it could find no one).
-    """
-    if mode not in MODES:
-        raise LinkConfigError(f"mode must be one of {MODES}, got {mode!r}")
-    for endpoint in (*listen, *connect):
-        proto, sep, address = str(endpoint).partition("/")
-        if not sep or not proto or ":" not in address:
-            raise LinkConfigError(f"endpoint {endpoint!r} is not '<proto>/<host>:<port>'")
-    if mode == "peer" and not listen and not connect:
-        raise LinkConfigError("a peer with scouting off needs a listen or a connect endpoint")
-    return {
-        "mode": mode,
-        "listen": {"endpoints": list(listen)},
-        "connect": {"endpoints": list(connect)},
-        # No discovery of any kind: two processes meet only through the
-        # endpoints above, so parallel instances (and CI jobs) never cross.
-        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-    }
-
-
-def read_credentials(path: str | Path) -> tuple[str, str]:
-    """The ``(user, password)`` of a credentials file: one line ``user:password``.
-
-    The format is a line of Zenoh's ``usrpwd`` dictionary file, so the line the
-    listening side holds for a user can be copied as is. The password goes
-    through a file rather than a configuration or a command line so that it
-    shows neither in a committed file nor in ``ps``.
-
-    Raises
-    ------
-    LinkConfigError
-        When the file cannot be read or is not one ``user:password`` line
-        (the message never contains the password).
-    """
-    try:
-        lines = Path(path).read_text(encoding="utf-8").splitlines()
-    except OSError as exc:
-        raise LinkConfigError(f"cannot read credentials file {path}: {exc.strerror}") from exc
-    lines = [line for line in lines if line.strip()]
-    user, sep, password = lines[0].partition(":") if len(lines) == 1 else ("", "", "")
-    if not (sep and user and password):
-        raise LinkConfigError(f"credentials file {path} must hold one line 'user:password'")
-    return user, password
-
-
-def build_config(
-    *,
-    mode: str = "peer",
-    listen: Sequence[str] = (),
-    connect: Sequence[str] = (),
-    config_file: str | Path | None = None,
-    credentials_file: str | Path | None = None,
-    overrides: Mapping[str, object] | None = None,
-) -> zenoh.Config:
-    """A :class:`zenoh.Config`: :func:`config_dict`, or a file merged with it.
-
-    Without ``config_file`` this is exactly :func:`config_dict`. With one, the
-    file (JSON5, any Zenoh 1.10 key) is the base and the defaults fill in
-    what it leaves open:
-
-    - ``mode``: the file's when it sets one, else the ``mode`` argument;
-    - endpoints: a file that names listen or connect endpoints owns them (it
-      describes a deployment, e.g. a client of a remote router) and the
-      ``listen``/``connect`` arguments are ignored; a file that names none
-      takes the arguments, checked as by :func:`config_dict`;
-    - multicast and gossip scouting are switched off whatever the file says
-      (access control is only as good as the control of who meets whom).
-
-    Then, with or without a file, ``credentials_file`` sets
-    ``transport/auth/usrpwd/user`` and ``password`` (:func:`read_credentials`),
-    and ``overrides`` (Zenoh key path to JSON-able value, e.g.
-    ``{"access_control/enabled": False}``) are written over the result, like
-    zenohd's ``--cfg KEY:VALUE``. Finally every path under :data:`PATH_KEYS`
-    is made absolute, a relative one against the file's folder (the working
-    directory without a file), and must name an existing file.
-
-    Parameters
-    ----------
-    mode : {"peer", "client", "router"}
-        Zenoh node mode when the file sets none.
-    listen, connect : sequence of str
-        Zenoh locators such as ``"tcp/127.0.0.1:7447"``.
-    config_file : str or Path, optional
-        A Zenoh configuration file (JSON5).
-    credentials_file : str or Path, optional
-        One ``user:password`` line, for user/password authentication.
-    overrides : mapping of str to object, optional
-        Values written over everything else, by Zenoh key path.
-
-    Raises
-    ------
-    LinkConfigError
-        On an unknown mode, a malformed endpoint, a peer that could meet no
-        one, an unreadable or invalid file, a missing file it refers to, bad
-        credentials or an override Zenoh refuses.
-    """
-    if config_file is None:
-        cfg = zenoh.Config.from_json5(
-            json.dumps(config_dict(mode=mode, listen=listen, connect=connect))
-        )
-    else:
-        cfg = _config_from_file(Path(config_file), mode=mode, listen=listen, connect=connect)
-    if credentials_file is not None:
-        user, password = read_credentials(credentials_file)
-        _insert(cfg, "transport/auth/usrpwd/user", user)
-        _insert(cfg, "transport/auth/usrpwd/password", password)
-    for key, value in (overrides or {}).items():
-        _insert(cfg, key, value)
-    # Last, so that a path given in overrides is checked like the file's.
-    _resolve_paths(cfg, Path(config_file).resolve().parent if config_file else Path.cwd())
-    return cfg
-
-
-def _config_from_file(
-    path: Path, *, mode: str, listen: Sequence[str], connect: Sequence[str]
-) -> zenoh.Config:
-    """The file's configuration with the merge rules of :func:`build_config`."""
-    if mode not in MODES:
-        raise LinkConfigError(f"mode must be one of {MODES}, got {mode!r}")
-    try:
-        cfg = zenoh.Config.from_file(str(path))
-    except zenoh.ZError as exc:
-        raise LinkConfigError(f"cannot load Zenoh configuration {path}: {exc}") from exc
-    file_mode = json.loads(cfg.get_json("mode"))
-    effective_mode = file_mode or mode
-    # Zenoh fills unset keys with its defaults, so "the file names endpoints"
-    # reads as "they differ from a default configuration's".
-    default = zenoh.Config()
-    names_endpoints = any(
-        cfg.get_json(f"{section}/endpoints") != default.get_json(f"{section}/endpoints")
-        for section in ("listen", "connect")
-    )
-    _insert(cfg, "mode", effective_mode)
-    if not names_endpoints:
-        d = config_dict(mode=effective_mode, listen=listen, connect=connect)
-        _insert(cfg, "listen/endpoints", d["listen"]["endpoints"])
-        _insert(cfg, "connect/endpoints", d["connect"]["endpoints"])
-    for key, value in _NO_SCOUTING.items():
-        _insert(cfg, key, value)
-    return cfg
-
-
-def _resolve_paths(cfg: zenoh.Config, folder: Path) -> None:
-    """Make every :data:`PATH_KEYS` value absolute (relative to ``folder``) and check it."""
-    for key in PATH_KEYS:
-        value = json.loads(cfg.get_json(key))
-        if value is None:
-            continue
-        resolved = folder / value  # an absolute value replaces the folder
-        if not resolved.is_file():
-            # Zenoh would only say so when the session opens, if at all.
-            raise LinkConfigError(
-                f"{key} names {resolved}, which is not a file "
-                "(deploy/zenoh/make-secrets.sh writes the shipped configurations' secrets)"
-            )
-        _insert(cfg, key, str(resolved))
-
-
-def _insert(cfg: zenoh.Config, key: str, value: object) -> None:
-    """Write ``value`` (JSON-able) at Zenoh key path ``key``; LinkConfigError if refused."""
-    try:
-        cfg.insert_json5(key, json.dumps(value))
-    except zenoh.ZError as exc:
-        # The value stays out of the message: it may be a password.
-        raise LinkConfigError(f"Zenoh refuses the value given for {key}: {exc}") from exc
-
-
-def open_session(
-    *,
-    mode: str = "peer",
-    listen: Sequence[str] = (),
-    connect: Sequence[str] = (),
-    config_file: str | Path | None = None,
-    credentials_file: str | Path | None = None,
-    overrides: Mapping[str, object] | None = None,
-) -> zenoh.Session:
-    """Open a Zenoh session with :func:`build_config` (same parameters).
-
-    A peer whose credentials or certificate the other side refuses still
-    opens (it keeps retrying in the background) but meets no one; a client
-    that cannot reach or is refused by its router raises.
-
-    Raises
-    ------
-    LinkConfigError
-        On a bad configuration.
-    zenoh.ZError
-        When a listen endpoint cannot be bound (e.g. the port is in use), or
-        a client finds no router that accepts it.
-    """
-    return zenoh.open(
-        build_config(
-            mode=mode,
-            listen=listen,
-            connect=connect,
-            config_file=config_file,
-            credentials_file=credentials_file,
-            overrides=overrides,
-        )
-    )
-
-
-def free_local_port(host: str = DEFAULT_HOST) -> int:
-    """A TCP port on ``host`` that was free a moment ago (for tests and benchmarks).
-
-    Drawn below the kernel's ephemeral range (Linux: 32768-60999), so that an
-    outgoing connection made between this check and the bind cannot take it.
-    """
-    rng = random.Random()
-    for _ in range(200):
-        port = rng.randrange(20000, 32000)
-        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-            try:
-                s.bind((host, port))
-            except OSError:
-                continue
-            return port
-    raise OSError("no free TCP port in 20000-31999")
-
-
-def wait_for_peers(session: zenoh.Session, *, count: int = 1, timeout_s: float = 5.0) -> bool:
-    """Poll until ``session`` has ``count`` peers; False on timeout (never raises)."""
-    deadline = time.monotonic() + timeout_s
-    while len(session.info.peers_zid()) < count:
-        if time.monotonic() >= deadline:
-            return False
-        time.sleep(0.005)
-    return True
+#: Most messages a sequence gap may skip before it is a jump (a second at 1 kHz).
+DEFAULT_MAX_GAP = 1000
+#: Period of the hellos :meth:`ArmLink.wait_ready` sends while it waits [s].
+HELLO_PERIOD_S = 0.01
 
 
 # --------------------------------------------------------------------- inbox
@@ -366,7 +103,7 @@ class LinkStats:
     Attributes
     ----------
     accepted : int
-        Valid, in-sequence messages put in the inbox.
+        Valid messages put in the inbox.
     rejected : dict of str to int
         Refused payloads by reason, every key of :data:`REJECT_REASONS` present.
     lost : int
@@ -375,6 +112,8 @@ class LinkStats:
         Accepted messages dropped from a full inbox (the oldest goes first).
     resyncs : int
         Sender restarts detected by the sequence tracker.
+    peers : int
+        Peers the handshake identified (more than 1: the peer restarted).
     """
 
     accepted: int
@@ -382,11 +121,32 @@ class LinkStats:
     lost: int
     overflowed: int
     resyncs: int
+    peers: int = 0
+
+    @classmethod
+    def empty(cls) -> LinkStats:
+        """All counters zero (a stream not opened yet)."""
+        return cls(
+            accepted=0, rejected=dict.fromkeys(REJECT_REASONS, 0), lost=0, overflowed=0, resyncs=0
+        )
 
     @property
     def rejected_total(self) -> int:
         """Sum of :attr:`rejected`."""
         return sum(self.rejected.values())
+
+    def as_dict(self) -> dict:
+        """The counters as JSON-able dict (health records, results.json)."""
+        return {**dataclasses.asdict(self), "rejected_total": self.rejected_total}
+
+    def summary(self, prefix: str = "arm_") -> str:
+        """Counters for a health line: totals, then each reason that occurred."""
+        reasons = " ".join(f"{prefix}{k}={v}" for k, v in self.rejected.items() if v)
+        return (
+            f"{prefix}rx={self.accepted} {prefix}rejected={self.rejected_total} "
+            f"{prefix}lost={self.lost} {prefix}peers={self.peers}"
+            + (f" {reasons}" if reasons else "")
+        )
 
 
 class MessageInbox:
@@ -403,27 +163,45 @@ class MessageInbox:
     capacity : int
         Messages kept; when full the oldest is dropped (fresh data matters
         more to a control loop than old data) and counted as overflowed.
-    resync_after : int
+    resync_after, max_gap : int
         See :class:`bridge.arm_messages.SequenceTracker`.
+    gate : AnswerGate, optional
+        Judge of each message's ``time_usec`` (the plant's torque_cmd inbox).
+    require_peer : bool
+        Refuse data (``unidentified``) until :meth:`peer_identified`.
     """
 
-    def __init__(self, kind: MessageKind, *, capacity: int = 16, resync_after: int = 10) -> None:
+    def __init__(
+        self,
+        kind: MessageKind,
+        *,
+        capacity: int = 16,
+        resync_after: int = 10,
+        max_gap: int | None = DEFAULT_MAX_GAP,
+        gate: AnswerGate | None = None,
+        require_peer: bool = False,
+    ) -> None:
         if capacity < 1:
             raise LinkConfigError(f"capacity must be >= 1, got {capacity}")
         self.kind = MessageKind(kind)
         self._decode = DECODERS[self.kind]
         self._queue: collections.deque[ArmMessage] = collections.deque(maxlen=capacity)
         self._cond = threading.Condition()
-        self._tracker = SequenceTracker(resync_after=resync_after)
+        self._tracker = SequenceTracker(resync_after=resync_after, max_gap=max_gap)
+        self._gate = gate
+        self._peer_ok = not require_peer
+        self._peers = 0
         self._rejected = dict.fromkeys(REJECT_REASONS, 0)
         self._overflowed = 0
         self._latest: ArmMessage | None = None
         self._closed = False
 
     def offer(self, payload: bytes) -> bool:
-        """Decode, validate and sequence-check ``payload``; True if queued.
+        """Decode, validate, gate and sequence-check ``payload``; True if queued.
 
-        Never raises for a bad payload: it is counted in :meth:`stats`.
+        Never raises for a bad payload: it is counted in :meth:`stats`. The
+        gate is asked first and told last, so a message the sequence check
+        refuses takes no frame from the legitimate answer.
         """
         try:
             msg = self._decode(payload)
@@ -433,10 +211,21 @@ class MessageInbox:
         with self._cond:
             if self._closed:
                 return False
-            verdict = self._tracker.classify(msg.seq)
-            if not verdict.accepted:
-                self._rejected[verdict.value] += 1
+            if not self._peer_ok:
+                self._rejected["unidentified"] += 1
                 return False
+            gate = self._gate
+            if gate is not None:
+                verdict = gate.check(msg.t_us)
+                if verdict is not GateVerdict.ADMIT:
+                    self._rejected[verdict.value] += 1
+                    return False
+            seq = self._tracker.classify(msg.seq)
+            if not seq.accepted:
+                self._rejected[seq.value] += 1
+                return False
+            if gate is not None:
+                gate.commit(msg.t_us)
             if len(self._queue) == self._queue.maxlen:
                 self._overflowed += 1  # deque(maxlen) drops the oldest on append
             self._queue.append(msg)
@@ -445,9 +234,22 @@ class MessageInbox:
         return True
 
     def reject(self, reason: str) -> None:
-        """Count a payload refused before decoding (``reason`` in REJECT_REASONS)."""
+        """Count a payload refused outside :meth:`offer` (``reason`` in REJECT_REASONS)."""
         with self._cond:
             self._rejected[reason] += 1
+
+    def frame_sent(self, t_us: int) -> None:
+        """Tell the gate (if any) that the frame of time ``t_us`` [us] goes out."""
+        if self._gate is not None:
+            with self._cond:
+                self._gate.frame_sent(t_us)
+
+    def peer_identified(self) -> None:
+        """A peer completed the handshake: take its data, its sequence numbers afresh."""
+        with self._cond:
+            self._peer_ok = True
+            self._peers += 1
+            self._tracker.restart()
 
     def get(self, timeout_s: float = 0.0) -> ArmMessage | None:
         """The oldest queued message, waiting up to ``timeout_s`` [s]; None on timeout."""
@@ -482,6 +284,7 @@ class MessageInbox:
                 lost=t.lost,
                 overflowed=self._overflowed,
                 resyncs=t.resyncs,
+                peers=self._peers,
             )
 
     def close(self) -> None:
@@ -519,12 +322,12 @@ class ArmPublisher:
         self._pub.put(encode(msg))
 
     def put_raw(self, payload: bytes) -> None:
-        """Publish ``payload`` as is (tests, foreign clients' fixtures)."""
+        """Publish ``payload`` as is (hellos, tests, foreign clients' fixtures)."""
         self._pub.put(payload)
 
     @property
     def matched(self) -> bool:
-        """True when a subscriber on the key is known to this session."""
+        """True when a subscriber on the key is known to this session (any subscriber)."""
         # matching_status is a MatchingStatus object, always truthy: read .matching
         return bool(self._pub.matching_status.matching)
 
@@ -549,7 +352,8 @@ class ArmSubscriber:
 
     The Zenoh callback runs on Zenoh's own receive thread (``indirect=False``):
     it only decodes and appends under a lock, so a hop to another Python
-    thread would add latency for nothing.
+    thread would add latency for nothing. A hello on the key goes to
+    ``on_hello`` instead (one byte tells them apart).
     """
 
     def __init__(
@@ -557,12 +361,12 @@ class ArmSubscriber:
         session: zenoh.Session,
         key: str,
         *,
-        kind: MessageKind,
-        capacity: int = 16,
-        resync_after: int = 10,
+        inbox: MessageInbox,
+        on_hello: Callable[[bytes], None] | None = None,
     ) -> None:
         self.key = key
-        self.inbox = MessageInbox(kind, capacity=capacity, resync_after=resync_after)
+        self.inbox = inbox
+        self._on_hello = on_hello
         try:
             handler = zenoh.handlers.Callback(self._on_sample, indirect=False)
         except TypeError:  # a Zenoh without the (unstable) ``indirect`` flag
@@ -575,7 +379,11 @@ class ArmSubscriber:
         if sample.kind != zenoh.SampleKind.PUT:
             self.inbox.reject("not_put")
             return
-        self.inbox.offer(sample.payload.to_bytes())
+        payload = sample.payload.to_bytes()
+        if self._on_hello is not None and is_hello(payload):
+            self._on_hello(payload)
+            return
+        self.inbox.offer(payload)
 
     def close(self) -> None:
         """Undeclare the subscriber and close the inbox (idempotent)."""
@@ -595,6 +403,9 @@ class Role(enum.StrEnum):
     CONTROLLER = "controller"  # publishes torque_cmd, receives joint_state
 
 
+_HELLO_ROLE = {Role.PLANT: HelloRole.PLANT, Role.CONTROLLER: HelloRole.CONTROLLER}
+
+
 class ArmLink:
     """One process's end of the arm link over an open Zenoh session.
 
@@ -608,6 +419,12 @@ class ArmLink:
         :attr:`Role.PLANT` or :attr:`Role.CONTROLLER`.
     capacity : int
         Inbox size (see :class:`MessageInbox`).
+    answers : AnswerPolicy
+        The plant's gate on the frame a torque_cmd answers (`bridge.arm_gate`):
+        ``exact`` for strict lockstep with the arm, ``latest`` otherwise.
+        Ignored by the controller.
+    nonce : int, optional
+        This end's handshake nonce (tests); default a random one.
     owns_session : bool
         Close the session in :meth:`close` (set by :meth:`open`).
     """
@@ -619,12 +436,17 @@ class ArmLink:
         instance: int,
         role: Role,
         capacity: int = 16,
+        answers: AnswerPolicy = AnswerPolicy.EXACT,
+        nonce: int | None = None,
         owns_session: bool = False,
     ) -> None:
         self.role = Role(role)
         self.instance = instance
         self.session = session
         self._owns_session = owns_session
+        self._handshake = Handshake(_HELLO_ROLE[self.role], instance=instance, nonce=nonce)
+        self._hs_cond = threading.Condition()
+        self.publisher: ArmPublisher | None = None
         if self.role is Role.PLANT:
             tx_key, rx_key, rx_kind = (
                 joint_state_key(instance),
@@ -632,6 +454,7 @@ class ArmLink:
                 MessageKind.TORQUE_CMD,
             )
             self._tx_type: type = JointState
+            gate = AnswerGate(answers)
         else:
             tx_key, rx_key, rx_kind = (
                 torque_cmd_key(instance),
@@ -639,7 +462,9 @@ class ArmLink:
                 MessageKind.JOINT_STATE,
             )
             self._tx_type = TorqueCmd
-        self.subscriber = ArmSubscriber(session, rx_key, kind=rx_kind, capacity=capacity)
+            gate = None
+        inbox = MessageInbox(rx_kind, capacity=capacity, gate=gate, require_peer=True)
+        self.subscriber = ArmSubscriber(session, rx_key, inbox=inbox, on_hello=self._on_hello)
         try:
             self.publisher = ArmPublisher(session, tx_key)
         except BaseException:
@@ -656,6 +481,7 @@ class ArmLink:
         listen: Sequence[str] = (),
         connect: Sequence[str] = (),
         capacity: int = 16,
+        answers: AnswerPolicy = AnswerPolicy.EXACT,
         config_file: str | Path | None = None,
         credentials_file: str | Path | None = None,
         overrides: Mapping[str, object] | None = None,
@@ -674,17 +500,93 @@ class ArmLink:
             overrides=overrides,
         )
         try:
-            return cls(session, instance=instance, role=role, capacity=capacity, owns_session=True)
+            return cls(
+                session,
+                instance=instance,
+                role=role,
+                capacity=capacity,
+                answers=answers,
+                owns_session=True,
+            )
         except BaseException:
             session.close()
             raise
 
+    # ------------------------------------------------------------ handshake
+    def _on_hello(self, payload: bytes) -> None:
+        """A hello on the receive key (Zenoh's thread): update the handshake, answer it."""
+        try:
+            msg = decode_hello(payload)
+        except PayloadError as exc:
+            self.subscriber.inbox.reject(exc.reason.value)
+            return
+        with self._hs_cond:
+            outcome = self._handshake.on_hello(msg)
+            if not outcome.accepted:
+                self.subscriber.inbox.reject("wrong_peer")
+                return
+            if outcome.identified:
+                self.subscriber.inbox.peer_identified()
+            reply = encode_hello(self._handshake.hello()) if outcome.reply else None
+            self._hs_cond.notify_all()
+        if reply is not None:
+            self._put_hello(reply)
+
+    def _put_hello(self, payload: bytes) -> None:
+        pub = self.publisher
+        if pub is None or self._closed:
+            return  # mid-construction or closing: the peer's next hello asks again
+        try:
+            pub.put_raw(payload)
+        except zenoh.ZError:
+            pass  # undeclared meanwhile (closing)
+
+    def expect_peer(self) -> None:
+        """Forget that the peer echoed us (a new connection): :meth:`wait_ready` asks again."""
+        with self._hs_cond:
+            self._handshake.ready = False
+
+    @property
+    def ready(self) -> bool:
+        """True when the current peer has echoed this end's nonce (see :meth:`wait_ready`)."""
+        with self._hs_cond:
+            return self._handshake.ready
+
+    def wait_ready(self, timeout_s: float = 5.0) -> bool:
+        """Run the handshake until the expected peer is identified; False on timeout.
+
+        Sends a hello every :data:`HELLO_PERIOD_S` and returns once the peer
+        (the other role, the same instance) has echoed this end's nonce: then
+        both directions are known to work (`bridge.arm_handshake`). A mere
+        subscriber on the key, a peer of another role or instance, or a
+        replayed hello does not make it return True.
+        """
+        deadline = time.monotonic() + timeout_s
+        while True:
+            with self._hs_cond:
+                if self._handshake.ready:
+                    return True
+                payload = encode_hello(self._handshake.hello())
+            self._put_hello(payload)
+            remaining = deadline - time.monotonic()
+            with self._hs_cond:
+                if remaining <= 0.0 or self._hs_cond.wait_for(
+                    lambda: self._handshake.ready, timeout=min(HELLO_PERIOD_S, remaining)
+                ):
+                    return self._handshake.ready
+
+    # ------------------------------------------------------------------ data
     def send(self, msg: ArmMessage) -> None:
-        """Publish ``msg``; it must be the kind this role sends."""
+        """Publish ``msg``; it must be the kind this role sends.
+
+        At the plant a joint state also opens its frame for an answer, before
+        it goes out, so that no answer can overtake it.
+        """
         if not isinstance(msg, self._tx_type):
             raise TypeError(
                 f"the {self.role} sends {self._tx_type.__name__}, not {type(msg).__name__}"
             )
+        self.subscriber.inbox.frame_sent(msg.t_us)
         self.publisher.put(msg)
 
     def recv(self, timeout_s: float = 0.0) -> ArmMessage | None:
@@ -696,12 +598,8 @@ class ArmLink:
         return self.subscriber.inbox.latest()
 
     def stats(self) -> LinkStats:
-        """Counters of the receiving stream."""
+        """Counters of the receiving stream (readable after :meth:`close` too)."""
         return self.subscriber.inbox.stats()
-
-    def wait_ready(self, timeout_s: float = 5.0) -> bool:
-        """Wait until the other end subscribes to what we publish; False on timeout."""
-        return self.publisher.wait_matched(timeout_s)
 
     def close(self) -> None:
         """Undeclare subscriber then publisher, then close the session if owned (idempotent)."""

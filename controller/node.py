@@ -405,6 +405,7 @@ class ControllerNode:
         self._stop = False
         self._sock: socket.socket | None = None
         self._link = None
+        self._arm_stats = None  # the link's counters once it is closed
         self._decoder = HilDecoder()
         self._encoder = HilEncoder(component_id=AUTOPILOT_COMPONENT_ID)
         self._pending: dict[int, JointState] = {}
@@ -536,6 +537,7 @@ class ControllerNode:
             self._sock = None
         if self._link is not None:
             self._link.close()
+            self._arm_stats = self._link.stats()  # the final figures outlive the link
             self._link = None
         if self.vehicle is not None:
             if self._done and self.plan.mission is not None:
@@ -581,7 +583,7 @@ class ControllerNode:
         self._sock = sock
         remaining = max(0.0, deadline - time.monotonic())
         if not self._link.wait_ready(remaining):
-            self._say("error: the plant's arm link (Zenoh torque_cmd subscriber) never appeared")
+            self._say("error: the plant never answered the arm link's handshake (Zenoh)")
             return EXIT_NO_PLANT
         # PX4's greeting; the plant needs no reply and skips it.
         self._send(mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3))
@@ -959,14 +961,27 @@ class ControllerNode:
         self.recorder.log_desired_path(np.array([trajectory.at(float(s)).p_W_m for s in ts]))
 
     # ---------------------------------------------------------------- report
-    def all_counters(self) -> dict[str, int]:
-        """The process's counters, failure injection's included."""
+    def all_counters(self) -> dict:
+        """The process's counters, failure injection's and the joint_state stream's included."""
         more = vars(self.failures.counters) if self.failures is not None else {}
-        return {**vars(self.counters), **more}
+        return {**vars(self.counters), **more, "arm_link": self._arm_link_stats().as_dict()}
 
     def counters_line(self) -> str:
         """One line of the counters."""
-        return "counters " + " ".join(f"{k}={v}" for k, v in self.all_counters().items())
+        flat = {k: v for k, v in self.all_counters().items() if k != "arm_link"}
+        return (
+            "counters "
+            + " ".join(f"{k}={v}" for k, v in flat.items())
+            + (" " + self._arm_link_stats().summary())
+        )
+
+    def _arm_link_stats(self):
+        """The joint_state stream's `bridge.zenoh_link.LinkStats` (zero before the link)."""
+        from bridge.zenoh_link import LinkStats
+
+        if self._link is not None:
+            return self._link.stats()
+        return self._arm_stats or LinkStats.empty()
 
     def _say(self, text: str) -> None:
         print(f"amsitl controller[{self.config.instance}]: {text}", file=self.log, flush=True)

@@ -561,6 +561,7 @@ class PlantNode:
         self._listener: socket.socket | None = None
         self._peer: _Peer | None = None
         self._link = None
+        self._arm_stats = None  # the link's counters once it is closed
         self._motors: np.ndarray | None = None
         self._armed = False
         self._tau = np.zeros(6)
@@ -595,9 +596,11 @@ class PlantNode:
         """Serve until the duration ends, a signal, or a strict timeout; the exit code."""
         if install_signals:
             self._install_signals()
-        from bridge.zenoh_link import ArmLink, Role
+        from bridge.zenoh_link import AnswerPolicy, ArmLink, Role
 
         cfg = self.config
+        # A torque answers the frame being answered (strict, arm in lockstep) or a recent one.
+        exact = cfg.lockstep.mode is Mode.STRICT and cfg.lockstep.require_torques
         try:
             try:
                 self._listener = socket.create_server((cfg.host, cfg.tcp_port), backlog=1)
@@ -605,6 +608,7 @@ class PlantNode:
                     instance=cfg.instance,
                     role=Role.PLANT,
                     listen=[cfg.zenoh_endpoint],
+                    answers=AnswerPolicy.EXACT if exact else AnswerPolicy.LATEST,
                     config_file=cfg.zenoh_config,
                     credentials_file=cfg.zenoh_credentials,
                 )
@@ -636,6 +640,7 @@ class PlantNode:
             self._listener = None
         if self._link is not None:
             self._link.close()
+            self._arm_stats = self._link.stats()  # the final figures outlive the link
             self._link = None
 
     # ------------------------------------------------------------- main loop
@@ -651,7 +656,10 @@ class PlantNode:
             and cfg.lockstep.require_torques
             and not self._link.wait_ready(cfg.ready_timeout_s)
         ):
-            self._say("warning: no arm torque subscriber yet; the first joint states may be lost")
+            self._say(
+                "warning: no controller answered the arm link's handshake yet; "
+                "the first joint states may be lost"
+            )
         self._wall0, self._cpu0 = time.monotonic(), time.process_time()
         self._next_health = self._wall0 + cfg.health_period_s
         duration_us = None if cfg.duration_s is None else round(cfg.duration_s * 1e6)
@@ -768,8 +776,8 @@ class PlantNode:
     def _send_frame(self) -> None:
         data, joint_state = self.frames.build(self.k)
         self._last_frame, self._last_joint_state = data, joint_state
+        self._link.send(joint_state)  # first: it opens the frame for the arm's answer
         self._write(data)
-        self._link.send(joint_state)
         self.lock.frame_sent(t_us=joint_state.t_us, wall_s=time.monotonic())
 
     # -------------------------------------------------------------------- I/O
@@ -817,6 +825,7 @@ class PlantNode:
         if self._last_frame:  # a reconnecting peer needs the frame it must answer
             self._write(self._last_frame)
             # ... and its joint state: the first was published before the peer subscribed
+            self._link.expect_peer()  # a new connection: the (new) controller echoes us again
             self._link.wait_ready(min(self.config.ready_timeout_s, 1.0))
             self._link.send(self._last_joint_state)
 
@@ -901,7 +910,7 @@ class PlantNode:
             f"timeouts={s.timeouts} stale_arm={self.watchdog.episodes} "
             f"rejected_actuators={self.input.counters.rejected_actuators} "
             f"failures={len(self.failures.active())} crashed={int(self.crash.crash is not None)} "
-            f"connections={self.connections}{junk}"
+            f"connections={self.connections}{junk} {self._arm_link_stats().summary()}"
         )
 
     def health_counters(self) -> dict:
@@ -931,9 +940,18 @@ class PlantNode:
             "connections": self.connections,
             "dropped_connections": self.dropped_connections,
             "stop_reason": self.stop_reason,
+            "arm_link": self._arm_link_stats().as_dict(),  # torque_cmd received, refused by reason
             # CPU time [s] of all threads (Zenoh's included) since frame 0, for the benchmark
             "cpu_loop_s": time.process_time() - self._cpu0 if math.isfinite(self._cpu0) else 0.0,
         }
+
+    def _arm_link_stats(self):
+        """The torque_cmd stream's `bridge.zenoh_link.LinkStats` (zero before the link)."""
+        from bridge.zenoh_link import LinkStats
+
+        if self._link is not None:
+            return self._link.stats()
+        return self._arm_stats or LinkStats.empty()
 
     def _health(self, *, final: bool = False) -> None:
         if not math.isfinite(self._wall0):

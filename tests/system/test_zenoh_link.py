@@ -152,6 +152,8 @@ def test_inbox_counts_each_reject_reason_and_delivers_nothing_wrong() -> None:
         "duplicate": 1,
         "out_of_order": 1,
         "not_put": 0,
+        **dict.fromkeys(("bad_field", "wrong_peer", "unidentified", "future", "late", "repeat"), 0),
+        **dict.fromkeys(("unknown_frame", "seq_jump"), 0),
     }
     assert [m.seq for m in inbox.drain()] == [5]
 
@@ -234,7 +236,7 @@ def test_bad_payloads_are_counted_and_not_delivered(links: tuple[ArmLink, ArmLin
     raw = [
         (good[:-3], PayloadReason.WRONG_SIZE),
         (b"\x00\x00" + good[2:], PayloadReason.BAD_MAGIC),
-        (good[:2] + b"\x02" + good[3:], PayloadReason.BAD_VERSION),
+        (good[:2] + b"\x03" + good[3:], PayloadReason.BAD_VERSION),
         (encode(TorqueCmd(seq=7, t_us=7000, tau_arm_nm=np.zeros(6))), PayloadReason.WRONG_KIND),
         (bytes(nan_q), PayloadReason.NON_FINITE),
     ]
@@ -286,6 +288,7 @@ def test_connecting_before_the_listener_exists_still_links(endpoint: str) -> Non
     try:
         plant = ArmLink.open(instance=INSTANCE, role=Role.PLANT, listen=[endpoint])
         assert controller.wait_ready(TIMEOUT_S) and plant.wait_ready(TIMEOUT_S)
+        plant.send(_js(0, t_us=5))  # the frame the command answers
         controller.send(TorqueCmd(seq=0, t_us=5, tau_arm_nm=Q_RAD))
         cmd = plant.recv(timeout_s=TIMEOUT_S)
         assert cmd is not None and cmd.t_us == 5

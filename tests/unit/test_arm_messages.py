@@ -89,7 +89,7 @@ def test_torque_cmd_bytes_match_a_hand_written_frame() -> None:
     # Given the frame a C client would write from the layout table
     msg = TorqueCmd(seq=0x01020304, t_us=0x1122334455667788, tau_arm_nm=[1.0, -2.0, 0, 0, 0, 0.5])
     expected = (
-        b"AM\x01\x02"  # magic, version 1, kind 2 = torque_cmd
+        b"AM\x02\x02"  # magic, version 2, kind 2 = torque_cmd
         + bytes.fromhex("04030201")  # seq, u32 little-endian
         + bytes.fromhex("8877665544332211")  # time_usec, u64 little-endian
         + bytes.fromhex("000000000000f03f")  # +1.0 (IEEE 754 0x3FF0000000000000)
@@ -106,7 +106,7 @@ def test_torque_cmd_bytes_match_a_hand_written_frame() -> None:
 
 def test_joint_state_header_and_field_offsets() -> None:
     b = _joint_state_bytes()
-    assert b[:4] == b"AM\x01\x01"  # kind 1 = joint_state
+    assert b[:4] == b"AM\x02\x01"  # version 2, kind 1 = joint_state
     assert struct.unpack_from("<IQ", b, 4) == (7, 1_000)
     np.testing.assert_array_equal(struct.unpack_from("<6d", b, 16), Q_RAD)
     np.testing.assert_array_equal(struct.unpack_from("<6d", b, 64), DQ_RAD_S)
@@ -211,8 +211,8 @@ def test_payload_error_is_a_value_error() -> None:
 # ----------------------------------------------------------------- decoding
 
 
-def _v2(payload: bytes) -> bytes:
-    return payload[:2] + b"\x02" + payload[3:] + bytes(8)  # a longer "version 2"
+def _v3(payload: bytes) -> bytes:
+    return payload[:2] + b"\x03" + payload[3:] + bytes(8)  # a longer "version 3"
 
 
 @pytest.mark.parametrize(
@@ -226,9 +226,10 @@ def _v2(payload: bytes) -> bytes:
         (b"MA" + _joint_state_bytes()[2:], PayloadReason.BAD_MAGIC),
         (b"\x00" * JOINT_STATE_SIZE, PayloadReason.BAD_MAGIC),
         (b"AM\x00" + _joint_state_bytes()[3:], PayloadReason.BAD_VERSION),
-        (_v2(_joint_state_bytes()), PayloadReason.BAD_VERSION),  # version checked before size
+        (_v3(_joint_state_bytes()), PayloadReason.BAD_VERSION),  # version checked before size
+        (b"AM\x01" + _joint_state_bytes()[3:], PayloadReason.BAD_VERSION),  # a version-1 peer
         (_torque_cmd_bytes(), PayloadReason.WRONG_KIND),
-        (b"AM\x01\x09" + _joint_state_bytes()[4:], PayloadReason.WRONG_KIND),
+        (b"AM\x02\x09" + _joint_state_bytes()[4:], PayloadReason.WRONG_KIND),
         (_with_float(_joint_state_bytes(), 0, math.nan), PayloadReason.NON_FINITE),
         (_with_float(_joint_state_bytes(), 5, math.inf), PayloadReason.NON_FINITE),
         (_with_float(_joint_state_bytes(), 6, -math.inf), PayloadReason.NON_FINITE),
@@ -272,7 +273,7 @@ def test_any_nan_bit_pattern_in_all_six_dq_means_not_provided() -> None:
 
 finite = st.floats(allow_nan=False, allow_infinity=False)
 header = st.sampled_from(
-    [b"AM\x01\x01", b"AM\x01\x02", b"AM\x01\x03", b"AM\x02\x01", b"XM\x01\x01"]
+    [b"AM\x02\x01", b"AM\x02\x02", b"AM\x02\x03", b"AM\x01\x01", b"XM\x02\x01"]
 )
 
 
