@@ -17,12 +17,16 @@ import numpy as np
 import pytest
 import zenoh
 
+from bridge.arm_gate import AnswerPolicy
 from bridge.arm_messages import (
+    Hello,
+    HelloRole,
     JointState,
     MessageKind,
     PayloadReason,
     TorqueCmd,
     encode,
+    encode_hello,
     joint_state_key,
     torque_cmd_key,
 )
@@ -317,3 +321,162 @@ def test_a_borrowed_session_stays_open(endpoint: str) -> None:
         assert not session.is_closed()
     finally:
         session.close()
+
+
+# ------------------------------------------------------------- the handshake
+
+
+def _hello_bytes(role: HelloRole, *, instance: int = INSTANCE, nonce: int = 99, echo: int = 0):
+    return encode_hello(Hello(role=role, instance=instance, nonce=nonce, echo=echo))
+
+
+def test_a_mere_subscriber_does_not_make_the_plant_ready(endpoint: str) -> None:
+    """Before version 2, wait_ready returned as soon as *any* session subscribed."""
+    plant = ArmLink.open(instance=INSTANCE, role=Role.PLANT, listen=[endpoint])
+    stray = controller = None
+    try:
+        # Given a stray session subscribed to both arm keys, and nothing else
+        stray = open_session(connect=[endpoint])
+        for key in (joint_state_key(INSTANCE), torque_cmd_key(INSTANCE)):
+            stray.declare_subscriber(key, lambda _sample: None)
+        assert _poll(lambda: plant.publisher.matched), "the stray never matched"
+        # Then the plant is not ready, however long it waits
+        assert not plant.wait_ready(0.3)
+        # When the controller joins, Then both ends identify each other
+        controller = ArmLink.open(instance=INSTANCE, role=Role.CONTROLLER, connect=[endpoint])
+        assert plant.wait_ready(TIMEOUT_S) and controller.wait_ready(TIMEOUT_S)
+        assert plant.stats().peers == 1 and controller.stats().peers == 1
+    finally:
+        for link in (controller, plant):
+            if link is not None:
+                link.close()
+        if stray is not None:
+            stray.close()
+
+
+def test_hellos_of_the_wrong_peer_or_a_replay_do_not_make_an_end_ready(endpoint: str) -> None:
+    plant = ArmLink.open(instance=INSTANCE, role=Role.PLANT, listen=[endpoint])
+    intruder = None
+    try:
+        intruder = open_session(connect=[endpoint])
+        pub = intruder.declare_publisher(torque_cmd_key(INSTANCE))
+        assert _poll(lambda: bool(pub.matching_status.matching))
+        nonce = plant._handshake.nonce
+        forged = [
+            _hello_bytes(HelloRole.PLANT, echo=nonce),  # the wrong role
+            _hello_bytes(HelloRole.CONTROLLER, instance=INSTANCE + 1, echo=nonce),  # instance
+            _hello_bytes(HelloRole.CONTROLLER, echo=nonce ^ 1),  # echoes another run's nonce
+            _hello_bytes(HelloRole.CONTROLLER)[:-1],  # malformed
+        ]
+        for payload in forged:
+            pub.put(payload)
+        assert _poll(lambda: plant.stats().rejected_total == 3)
+        assert not plant.wait_ready(0.2)
+        s = plant.stats().rejected
+        assert (s["wrong_peer"], s["wrong_size"], s["unidentified"]) == (2, 1, 0)
+        # Positive control: the same session, echoing the nonce, is taken for the controller
+        # (the nonce is in clear: without access control anyone who reads it can do this)
+        pub.put(_hello_bytes(HelloRole.CONTROLLER, echo=nonce))
+        assert plant.wait_ready(TIMEOUT_S)
+    finally:
+        if intruder is not None:
+            intruder.close()
+        plant.close()
+
+
+def test_data_before_the_handshake_is_refused_as_unidentified(endpoint: str) -> None:
+    plant = ArmLink.open(instance=INSTANCE, role=Role.PLANT, listen=[endpoint])
+    controller = ArmLink.open(instance=INSTANCE, role=Role.CONTROLLER, connect=[endpoint])
+    try:
+        assert _poll(lambda: controller.publisher.matched)
+        plant.subscriber.inbox.frame_sent(0)  # a frame is open: only identity is missing
+        controller.send(TorqueCmd(seq=0, t_us=0, tau_arm_nm=Q_RAD))
+        assert _poll(lambda: plant.stats().rejected["unidentified"] == 1)
+        assert plant.recv() is None
+    finally:
+        controller.close()
+        plant.close()
+
+
+def test_a_restarted_controller_is_identified_again_and_its_numbers_start_afresh(
+    endpoint: str,
+) -> None:
+    plant = ArmLink.open(instance=INSTANCE, role=Role.PLANT, listen=[endpoint])
+    try:
+        for run in range(2):
+            # Given a controller process that answers frames 0..4 with seq 100*run..
+            with ArmLink.open(
+                instance=INSTANCE, role=Role.CONTROLLER, connect=[endpoint]
+            ) as controller:
+                plant.expect_peer()  # what the plant does on a new TCP connection
+                assert controller.wait_ready(TIMEOUT_S) and plant.wait_ready(TIMEOUT_S)
+                for k in range(5):
+                    t_us = 5000 * (5 * run + k)
+                    plant.send(_js(5 * run + k, t_us=t_us))
+                    controller.send(TorqueCmd(seq=3 - 3 * run + k, t_us=t_us, tau_arm_nm=Q_RAD))
+                    cmd = plant.recv(TIMEOUT_S)
+                    assert cmd is not None and cmd.t_us == t_us
+        # Then the second one's lower numbers were a new stream, not out of order
+        s = plant.stats()
+        assert (s.peers, s.accepted, s.rejected_total, s.resyncs) == (2, 10, 0, 0)
+    finally:
+        plant.close()
+
+
+# ---------------------------------------------------- the plant's answer gate
+
+
+@pytest.mark.parametrize("policy", list(AnswerPolicy))
+def test_the_plant_takes_only_answers_to_frames_it_sent(
+    endpoint: str, policy: AnswerPolicy
+) -> None:
+    plant = ArmLink.open(instance=INSTANCE, role=Role.PLANT, listen=[endpoint], answers=policy)
+    controller = ArmLink.open(instance=INSTANCE, role=Role.CONTROLLER, connect=[endpoint])
+    try:
+        assert controller.wait_ready(TIMEOUT_S) and plant.wait_ready(TIMEOUT_S)
+        for k in range(3):
+            plant.send(_js(k, t_us=5000 * k))  # frames 0, 5 and 10 ms
+        seq = iter(range(100))
+        offers = [
+            (2**64 - 1, "future"),  # the stamp that used to win for the rest of the run
+            (15_000, "future"),  # the next frame, not sent yet
+            (10_000, None),  # the frame being answered
+            (10_000, "repeat"),  # ... answered twice
+            (5_000, "late"),  # an older frame
+        ]
+        for t_us, _ in offers:
+            controller.send(TorqueCmd(seq=next(seq), t_us=t_us, tau_arm_nm=Q_RAD))
+        assert _poll(lambda: plant.stats().rejected_total == 4)
+        assert [m.t_us for m in plant.subscriber.inbox.drain()] == [10_000]
+        s = plant.stats().rejected
+        assert (s["future"], s["repeat"], s["late"]) == (2, 1, 1)
+        # The refused ones took no sequence number: the next in order is accepted
+        plant.send(_js(3, t_us=15_000))
+        controller.send(TorqueCmd(seq=next(seq), t_us=15_000, tau_arm_nm=Q_RAD))
+        assert plant.recv(TIMEOUT_S).t_us == 15_000
+    finally:
+        controller.close()
+        plant.close()
+
+
+def test_a_sequence_jump_is_refused_and_takes_nothing_from_the_real_answer(
+    links: tuple[ArmLink, ArmLink],
+) -> None:
+    """Before: a jump was a gap, accepted, and the controller's next numbers looked old."""
+    plant, controller = links
+    plant.send(_js(0, t_us=0))
+    controller.send(TorqueCmd(seq=0, t_us=0, tau_arm_nm=Q_RAD))
+    assert plant.recv(TIMEOUT_S).seq == 0
+    plant.send(_js(1, t_us=5000))
+    # When a forger answers the open frame first, its number far ahead (any publisher on
+    # the key would do; the controller's own is used so that it is already matched)
+    controller.publisher.put_raw(
+        encode(TorqueCmd(seq=1 + 5000, t_us=5000, tau_arm_nm=np.full(6, 9.0)))
+    )
+    controller.send(TorqueCmd(seq=1, t_us=5000, tau_arm_nm=Q_RAD))
+    # Then the jump is refused and the real answer, in order, is the one applied
+    cmd = plant.recv(TIMEOUT_S)
+    assert cmd is not None and cmd.seq == 1
+    np.testing.assert_array_equal(cmd.tau_arm_nm, Q_RAD)
+    s = plant.stats()
+    assert s.rejected["seq_jump"] == 1 and s.rejected["out_of_order"] == 0 and s.lost == 0

@@ -11,20 +11,25 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from bridge.arm_messages import (
+    HELLO_SIZE,
     JOINT_STATE_SIZE,
     SEQ_MODULO,
     TORQUE_CMD_SIZE,
+    Hello,
+    HelloRole,
     JointState,
     PayloadError,
     PayloadReason,
     SequenceTracker,
     SeqVerdict,
     TorqueCmd,
+    decode_hello,
     decode_joint_state,
     decode_torque_cmd,
     encode,
     encode_joint_state,
     encode_torque_cmd,
+    is_hello,
     joint_state_key,
     next_seq,
     torque_cmd_key,
@@ -420,3 +425,80 @@ def test_tracker_reset_and_bad_input() -> None:
         t.classify(SEQ_MODULO)
     with pytest.raises(ValueError, match="resync_after"):
         SequenceTracker(resync_after=0)
+
+
+def test_tracker_refuses_a_jump_beyond_max_gap_without_moving_the_stream() -> None:
+    # Given a stream at 10 that tolerates gaps of up to 3 lost messages
+    t = SequenceTracker(max_gap=3, resync_after=3)
+    t.classify(10)
+    # Then 4 lost is a jump, refused, and the sender's next number is still in order
+    assert t.classify(15) is SeqVerdict.JUMP and not SeqVerdict.JUMP.accepted
+    assert t.classify(11) is SeqVerdict.IN_ORDER
+    assert t.classify(15) is SeqVerdict.GAP and t.lost == 3  # 3 lost: a gap
+    assert (t.jumps, t.last) == (1, 15)
+    # and a sender that really jumped is taken after resync_after refusals in a row
+    assert _classify_all(t, [1000, 1001, 1002, 1003]) == [SeqVerdict.JUMP] * 3 + [SeqVerdict.RESYNC]
+    with pytest.raises(ValueError, match="max_gap"):
+        SequenceTracker(max_gap=-1)
+
+
+def test_tracker_restart_forgets_the_sender_but_keeps_the_counters() -> None:
+    t = SequenceTracker()
+    _classify_all(t, [100, 101, 103])
+    t.restart()
+    assert t.classify(0) is SeqVerdict.FIRST
+    assert (t.accepted, t.lost, t.last) == (4, 1, 0)
+
+
+# -------------------------------------------------------------------- hello
+
+
+def test_hello_bytes_match_a_hand_written_frame() -> None:
+    msg = Hello(
+        role=HelloRole.CONTROLLER,
+        instance=0x0A0B0C0D,
+        nonce=0x1122334455667788,
+        echo=0x0102030405060708,
+        ready=True,
+    )
+    expected = (
+        b"AM\x02\x03"  # magic, version 2, kind 3 = hello
+        + b"\x02\x01"  # role 2 = controller, flags bit 0 = ready
+        + bytes(2)  # reserved
+        + bytes.fromhex("0d0c0b0a")  # instance, u32 little-endian
+        + bytes(4)  # reserved
+        + bytes.fromhex("8877665544332211")  # nonce, u64
+        + bytes.fromhex("0807060504030201")  # echo, u64
+    )
+    assert encode(msg) == expected and len(expected) == HELLO_SIZE == 32
+    assert decode_hello(expected) == msg
+    assert is_hello(expected) and not is_hello(_torque_cmd_bytes()) and not is_hello(b"AM\x02")
+
+
+@pytest.mark.parametrize(
+    ("mutate", "reason"),
+    [
+        (lambda b: b[:4] + b"\x00" + b[5:], PayloadReason.BAD_FIELD),  # role 0
+        (lambda b: b[:4] + b"\x03" + b[5:], PayloadReason.BAD_FIELD),  # role 3
+        (lambda b: b[:5] + b"\x02" + b[6:], PayloadReason.BAD_FIELD),  # unknown flag
+        (lambda b: b[:6] + b"\x01" + b[7:], PayloadReason.BAD_FIELD),  # reserved u16
+        (lambda b: b[:12] + b"\x01" + b[13:], PayloadReason.BAD_FIELD),  # reserved u32
+        (lambda b: b[:16] + bytes(8) + b[24:], PayloadReason.BAD_FIELD),  # nonce 0
+        (lambda b: b[:-1], PayloadReason.WRONG_SIZE),
+        (lambda b: b[:2] + b"\x01" + b[3:], PayloadReason.BAD_VERSION),
+    ],
+)
+def test_decode_hello_rejects(mutate, reason: PayloadReason) -> None:
+    good = encode(Hello(role=HelloRole.PLANT, instance=1, nonce=5))
+    with pytest.raises(PayloadError, match=reason.value) as exc:
+        decode_hello(mutate(good))
+    assert _reason(exc) is reason
+
+
+def test_hello_fields_are_checked_at_construction() -> None:
+    with pytest.raises(PayloadError, match="out_of_range"):
+        Hello(role=HelloRole.PLANT, instance=2**32, nonce=1)
+    with pytest.raises(PayloadError, match="out_of_range"):
+        Hello(role=HelloRole.PLANT, instance=0, nonce=2**64)
+    with pytest.raises(PayloadError, match="bad_field"):
+        Hello(role=HelloRole.PLANT, instance=0, nonce=0)
