@@ -14,11 +14,17 @@ Two topologies:
   control by certificate common name. The router runs in this process as a
   Zenoh session in router mode, standing in for zenohd with the same file.
 
-An intruder's message carries a marker frame time. "Nothing arrives" is
-asserted as: a legitimate message sent *after* the intruder's has arrived,
-then a further :data:`WINDOW_S` passed, and no marker is in the tap. The
-positive control runs the same intruder against the same file with
-``access_control/enabled`` false and requires its marker within the window.
+The intruder forges what would move the arm: a torque_cmd answering the
+frame the plant has open, with the next sequence number, every torque at the
+marker :data:`FORGED_TAU_NM` (the plant's answer gate refuses anything less
+plausible even without access control, `tests.system.test_zenoh_link`); a
+forged joint_state carries a marker frame time. "Nothing arrives" is asserted
+as: the legitimate answer to that frame, sent *after* the forgery, was the one
+the plant applied, a later exchange arrived, a further :data:`WINDOW_S`
+passed, and no marker is in the taps. The positive control runs the same
+intruder against the same file with ``access_control/enabled`` false: its
+torque arrives within the window, the plant applies it, and the controller's
+real answer is then refused as a repeat.
 """
 
 from __future__ import annotations
@@ -65,8 +71,10 @@ TIMEOUT_S = 5.0
 #: Extra wait after a later legitimate message arrived; the positive controls
 #: show an allowed intruder's message arrives well within it.
 WINDOW_S = 0.3
-INTRUDER_T_US = 777_000_000  # marker frame time of every forged message
-CONTROL_T_US = 1_000_000  # frame time of the legitimate message sent after it
+INTRUDER_T_US = 777_000_000  # marker frame time of a forged joint_state
+FORGED_TAU_NM = 9.0  # marker torque [N m] of every joint of a forged torque_cmd
+OPEN_T_US = 500_000  # the frame the plant has open when the intruder strikes
+CONTROL_T_US = 1_000_000  # frame time of the legitimate exchange after it
 Q_RAD = np.linspace(-0.5, 0.5, 6)
 
 pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="needs the openssl CLI")
@@ -105,13 +113,19 @@ def foreign(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return d
 
 
+def _is_forged(msg: JointState | TorqueCmd) -> bool:
+    if isinstance(msg, TorqueCmd):
+        return bool(np.all(msg.tau_arm_nm == FORGED_TAU_NM))
+    return msg.t_us == INTRUDER_T_US
+
+
 class Tap:
-    """Frame times of every arm message one session receives on one key."""
+    """Every arm message one session receives on one key (hellos and garbage skipped)."""
 
     def __init__(self, session: zenoh.Session, key: str, kind: MessageKind) -> None:
         self._decode = DECODERS[kind]
         self._lock = threading.Lock()
-        self._t_us: list[int] = []
+        self._msgs: list[JointState | TorqueCmd] = []
         self._sub = session.declare_subscriber(key, self._on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
@@ -120,16 +134,21 @@ class Tap:
         except PayloadError:
             return
         with self._lock:
-            self._t_us.append(msg.t_us)
+            self._msgs.append(msg)
 
     def seen(self, t_us: int) -> bool:
-        """True once a message of frame time ``t_us`` arrived."""
+        """True once a legitimate message of frame time ``t_us`` arrived."""
         with self._lock:
-            return t_us in self._t_us
+            return any(m.t_us == t_us and not _is_forged(m) for m in self._msgs)
+
+    def forged_seen(self) -> bool:
+        """True once a forged message (a marker) arrived."""
+        with self._lock:
+            return any(_is_forged(m) for m in self._msgs)
 
 
 def _torque(t_us: int, seq: int = 0) -> TorqueCmd:
-    return TorqueCmd(seq=seq, t_us=t_us, tau_arm_nm=np.full(6, 9.0))
+    return TorqueCmd(seq=seq, t_us=t_us, tau_arm_nm=-Q_RAD)
 
 
 def _joints(t_us: int, seq: int = 0) -> JointState:
@@ -146,11 +165,14 @@ def _forge(session: zenoh.Session, *, torque: bool, joints: bool) -> list[zenoh.
     return pubs
 
 
-def _put_forged(pubs: list[zenoh.Publisher]) -> None:
+def _put_forged(pubs: list[zenoh.Publisher], *, open_t_us: int, tau_seq: int) -> None:
+    """Each publisher's forgery: the answer to the open frame, or a marked joint state."""
     for pub in pubs:
-        is_torque = str(pub.key_expr).endswith("torque_cmd")
-        msg = _torque(INTRUDER_T_US, seq=500) if is_torque else _joints(INTRUDER_T_US, seq=500)
-        pub.put(encode(msg))
+        if str(pub.key_expr).endswith("torque_cmd"):
+            forged = TorqueCmd(seq=tau_seq, t_us=open_t_us, tau_arm_nm=np.full(6, FORGED_TAU_NM))
+            pub.put(encode(forged))
+        else:
+            pub.put(encode(_joints(INTRUDER_T_US, seq=500)))
 
 
 def _matched(pub: zenoh.Publisher) -> bool:
@@ -165,13 +187,35 @@ class Arm:
     controller: ArmLink
     plant_tap: Tap  # torque_cmd as the plant receives it
     controller_tap: Tap  # joint_state as the controller receives it
+    js_seq: int = 0  # the next sequence number of each stream
+    tau_seq: int = 0
+
+    def open_frame(self, t_us: int) -> None:
+        """The plant sends frame ``t_us``; it must reach the controller."""
+        self.plant.send(_joints(t_us, seq=self.js_seq))
+        self.js_seq += 1
+        assert _poll(lambda: self.controller_tap.seen(t_us)), "joint_state missed the controller"
+
+    def answer(self, t_us: int) -> None:
+        """The controller answers frame ``t_us``; it must reach the plant."""
+        self.controller.send(_torque(t_us, seq=self.tau_seq))
+        self.tau_seq += 1
+        assert _poll(lambda: self.plant_tap.seen(t_us)), "torque_cmd did not reach the plant"
 
     def exchange(self, t_us: int) -> None:
-        """One torque_cmd and one joint_state of frame ``t_us``; both must arrive."""
-        self.controller.send(_torque(t_us, seq=t_us // 1000))
-        self.plant.send(_joints(t_us, seq=t_us // 1000))
-        assert _poll(lambda: self.plant_tap.seen(t_us)), "torque_cmd did not reach the plant"
-        assert _poll(lambda: self.controller_tap.seen(t_us)), "joint_state missed the controller"
+        """Frame ``t_us`` and its answer, which the plant must take (the inbox's latest)."""
+        self.open_frame(t_us)
+        self.answer(t_us)
+        assert _poll(lambda: self.applied().t_us == t_us), "the plant refused the answer"
+
+    def applied(self) -> TorqueCmd:
+        """The last torque_cmd the plant took (a dummy before the first)."""
+        return self.plant.latest() or _torque(-1)
+
+    def forge(self, pubs: list[zenoh.Publisher]) -> None:
+        """Open frame OPEN_T_US, then the intruder's forgeries against it."""
+        self.open_frame(OPEN_T_US)
+        _put_forged(pubs, open_t_us=OPEN_T_US, tau_seq=self.tau_seq)
 
 
 def _arm(stack: ExitStack, *, plant: dict, controller: dict) -> Arm:
@@ -195,11 +239,24 @@ def _session(stack: ExitStack, **kwargs: object) -> zenoh.Session:
 
 
 def _assert_nothing_forged_arrives(arm: Arm) -> None:
-    """Send a legitimate frame after the forgery, see it, wait the window: no marker."""
+    """The real answer to the open frame is the one applied; a later exchange; no marker."""
+    arm.answer(OPEN_T_US)
+    assert _poll(lambda: arm.applied().t_us == OPEN_T_US), "the real answer was refused"
+    np.testing.assert_array_equal(arm.applied().tau_arm_nm, -Q_RAD)
     arm.exchange(CONTROL_T_US)
     time.sleep(WINDOW_S)
-    assert not arm.plant_tap.seen(INTRUDER_T_US), "a forged torque_cmd reached the plant"
-    assert not arm.controller_tap.seen(INTRUDER_T_US), "a forged joint_state reached the controller"
+    assert not arm.plant_tap.forged_seen(), "a forged torque_cmd reached the plant"
+    assert not arm.controller_tap.forged_seen(), "a forged joint_state reached the controller"
+    assert arm.plant.stats().rejected_total == 0  # nothing to refuse: nothing came in
+
+
+def _assert_the_forgery_moves_the_arm(arm: Arm) -> None:
+    """Positive control: the forged torque arrives, is applied, the real one is refused."""
+    assert _poll(lambda: arm.plant_tap.forged_seen(), WINDOW_S)
+    assert _poll(lambda: arm.applied().t_us == OPEN_T_US, WINDOW_S)
+    np.testing.assert_array_equal(arm.applied().tau_arm_nm, np.full(6, FORGED_TAU_NM))
+    arm.controller.send(_torque(OPEN_T_US, seq=arm.tau_seq))
+    assert _poll(lambda: arm.plant.stats().rejected["repeat"] == 1), "first answer wins"
 
 
 # --------------------------------------------------------------- config files
@@ -306,6 +363,7 @@ def test_with_the_shipped_acl_torque_cmd_and_joint_state_flow(zdir: Path, endpoi
         arm.exchange(6_000)
         assert arm.plant.recv(TIMEOUT_S).t_us == 5_000  # through the real inbox too
         assert arm.controller.recv(TIMEOUT_S).t_us == 5_000
+        assert arm.plant.stats().peers == 1 and arm.controller.stats().peers == 1
 
 
 @pytest.mark.parametrize("acl", [True, False], ids=["acl", "positive-control-no-acl"])
@@ -327,7 +385,7 @@ def test_an_observer_cannot_publish_to_the_plant(zdir: Path, endpoint: str, acl:
         pubs = _forge(intruder, torque=True, joints=True)
         assert _poll(lambda: _matched(pubs[0])), "the observer never saw the plant's subscriber"
         t0 = time.monotonic()
-        _put_forged(pubs)
+        arm.forge(pubs)
         if acl:
             _assert_nothing_forged_arrives(arm)
 
@@ -340,10 +398,9 @@ def test_an_observer_cannot_publish_to_the_plant(zdir: Path, endpoint: str, acl:
             assert _poll(resent_and_seen), "the observer role may read joint_state"
             assert arm.plant.latest().t_us == CONTROL_T_US  # the inbox never saw the forgery
         else:
-            assert _poll(lambda: arm.plant_tap.seen(INTRUDER_T_US), WINDOW_S)
+            # ...the plant applies it: this is what the ACL prevents
+            _assert_the_forgery_moves_the_arm(arm)
             print(f"\nforged torque_cmd without ACL: {1e3 * (time.monotonic() - t0):.1f} ms")
-            # ...and the plant's own inbox accepts it: this is what the ACL prevents
-            assert _poll(lambda: arm.plant.latest().t_us == INTRUDER_T_US, WINDOW_S)
 
 
 @pytest.mark.parametrize(
@@ -363,7 +420,7 @@ def test_a_session_without_valid_credentials_is_refused(
         intruder = _session(stack, connect=[endpoint], credentials_file=cred_file)
         pubs = _forge(intruder, torque=True, joints=True)
         assert not wait_for_peers(intruder, timeout_s=WINDOW_S), "the plant let it in"
-        _put_forged(pubs)
+        arm.forge(pubs)
         _assert_nothing_forged_arrives(arm)
         assert arm.plant.session.info.peers_zid() == [arm.controller.session.info.zid()]
 
@@ -389,8 +446,8 @@ def test_positive_control_without_auth_the_same_anonymous_session_gets_in(
         pubs = _forge(intruder, torque=True, joints=False)
         assert wait_for_peers(intruder, timeout_s=TIMEOUT_S)
         assert _poll(lambda: _matched(pubs[0]))
-        _put_forged(pubs)
-        assert _poll(lambda: tap.seen(INTRUDER_T_US), WINDOW_S)
+        _put_forged(pubs, open_t_us=OPEN_T_US, tau_seq=0)
+        assert _poll(tap.forged_seen, WINDOW_S)
 
 
 # --------------------------------------------------- TLS router, mTLS + ACL
@@ -454,13 +511,13 @@ def test_through_the_tls_router_only_each_role_publishes_its_key(
         ]
         assert _poll(lambda: all(_matched(pub) for pub in pubs))
         t0 = time.monotonic()
-        _put_forged(pubs)
+        arm.forge(pubs)
         if acl:
             _assert_nothing_forged_arrives(arm)
             assert _poll(lambda: all(tap.seen(CONTROL_T_US) for tap in seen_by_observer))
         else:
-            assert _poll(lambda: arm.plant_tap.seen(INTRUDER_T_US), WINDOW_S)
-            assert _poll(lambda: arm.controller_tap.seen(INTRUDER_T_US), WINDOW_S)
+            assert _poll(arm.controller_tap.forged_seen, WINDOW_S)
+            _assert_the_forgery_moves_the_arm(arm)  # the first of the two forgeries wins
             print(f"\nforged messages without ACL: {1e3 * (time.monotonic() - t0):.1f} ms")
 
 
@@ -509,27 +566,28 @@ def test_the_tls_router_refuses_a_client_outside_its_ca(
 
 
 class Pinger:
-    """Round trips torque_cmd -> joint_state over one arm; the plant echoes on a thread.
+    """Round trips joint_state -> torque_cmd over one arm; the controller answers on a thread.
 
-    Sequence numbers and frame times carry on from call to call, so the
-    inboxes accept every message however many batches are measured.
+    As in a run: the plant sends a frame, the controller answers it. Sequence
+    numbers and frame times carry on from the arm's exchanges and from call to
+    call, so the inboxes and the plant's answer gate take every message.
     """
 
     def __init__(self, arm: Arm) -> None:
         self.arm = arm
-        self._seq, self._t_us = 10_000, 10_000_000  # past the frames exchanged before
+        self._seq, self._t_us = arm.js_seq, 10_000_000  # past the frames exchanged before
         arm.plant.subscriber.inbox.drain()
         arm.controller.subscriber.inbox.drain()
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._echo, daemon=True)
+        self._thread = threading.Thread(target=self._answer, args=(arm.tau_seq,), daemon=True)
         self._thread.start()
 
-    def _echo(self) -> None:
-        seq = 10_000
+    def _answer(self, seq: int) -> None:
+        tau = np.zeros(6)
         while not self._stop.is_set():
-            cmd = self.arm.plant.recv(timeout_s=0.05)
-            if cmd is not None:
-                self.arm.plant.send(JointState(seq=seq, t_us=cmd.t_us, q_rad=Q_RAD))
+            js = self.arm.controller.recv(timeout_s=0.05)
+            if js is not None:
+                self.arm.controller.send(TorqueCmd(seq=seq, t_us=js.t_us, tau_arm_nm=tau))
                 seq = next_seq(seq)
 
     def rtt_us(self, exchanges: int) -> np.ndarray:
@@ -538,12 +596,10 @@ class Pinger:
         for k in range(exchanges):
             self._t_us += 1000
             t0 = time.perf_counter_ns()
-            self.arm.controller.send(
-                TorqueCmd(seq=self._seq, t_us=self._t_us, tau_arm_nm=np.zeros(6))
-            )
+            self.arm.plant.send(JointState(seq=self._seq, t_us=self._t_us, q_rad=Q_RAD))
             self._seq = next_seq(self._seq)
-            while (reply := self.arm.controller.recv(timeout_s=1.0)) is not None:
-                if reply.t_us == self._t_us:  # skip a late answer to an earlier frame
+            while (reply := self.arm.plant.recv(timeout_s=1.0)) is not None:
+                if reply.t_us == self._t_us:  # the gate lets no other frame's answer in
                     break
             if reply is not None:
                 out[k] = (time.perf_counter_ns() - t0) * 1e-3
@@ -603,7 +659,7 @@ def test_round_trip_cost_of_authentication_acl_and_tls(zdir: Path) -> None:
             for name, pinger in pingers.items():
                 rtt[name][r] = pinger.rtt_us(batch)
     base = np.median(rtt["peer tcp"], axis=1)
-    print("\ntorque_cmd -> joint_state round trip over loopback, one process [us]")
+    print("\njoint_state -> torque_cmd round trip over loopback, one process [us]")
     for name, values in rtt.items():
         assert np.all(np.isfinite(values)), f"{name}: {np.isnan(values).sum()} exchanges lost"
         diff = np.median(np.median(values, axis=1) - base)
