@@ -26,7 +26,10 @@ import pytest
 import zenoh
 
 from bridge.arm_messages import TorqueCmd, encode, joint_state_key, torque_cmd_key
-from bridge.zenoh_link import default_endpoint, open_session
+from bridge.zenoh_link import REJECT_REASONS, default_endpoint, open_session
+from controller.model import RobotModel
+from deploy.sitl import merge_records
+from plant.description import RobotDescription
 from tests.system import test_plant_node as base
 from tests.system.test_plant_node import REPO, FakeAutopilot, _free_instance
 
@@ -142,14 +145,18 @@ def _wait_listening(port: int, timeout_s: float = 20.0) -> None:
             time.sleep(0.002)
 
 
-def test_a_stray_subscriber_joining_first_does_not_make_the_run_fail_at_t0() -> None:
+def test_a_stray_subscriber_joining_first_does_not_make_the_run_fail_at_t0(
+    tmp_path: Path,
+) -> None:
     """Before the fix: the plant took the stray's subscription for the controller's.
 
     The controller starts first (its Zenoh connect retries in the background on
     Zenoh's own schedule); the stray connects the moment the plant listens, so
     it is the first subscriber the plant sees. The plant published frame 0's
     joint state to it alone, the controller waited for it in vain and the
-    plant's strict lockstep timed out at t = 0 (exit 3).
+    plant's strict lockstep timed out at t = 0 (exit 3), in 2 of 3 runs on
+    this machine (a race; `test_zenoh_link` pins the cause deterministically).
+    The records' counters are merged as ``amsitl sitl`` merges them.
     """
     n = _free_instance()
     py, cwd = sys.executable, REPO
@@ -159,13 +166,13 @@ def test_a_stray_subscriber_joining_first_does_not_make_the_run_fail_at_t0() -> 
     try:
         ctrl = subprocess.Popen(
             [py, "-m", "deploy.cli", "controller", *common, "--autostart", "--no-vehicle",
-             "--connect-timeout", "30"],
+             "--connect-timeout", "30", "--log", str(tmp_path / "controller.npz")],
             cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
         )  # fmt: skip
         procs.append(ctrl)
         time.sleep(3.0)  # the controller's Zenoh session is open and retrying
         plant = subprocess.Popen(
-            [py, "-m", "deploy.cli", "plant", *common],
+            [py, "-m", "deploy.cli", "plant", *common, "--record", str(tmp_path / "plant.npz")],
             cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
         )  # fmt: skip
         procs.append(plant)
@@ -179,6 +186,14 @@ def test_a_stray_subscriber_joining_first_does_not_make_the_run_fail_at_t0() -> 
         assert (plant_code, ctrl_code) == (0, 0), plant_err + ctrl_err
         assert "missing_joint_state=0" in ctrl_err
         assert "frames=101" in plant_err.splitlines()[-1]
+        # and results.json's health has both ends' link counters, every reason, none refused
+        _, health = merge_records(
+            tmp_path / "plant.npz", tmp_path / "controller.npz", RobotModel(RobotDescription.load())
+        )
+        for end, taken in (("plant", 100), ("controller", 101)):  # 101 frames, 100 answered
+            link = health[end]["arm_link"]
+            assert set(link["rejected"]) == set(REJECT_REASONS), end
+            assert (link["peers"], link["rejected_total"], link["accepted"]) == (1, 0, taken), end
     finally:
         for p in procs:
             if p.poll() is None:

@@ -9,9 +9,12 @@ from __future__ import annotations
 
 import json
 import struct
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -480,3 +483,17 @@ def test_a_sequence_jump_is_refused_and_takes_nothing_from_the_real_answer(
     np.testing.assert_array_equal(cmd.tau_arm_nm, Q_RAD)
     s = plant.stats()
     assert s.rejected["seq_jump"] == 1 and s.rejected["out_of_order"] == 0 and s.lost == 0
+
+
+def test_the_round_trip_benchmark_command_runs() -> None:
+    # The README's `python -m deploy.bench_zenoh`, shortened: two processes, handshake first
+    out = subprocess.run(
+        [sys.executable, "-m", "deploy.bench_zenoh", "--exchanges", "30", "--warmup", "5"],
+        cwd=Path(__file__).resolve().parents[2],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert out.returncode == 0, out.stderr
+    assert "joint_state -> torque_cmd round trip" in out.stdout
+    assert "exchanges 30 (after 5 warm-up), lost 0" in out.stdout
