@@ -2,8 +2,8 @@
 
 A ``torque_cmd`` says which joint_state frame it answers (``time_usec``). The
 plant applies it only if that is a frame it has sent, and one still waiting
-for an answer; everything else is refused by reason (ARCHITECTURE.md,
-"Arm messages"). Without this, one command stamped 2^64 - 1 "answered" every
+for an answer; everything else is refused by reason (README, "Arm messages
+over Zenoh"). Without this, one command stamped 2^64 - 1 "answered" every
 later frame: the watchdog saw a fresh command forever and the lockstep stopped
 waiting for the arm.
 
