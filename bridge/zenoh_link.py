@@ -226,6 +226,7 @@ class ArmLink:
         self._owns_session = owns_session
         self._handshake = Handshake(_HELLO_ROLE[self.role], instance=instance, nonce=nonce)
         self._hs_cond = threading.Condition()
+        self._closed = False
         self.publisher: ArmPublisher | None = None
         if self.role is Role.PLANT:
             tx_key, rx_key, rx_kind = (
@@ -243,14 +244,14 @@ class ArmLink:
             )
             self._tx_type = TorqueCmd
             gate = None
-        inbox = MessageInbox(rx_kind, capacity=capacity, gate=gate, require_peer=True)
-        self.subscriber = ArmSubscriber(session, rx_key, inbox=inbox, on_hello=self._on_hello)
+        # Set before the subscriber exists: its callback may run before the constructor returns.
+        self._inbox = MessageInbox(rx_kind, capacity=capacity, gate=gate, require_peer=True)
+        self.subscriber = ArmSubscriber(session, rx_key, inbox=self._inbox, on_hello=self._on_hello)
         try:
             self.publisher = ArmPublisher(session, tx_key)
         except BaseException:
             self.subscriber.close()
             raise
-        self._closed = False
 
     @classmethod
     def open(
@@ -298,15 +299,15 @@ class ArmLink:
         try:
             msg = decode_hello(payload)
         except PayloadError as exc:
-            self.subscriber.inbox.reject(exc.reason.value)
+            self._inbox.reject(exc.reason.value)
             return
         with self._hs_cond:
             outcome = self._handshake.on_hello(msg)
             if not outcome.accepted:
-                self.subscriber.inbox.reject("wrong_peer")
+                self._inbox.reject("wrong_peer")
                 return
             if outcome.identified:
-                self.subscriber.inbox.peer_identified()
+                self._inbox.peer_identified()
             reply = encode_hello(self._handshake.hello()) if outcome.reply else None
             self._hs_cond.notify_all()
         if reply is not None:
@@ -366,20 +367,20 @@ class ArmLink:
             raise TypeError(
                 f"the {self.role} sends {self._tx_type.__name__}, not {type(msg).__name__}"
             )
-        self.subscriber.inbox.frame_sent(msg.t_us)
+        self._inbox.frame_sent(msg.t_us)
         self.publisher.put(msg)
 
     def recv(self, timeout_s: float = 0.0) -> ArmMessage | None:
         """The oldest received message, waiting up to ``timeout_s`` [s]; None on timeout."""
-        return self.subscriber.inbox.get(timeout_s)
+        return self._inbox.get(timeout_s)
 
     def latest(self) -> ArmMessage | None:
         """The newest received message (see :meth:`MessageInbox.latest`)."""
-        return self.subscriber.inbox.latest()
+        return self._inbox.latest()
 
     def stats(self) -> LinkStats:
         """Counters of the receiving stream (readable after :meth:`close` too)."""
-        return self.subscriber.inbox.stats()
+        return self._inbox.stats()
 
     def close(self) -> None:
         """Undeclare subscriber then publisher, then close the session if owned (idempotent)."""
