@@ -13,7 +13,8 @@ Frame k (simulated time t_k = k * frame period, time_usec = t_k in us):
    `plant.physics.PoseFeedNoise` per frame from frame 0, the in-process run's
    draws; velocities NaN = not measured), HIL_GPS every 100 ms and HEARTBEAT
    every 1 s of simulated time; the joint state (noisy q of the same draw)
-   goes out on Zenoh. HIL_SENSOR goes first in every mode (PX4 stamps
+   goes out on Zenoh, before the MAVLink frame: it opens the frame for the
+   arm's answer (`bridge.arm_gate`). HIL_SENSOR goes first in every mode (PX4 stamps
    ODOMETRY with the clock HIL_SENSOR advances). Sending the pose first in
    strict mode, to let our controller start while the rest is encoded, was
    measured and gained nothing on a loaded 2-core machine;
@@ -157,8 +158,8 @@ class PlantNodeConfig:
     stale_action : hold or limp.
     hold_bandwidth_rad_s : bandwidth of the hold failsafe.
     connect_timeout_s : wall time to wait for the first autopilot; None = forever.
-    ready_timeout_s : strict mode: wall time to wait for the controller's Zenoh
-        subscription before frame 0 (a joint state put before it is lost).
+    ready_timeout_s : strict mode: wall time to wait for the controller to answer the
+        arm link's handshake before frame 0 (a joint state put before it is lost).
     health_period_s : wall time between health lines.
     record_path : write the truth of every simulated frame and the health
         counters to this ``.npz`` every second and at exit (`TruthRecord`); None = no record.
