@@ -190,10 +190,12 @@ def test_a_stray_subscriber_joining_first_does_not_make_the_run_fail_at_t0(
         _, health = merge_records(
             tmp_path / "plant.npz", tmp_path / "controller.npz", RobotModel(RobotDescription.load())
         )
-        for end, taken in (("plant", 100), ("controller", 101)):  # 101 frames, 100 answered
+        # (101 frames, 100 answered; the last one's joint state may come after the end)
+        for end, taken in (("plant", {100}), ("controller", {100, 101})):
             link = health[end]["arm_link"]
             assert set(link["rejected"]) == set(REJECT_REASONS), end
-            assert (link["peers"], link["rejected_total"], link["accepted"]) == (1, 0, taken), end
+            assert (link["peers"], link["rejected_total"]) == (1, 0), end
+            assert link["accepted"] in taken, end
     finally:
         for p in procs:
             if p.poll() is None:

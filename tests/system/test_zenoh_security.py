@@ -250,13 +250,18 @@ def _assert_nothing_forged_arrives(arm: Arm) -> None:
     assert arm.plant.stats().rejected_total == 0  # nothing to refuse: nothing came in
 
 
-def _assert_the_forgery_moves_the_arm(arm: Arm) -> None:
-    """Positive control: the forged torque arrives, is applied, the real one is refused."""
+def _assert_the_forgery_moves_the_arm(arm: Arm, *, forgeries: int = 1) -> None:
+    """Positive control: a forged torque arrives, is applied, the real one is refused.
+
+    The first of ``forgeries`` forged answers to the open frame wins; the
+    others and the controller's real answer are refused as repeats.
+    """
     assert _poll(lambda: arm.plant_tap.forged_seen(), WINDOW_S)
     assert _poll(lambda: arm.applied().t_us == OPEN_T_US, WINDOW_S)
     np.testing.assert_array_equal(arm.applied().tau_arm_nm, np.full(6, FORGED_TAU_NM))
     arm.controller.send(_torque(OPEN_T_US, seq=arm.tau_seq))
-    assert _poll(lambda: arm.plant.stats().rejected["repeat"] == 1), "first answer wins"
+    assert _poll(lambda: arm.plant.stats().rejected["repeat"] == forgeries), "first one wins"
+    np.testing.assert_array_equal(arm.applied().tau_arm_nm, np.full(6, FORGED_TAU_NM))
 
 
 # --------------------------------------------------------------- config files
@@ -517,7 +522,7 @@ def test_through_the_tls_router_only_each_role_publishes_its_key(
             assert _poll(lambda: all(tap.seen(CONTROL_T_US) for tap in seen_by_observer))
         else:
             assert _poll(arm.controller_tap.forged_seen, WINDOW_S)
-            _assert_the_forgery_moves_the_arm(arm)  # the first of the two forgeries wins
+            _assert_the_forgery_moves_the_arm(arm, forgeries=2)  # rogue plant's, observer's
             print(f"\nforged messages without ACL: {1e3 * (time.monotonic() - t0):.1f} ms")
 
 
