@@ -404,3 +404,8 @@ class ArmLink:
         tb: TracebackType | None,
     ) -> None:
         self.close()
+
+
+def link_stats(link: ArmLink | None) -> LinkStats:
+    """``link``'s counters (it may be closed), all zero when there is no link yet."""
+    return LinkStats.empty() if link is None else link.stats()

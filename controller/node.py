@@ -405,7 +405,7 @@ class ControllerNode:
         self._stop = False
         self._sock: socket.socket | None = None
         self._link = None
-        self._arm_stats = None  # the link's counters once it is closed
+        self._closed_link = None  # the link once closed: its final counters
         self._decoder = HilDecoder()
         self._encoder = HilEncoder(component_id=AUTOPILOT_COMPONENT_ID)
         self._pending: dict[int, JointState] = {}
@@ -537,7 +537,7 @@ class ControllerNode:
             self._sock = None
         if self._link is not None:
             self._link.close()
-            self._arm_stats = self._link.stats()  # the final figures outlive the link
+            self._closed_link = self._link
             self._link = None
         if self.vehicle is not None:
             if self._done and self.plan.mission is not None:
@@ -976,12 +976,10 @@ class ControllerNode:
         )
 
     def _arm_link_stats(self):
-        """The joint_state stream's `bridge.zenoh_link.LinkStats` (zero before the link)."""
-        from bridge.zenoh_link import LinkStats
+        """The joint_state stream's `bridge.zenoh_link.LinkStats`, closed or not."""
+        from bridge.zenoh_link import link_stats
 
-        if self._link is not None:
-            return self._link.stats()
-        return self._arm_stats or LinkStats.empty()
+        return link_stats(self._link or self._closed_link)
 
     def _say(self, text: str) -> None:
         print(f"amsitl controller[{self.config.instance}]: {text}", file=self.log, flush=True)

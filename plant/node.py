@@ -562,7 +562,7 @@ class PlantNode:
         self._listener: socket.socket | None = None
         self._peer: _Peer | None = None
         self._link = None
-        self._arm_stats = None  # the link's counters once it is closed
+        self._closed_link = None  # the link once closed: its final counters
         self._motors: np.ndarray | None = None
         self._armed = False
         self._tau = np.zeros(6)
@@ -641,7 +641,7 @@ class PlantNode:
             self._listener = None
         if self._link is not None:
             self._link.close()
-            self._arm_stats = self._link.stats()  # the final figures outlive the link
+            self._closed_link = self._link
             self._link = None
 
     # ------------------------------------------------------------- main loop
@@ -947,12 +947,10 @@ class PlantNode:
         }
 
     def _arm_link_stats(self):
-        """The torque_cmd stream's `bridge.zenoh_link.LinkStats` (zero before the link)."""
-        from bridge.zenoh_link import LinkStats
+        """The torque_cmd stream's `bridge.zenoh_link.LinkStats`, closed or not."""
+        from bridge.zenoh_link import link_stats
 
-        if self._link is not None:
-            return self._link.stats()
-        return self._arm_stats or LinkStats.empty()
+        return link_stats(self._link or self._closed_link)
 
     def _health(self, *, final: bool = False) -> None:
         if not math.isfinite(self._wall0):
