@@ -128,7 +128,7 @@ def test_strict_arm_lockstep_still_waits_for_the_arm_after_a_forged_stamp(
     err = plant.stderr()
     assert f"strict lockstep timeout: frame t={(T_TORQUES_END_US + FRAME_US) * 1e-6:.3f} s" in err
     assert "missing torques" in err
-    assert "future=1" in err  # the health line names the reason
+    assert "arm_future=1" in err  # the health line names the reason
 
 
 # -------------------------------------------------------- a stray peer joins first
