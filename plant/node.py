@@ -13,7 +13,8 @@ Frame k (simulated time t_k = k * frame period, time_usec = t_k in us):
    `plant.physics.PoseFeedNoise` per frame from frame 0, the in-process run's
    draws; velocities NaN = not measured), HIL_GPS every 100 ms and HEARTBEAT
    every 1 s of simulated time; the joint state (noisy q of the same draw)
-   goes out on Zenoh. HIL_SENSOR goes first in every mode (PX4 stamps
+   goes out on Zenoh, before the MAVLink frame: it opens the frame for the
+   arm's answer (`bridge.arm_gate`). HIL_SENSOR goes first in every mode (PX4 stamps
    ODOMETRY with the clock HIL_SENSOR advances). Sending the pose first in
    strict mode, to let our controller start while the rest is encoded, was
    measured and gained nothing on a loaded 2-core machine;
@@ -162,8 +163,8 @@ class PlantNodeConfig:
     connect_timeout_s : wall time to wait for the first autopilot; None = forever.
     hello_timeout_s : wall time a connection has to deliver its first valid MAVLink
         frame before it is dropped (`plant.hil_port`); inf = no limit.
-    ready_timeout_s : strict mode: wall time to wait for the controller's Zenoh
-        subscription before frame 0 (a joint state put before it is lost).
+    ready_timeout_s : strict mode: wall time to wait for the controller to answer the
+        arm link's handshake before frame 0 (a joint state put before it is lost).
     health_period_s : wall time between health lines.
     record_path : write the truth of every simulated frame and the health
         counters to this ``.npz`` every second and at exit (`TruthRecord`); None = no record.
@@ -562,6 +563,7 @@ class PlantNode:
         self.hil_port: HilPort | None = None  # the HIL TCP listener and its one slot
         self._resend_joint_state = False  # a new peer needs the last joint state once matched
         self._link = None
+        self._closed_link = None  # the link once closed: its final counters
         self._motors: np.ndarray | None = None
         self._armed = False
         self._tau = np.zeros(6)
@@ -594,9 +596,11 @@ class PlantNode:
         """Serve until the duration ends, a signal, or a strict timeout; the exit code."""
         if install_signals:
             self._install_signals()
-        from bridge.zenoh_link import ArmLink, Role
+        from bridge.zenoh_link import AnswerPolicy, ArmLink, Role
 
         cfg = self.config
+        # A torque answers the frame being answered (strict, arm in lockstep) or a recent one.
+        exact = cfg.lockstep.mode is Mode.STRICT and cfg.lockstep.require_torques
         try:
             try:
                 self.hil_port = HilPort(
@@ -608,6 +612,7 @@ class PlantNode:
                     instance=cfg.instance,
                     role=Role.PLANT,
                     listen=[cfg.zenoh_endpoint],
+                    answers=AnswerPolicy.EXACT if exact else AnswerPolicy.LATEST,
                     config_file=cfg.zenoh_config,
                     credentials_file=cfg.zenoh_credentials,
                 )
@@ -637,6 +642,7 @@ class PlantNode:
             self.hil_port.close()
         if self._link is not None:
             self._link.close()
+            self._closed_link = self._link
             self._link = None
 
     # ------------------------------------------------------------- main loop
@@ -652,7 +658,10 @@ class PlantNode:
             and cfg.lockstep.require_torques
             and not self._wait_subscriber()
         ):
-            self._say("warning: no arm torque subscriber yet; the first joint states may be lost")
+            self._say(
+                "warning: no controller answered the arm link's handshake yet; "
+                "the first joint states may be lost"
+            )
         self._wall0, self._cpu0 = time.monotonic(), time.process_time()
         self._next_health = self._wall0 + cfg.health_period_s
         duration_us = None if cfg.duration_s is None else round(cfg.duration_s * 1e6)
@@ -683,7 +692,9 @@ class PlantNode:
         return EXIT_OK
 
     def _wait_subscriber(self) -> bool:
-        """Wait for the peer's Zenoh subscription (strict, before frame 0), serving the port.
+        """Wait for the controller to answer the arm link's handshake (strict, before frame 0).
+
+        The port is served meanwhile.
 
         False after ``ready_timeout_s``; a peer dropped meanwhile ends the wait (its
         successor is sent frame 0 when it connects).
@@ -784,8 +795,8 @@ class PlantNode:
     def _send_frame(self) -> None:
         data, joint_state = self.frames.build(self.k)
         self._last_frame, self._last_joint_state = data, joint_state
+        self._link.send(joint_state)  # first: it opens the frame for the arm's answer
         self._write(data)
-        self._link.send(joint_state)
         self.lock.frame_sent(t_us=joint_state.t_us, wall_s=time.monotonic())
 
     # -------------------------------------------------------------------- I/O
@@ -827,7 +838,9 @@ class PlantNode:
         self._say(f"autopilot connected from {addr[0]}:{addr[1]}")
         if self._last_frame:  # a reconnecting peer needs the frame it must answer
             self._write(self._last_frame)
-            # ... and its joint state, once it subscribes (sent from the wait, never waited for)
+            # ... and its joint state once the (new) controller has echoed our handshake
+            # (sent from the wait, never waited for)
+            self._link.expect_peer()
             self._resend_joint_state = True
 
     def _peer_lost(self) -> None:
@@ -913,7 +926,8 @@ class PlantNode:
             f"failures={len(self.failures.active())} crashed={int(self.crash.crash is not None)} "
             f"connections={port.connections} refused={port.refused} "
             f"silent_dropped={port.silent_dropped} garbage={dec.garbage_bytes} "
-            f"bad_crc={dec.bad_crc} unknown_id={dec.unknown_id}"
+            f"bad_crc={dec.bad_crc} unknown_id={dec.unknown_id} "
+            f"{self._arm_link_stats().summary()}"
         )
 
     def health_counters(self) -> dict:
@@ -950,9 +964,16 @@ class PlantNode:
             "hil_bad_crc": self.input.decoder.stats.bad_crc,
             "hil_unknown_id": self.input.decoder.stats.unknown_id,
             "stop_reason": self.stop_reason,
+            "arm_link": self._arm_link_stats().as_dict(),  # torque_cmd received, refused by reason
             # CPU time [s] of all threads (Zenoh's included) since frame 0, for the benchmark
             "cpu_loop_s": time.process_time() - self._cpu0 if math.isfinite(self._cpu0) else 0.0,
         }
+
+    def _arm_link_stats(self):
+        """The torque_cmd stream's `bridge.zenoh_link.LinkStats`, closed or not."""
+        from bridge.zenoh_link import link_stats
+
+        return link_stats(self._link or self._closed_link)
 
     def _health(self, *, final: bool = False) -> None:
         if not math.isfinite(self._wall0):
