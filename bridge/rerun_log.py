@@ -61,6 +61,7 @@ from bridge.rerun_columns import (
     send_scene,
 )
 from bridge.rerun_sink import SinkSpec, open_stream, parse_sink
+from bridge.rerun_state import StateLog, level_of_text
 
 Array = np.ndarray
 
@@ -92,6 +93,9 @@ class RunRecorder:
     flush_every : send the buffered steps every n-th `log_step`; bounds what a
         killed process loses (n steps) and the size of one send.
     blueprint : send the paper layout (`bridge.rerun_scene.paper_blueprint`).
+    vehicle_panels : with the vehicle's panels (events, state, health counters:
+        what the SITL processes log through ``state``, `bridge.rerun_state`);
+        False for in-process runs, which have no vehicle.
     recording_name : shown in the viewer.
     strict : raise errors while sending instead of counting them (tests).
     """
@@ -105,6 +109,7 @@ class RunRecorder:
         decimation_3d: int = 4,
         flush_every: int = 500,
         blueprint: bool = True,
+        vehicle_panels: bool = False,
         recording_name: str | None = None,
         strict: bool = False,
     ) -> None:
@@ -127,9 +132,11 @@ class RunRecorder:
         self.rec, self.address = open_stream(
             self.sink,
             recording_id=recording_id,
-            blueprint=scene.paper_blueprint() if blueprint else None,
+            blueprint=scene.paper_blueprint(vehicle=vehicle_panels) if blueprint else None,
             recording_name=recording_name,
         )
+        #: Text lines and sampled series (`bridge.rerun_state`), sent with each flush.
+        self.state = StateLog(self.rec)
         if self.address:
             print(f"rerun web viewer: {self.address}", flush=True)
         scene.log_series_styles(self.rec)
@@ -224,8 +231,25 @@ class RunRecorder:
                 row[_SD] = disturbance_n[0:3]
             s.n = j + 1
         self.steps_logged += 1
+        self.tick(t_s)
         if self.steps_logged % self.flush_every == 0:
             self.flush()
+
+    def tick(self, t_s: float) -> None:
+        """Sample the state probes if one is due at simulated time ``t_s`` [s] (every step
+        does this; a process calls it on frames it does not log, e.g. while disarmed)."""
+        state = self.state
+        state.last_t_s = t_s
+        if t_s >= state.next_sample_s:
+            self._guard(state.sample, t_s)
+
+    def log_text(self, t_s: float, entity: str, text: str, level: str | None = None) -> None:
+        """A line on the TextLog ``entity`` at simulated time ``t_s`` [s] (sent at the flush).
+
+        ``level``: Rerun's (INFO, WARN, ERROR, CRITICAL, DEBUG); None: from the text's
+        start (``error:`` ERROR, ``warning:`` WARN, else INFO: `bridge.rerun_state.level_of_text`).
+        """
+        self.state.text(t_s, entity, text, level or level_of_text(text))
 
     # ------------------------------------------------------------------ whole runs
     def log_run(self, log: Any, *, xi: Array | None = None) -> None:
@@ -275,6 +299,7 @@ class RunRecorder:
             t, v = b.column(name)
             if len(t):
                 self._guard(send_scalars, self.rec, name, t, v)
+        self._guard(self.state.flush)
         s = self._scene
         if s.n:
             v = s.v[: s.n]
@@ -294,6 +319,7 @@ class RunRecorder:
         """Flush, write everything out and detach the sink (idempotent)."""
         if self._closed:
             return
+        self._guard(self.state.sample, self.state.last_t_s, force=True)  # the last changes
         self.flush()
         self._guard(self.rec.flush)
         self._guard(self.rec.disconnect)

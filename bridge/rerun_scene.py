@@ -241,8 +241,13 @@ def log_series_styles(rec: rr.RecordingStream) -> None:
     rec.log(DISTURBANCE, rr.Arrows3D.from_fields(colors=_PURPLE), static=True)
 
 
-def paper_blueprint() -> rrb.Blueprint:
-    """A layout after the paper's Figs 3-8: the 3D scene beside the time series."""
+def paper_blueprint(*, vehicle: bool = False) -> rrb.Blueprint:
+    """A layout after the paper's Figs 3-8: the 3D scene beside the time series.
+
+    ``vehicle``: two more cells, the vehicle's events (text logs of ``events/``)
+    and its state and health counters (``plots/vehicle``, ``plots/health``),
+    which only the SITL processes log (`bridge.rerun_state`).
+    """
     trail_history = rrb.VisibleTimeRanges(
         timeline=TIMELINE,
         start=rr.TimeRangeBoundary.infinite(),
@@ -273,6 +278,7 @@ def paper_blueprint() -> rrb.Blueprint:
                 plot("plots/joint_torque_nm", "Fig. 7: joint torques [N m]"),
                 plot("plots/disturbance_n", "Fig. 8: disturbance d [N]"),
                 plot("plots/adaptive", "adaptive estimate |delta_hat|"),
+                *(_vehicle_cells() if vehicle else ()),
                 grid_columns=2,
             ),
             column_shares=[2, 3],
@@ -282,4 +288,20 @@ def paper_blueprint() -> rrb.Blueprint:
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
         rrb.TimePanel(state="collapsed", timeline=TIMELINE),
+    )
+
+
+def _vehicle_cells() -> tuple[rrb.View | rrb.Container, ...]:
+    """The vehicle's panels: events beside its state and health counters."""
+    from bridge import rerun_state as state
+
+    return (
+        rrb.TextLogView(origin="events", name="vehicle events, STATUSTEXT (sim time)"),
+        rrb.Vertical(
+            rrb.TimeSeriesView(
+                origin=state.VEHICLE_STATE,
+                name="vehicle: armed, mode, mission state, items reached, failsafe",
+            ),
+            rrb.TimeSeriesView(origin="plots/health", name="health counters"),
+        ),
     )

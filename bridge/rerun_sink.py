@@ -17,9 +17,10 @@ a file.
 Several processes, one recording. Rerun merges everything that carries the
 same ``recording_id``; what differs per sink is who may open it:
 
-* ``save``: one file per process (`SinkSpec.for_process` appends the role,
-  ``run.rrd`` -> ``run.plant.rrd``); ``rerun run.plant.rrd run.controller.rrd``
-  shows them as one recording.
+* ``save``: one file per process while the run goes (`SinkSpec.for_process`
+  appends the role, ``run.rrd`` -> ``run.plant.rrd``: two writers cannot share
+  a file); after the run the launcher merges them into the one file asked for
+  with Rerun's own tool (`merge_recordings`, ``rerun rrd merge``).
 * ``spawn`` / ``web``: one process (the launcher) opens the viewer or the server;
   the others get ``connect=URL`` of it (`SinkSpec.for_process` does that too).
 * ``connect``: every process connects to the same URL.
@@ -28,7 +29,10 @@ same ``recording_id``; what differs per sink is who may open it:
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 import urllib.parse
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Literal
@@ -220,3 +224,44 @@ def open_stream(
     if recording_name:
         rec.send_recording_name(recording_name)
     return rec, address
+
+
+def merge_recordings(parts: Sequence[Path], out: Path, *, timeout_s: float = 300.0) -> None:
+    """Merge ``.rrd`` files into ``out`` with Rerun's own tool (``rerun rrd merge``).
+
+    The parts of one run carry the same recording id, so ``out`` holds one
+    recording (and their blueprints). Written to a temporary name and renamed,
+    so ``out`` is never a half-written file. A part cut short by a killed writer
+    (no footer) is merged up to its last complete message.
+
+    Raises
+    ------
+    RerunSinkError
+        If a part is missing, the tool fails or takes longer than ``timeout_s`` [s],
+        or the result holds no recording (the tool skips unreadable input); the
+        parts are kept.
+    """
+    from rerun.chunk import RrdReader
+
+    out = Path(out)
+    missing = [str(p) for p in parts if not Path(p).is_file()]
+    if missing or not parts:
+        raise RerunSinkError(f"cannot merge into {out}: missing {', '.join(missing) or 'parts'}")
+    tmp = out.with_name(f".{out.stem}.merging.rrd")
+    cmd = [sys.executable, "-m", "rerun", "rrd", "merge", *map(str, parts), "-o", str(tmp)]
+    try:
+        proc = subprocess.run(
+            cmd, capture_output=True, text=True, timeout=timeout_s, stdin=subprocess.DEVNULL
+        )
+        if proc.returncode != 0:
+            last = (proc.stderr.strip().splitlines() or ["no output"])[-1]
+            raise RerunSinkError(f"rerun rrd merge exited {proc.returncode}: {last}")
+        if not RrdReader(tmp).recordings():
+            raise RerunSinkError("rerun rrd merge found no recording in the parts")
+    except (OSError, ValueError, subprocess.TimeoutExpired) as exc:
+        tmp.unlink(missing_ok=True)
+        raise RerunSinkError(f"cannot merge {len(parts)} recordings into {out}: {exc}") from exc
+    except RerunSinkError as exc:
+        tmp.unlink(missing_ok=True)
+        raise RerunSinkError(f"cannot merge {len(parts)} recordings into {out}: {exc}") from None
+    os.replace(tmp, out)

@@ -419,6 +419,8 @@ class VehicleEndpoint:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.on_event: Callable[[VehicleEvent], None] | None = None
+        #: Called with every STATUSTEXT `Note` sent, on the endpoint's thread (Rerun's log).
+        self.on_note: Callable[[Note], None] | None = None
         #: Commands answered by the controller (`CommandRequest`), not by the endpoint.
         self.forward_commands: frozenset[int] = frozenset()
         self.counters: dict[str, int] = {
@@ -815,6 +817,8 @@ class VehicleEndpoint:
                 msgs = statustext_messages(out, self._chunk_id)
                 for link in self.links:
                     link.send(msgs)
+                if self.on_note is not None:
+                    self.on_note(out)
             else:
                 if isinstance(out, MissionAcceptedEvent | MissionClearedEvent):
                     self.commander.on_mission(out)

@@ -399,7 +399,7 @@ class ControllerNode:
         self.failures = None  # controller.vehicle_glue.FailureForwarder with the vehicle
         self._held_thrusts_n: dict[int, float] = {}  # failed rotor -> the thrust [N] it is held at
         self._answered_motors = np.zeros(8)  # the motor commands of the last answer
-        self.recorder = None  # bridge.rerun_log.RunRecorder with --rerun
+        self.recorder = None  # controller.viewer_log.ControllerViewerLog with --rerun
         self.figures_sent = ""
         self.stop_reason = ""
         self._stop = False
@@ -455,14 +455,12 @@ class ControllerNode:
         """The vehicle endpoint (heartbeats from now on) and the Rerun recorder."""
         cfg = self.config
         if cfg.rerun:
-            from bridge.rerun_log import RunRecorder, new_recording_id
-            from bridge.rerun_sink import parse_sink
+            from controller.viewer_log import ControllerViewerLog
 
-            self.recorder = RunRecorder(
-                sink=parse_sink(cfg.rerun).for_process("controller"),
-                recording_id=cfg.recording_id or new_recording_id(),
-                desc=None,
-            )
+            self.recorder = ControllerViewerLog(
+                cfg.rerun, recording_id=cfg.recording_id, counters=self.counters,
+                link=lambda: self._link,
+            )  # fmt: skip
             if cfg.autostart:
                 self._log_path(self.loop.trajectory)
         if cfg.vehicle:
@@ -476,6 +474,8 @@ class ControllerNode:
             # --no-failure-injection is SYS_FAILURE_EN's start value (set before the thread runs)
             self.vehicle.params.set("SYS_FAILURE_EN", float(cfg.failure_injection))
             self._open_failure_forwarder()
+            if self.recorder is not None:
+                self.recorder.watch_vehicle(self.vehicle)
             self.vehicle.start()
             gcs, api, *extra = cfg.vehicle_links
             more = f", also {', '.join(extra)}" if extra else ""
@@ -689,6 +689,8 @@ class ControllerNode:
         self._answer(t_us)
         if out is not None:  # after the answer: the plant steps while this is logged
             self._log_step(t_us, out)
+        elif self.recorder is not None:
+            self.recorder.tick(sim_time_s(t_us))
 
     def _control(
         self, t_us: int, xi_meas: np.ndarray, joint_state: JointState | None
@@ -920,16 +922,7 @@ class ControllerNode:
                 )
             )
         if self.recorder is not None:
-            self.recorder.log_step(
-                t_s=t,
-                p_e=_NAN3,  # the plant draws the end-effector; this row carries p_e_d
-                p_e_d=out.ref.p_W_m,
-                ee_pos_err_m=e_p_norm,
-                ee_ori_err_rad=e_o,
-                delta_hat_norm=out.delta_hat_norm,
-                status=int(out.status),
-                saturated=out.saturated,
-            )
+            self.recorder.step(t, out, xi, e_p_norm, e_o)
 
     def _publish_measured(self, xi: np.ndarray) -> None:
         """The state while the loop does not run: the measured pose, at rest."""
@@ -953,10 +946,8 @@ class ControllerNode:
         )
 
     def _log_path(self, trajectory, *, t0: float = 0.0) -> None:
-        if self.recorder is None:
-            return
-        ts = np.linspace(t0, trajectory.total_duration_s, 600)
-        self.recorder.log_desired_path(np.array([trajectory.at(float(s)).p_W_m for s in ts]))
+        if self.recorder is not None:
+            self.recorder.path(trajectory, t0=t0)
 
     # ---------------------------------------------------------------- report
     def all_counters(self) -> dict[str, int]:
@@ -970,6 +961,8 @@ class ControllerNode:
 
     def _say(self, text: str) -> None:
         print(f"amsitl controller[{self.config.instance}]: {text}", file=self.log, flush=True)
+        if self.recorder is not None:
+            self.recorder.say(sim_time_s(max(self._last_t_us, 0)), text)
 
 
 def run_controller(config: ControllerNodeConfig, *, trajectory=None) -> int:

@@ -11,7 +11,6 @@ Everything runs in one process, deterministically for a seed.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -22,6 +21,7 @@ from controller.config import ControllerConfig
 from controller.coordinates import rotation_from_ypr, ypr_from_rotation
 from controller.loop import ControlLoop
 from controller.model import RobotModel
+from controller.tracking_errors import lowlevel_error_norms
 from plant.description import RobotDescription
 from plant.disturbances import DisturbanceConfig
 from plant.physics import MeasurementNoise, Plant, PoseFeedNoise
@@ -129,11 +129,10 @@ class RunLog:
         self.p_e_d.append(ref_p_W_m)
         self.ee_pos_err_m.append(float(np.linalg.norm(ref_p_W_m - p_e)))
         self.ee_ori_err_rad.append(float(np.linalg.norm(orientation_error(R_e, ref_R_WE))))
-        e = xi_r - xi_true
-        e[3] = math.remainder(e[3], 2 * math.pi)
-        self.vehicle_pos_err_m.append(float(np.linalg.norm(e[0:3])))
-        self.vehicle_att_err_rad.append(float(np.linalg.norm(e[3:6])))
-        self.joint_err_rad.append(float(np.linalg.norm(e[6:12])))
+        e_p, e_att, e_q = lowlevel_error_norms(xi_r, xi_true)
+        self.vehicle_pos_err_m.append(e_p)
+        self.vehicle_att_err_rad.append(e_att)
+        self.joint_err_rad.append(e_q)
         self.rotor_forces_n.append(applied[:8])
         self.joint_torques_nm.append(applied[8:])
         self.disturbance_n.append(disturbance_n)

@@ -37,9 +37,12 @@ so even a launcher killed with SIGKILL leaves no orphan.
 
 Rerun: one recording id for the run (`bridge.rerun_log.new_recording_id`);
 ``--rerun SPEC`` goes to the plant and the controller (`bridge.rerun_sink.
-SinkSpec.for_process`: ``save=DIR/run.rrd`` becomes ``run.plant.rrd`` and
-``run.controller.rrd``; for ``spawn`` / ``web`` the launcher opens the viewer
-and the children connect to it). Default: ``save=DIR/run.rrd`` when headless,
+SinkSpec.for_process`: for ``save=PATH.rrd`` each writes ``PATH.plant.rrd`` /
+``PATH.controller.rrd`` while the run goes and the launcher merges them into
+``PATH.rrd`` when it ends, whether the run succeeded or not (the parts are
+removed, or kept if the merge fails); for ``spawn`` / ``web`` the launcher opens
+the viewer and the children connect to it). A relative PATH is taken from the
+launcher's working directory. Default: ``save=DIR/run.rrd`` when headless,
 ``spawn`` with a display.
 
 Where the truth comes from: the plant records, per frame, the true xi, the
@@ -62,7 +65,7 @@ import sys
 import threading
 import time
 import uuid
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TextIO
 
@@ -192,9 +195,12 @@ class SitlConfig:
 
         if self.rerun == "":
             return None
-        if self.rerun is None:
-            return default_sink(self.out_dir / "run.rrd")
-        return parse_sink(self.rerun)
+        sink = (
+            default_sink(self.out_dir / "run.rrd") if self.rerun is None else parse_sink(self.rerun)
+        )
+        if sink.path is not None:  # the children run elsewhere (the repository)
+            sink = replace(sink, path=sink.path.absolute())
+        return sink
 
     def _rerun_args(self) -> list[str]:
         # The spec as is: each child derives its own sink from it (`SinkSpec.for_process`).
@@ -532,7 +538,28 @@ class Launcher:
         if done:
             outcome.mission_wall_s = done[0] - t0
         self._results(outcome)
+        self._merge_recording()
         return outcome
+
+    def _merge_recording(self) -> None:
+        """``save=PATH``: the processes' shares into PATH, one recording (module notes)."""
+        from bridge.rerun_sink import RerunSinkError, merge_recordings
+
+        sink = self.config.rerun_sink()
+        if sink is None or sink.kind != "save":
+            return
+        parts = [sink.for_process(role).path for role in ("plant", "controller")]
+        parts = [p for p in parts if p.exists()]
+        if not parts:
+            return
+        try:
+            merge_recordings(parts, sink.path)
+        except RerunSinkError as exc:
+            self._say(f"warning: {exc}; the parts stay: {', '.join(map(str, parts))}")
+            return
+        for p in parts:
+            p.unlink()
+        self._say(f"wrote {sink.path} (Rerun: plant and controller, one recording)")
 
     def _open_viewer(self) -> None:
         """For ``spawn`` / ``web`` the launcher opens the viewer; the children connect to it."""

@@ -619,7 +619,7 @@ class PlantNode:
                 f"lockstep {cfg.lockstep.mode}"
             )
             if cfg.rerun:
-                self.recorder = _open_recorder(cfg, self.plant.desc)
+                self.recorder = _open_recorder(cfg, self.plant.desc, health=self._health_series)
             return self._serve()
         finally:
             self._health(final=True)
@@ -941,20 +941,37 @@ class PlantNode:
         self._say(("final " if final else "") + self.health_line())
         self._next_health = time.monotonic() + self.config.health_period_s
 
+    def _health_series(self) -> tuple[int, ...]:
+        """The health counters Rerun plots (`PLANT_HEALTH_SERIES`' order)."""
+        s, rejects = self.lock.stats, self._link.stats().rejected_total if self._link else 0
+        return (s.brakes, s.timeouts, self.watchdog.episodes, self.input.counters.rejected_actuators,
+                rejects, self.dropped_torques, len(self.failures.active()))  # fmt: skip
+
     def _say(self, text: str) -> None:
         print(f"amsitl plant[{self.config.instance}]: {text}", file=self.log, flush=True)
+        if self.recorder is not None:
+            self.recorder.log_text(self.lock.stats.sim_time_us * 1e-6, "events/plant", text)
 
 
-def _open_recorder(cfg: PlantNodeConfig, desc):
+#: The plant's health counters as Rerun series (`PlantNode._health_series`).
+PLANT_HEALTH_SERIES = ("brakes", "timeouts", "stale_arm", "rejected_actuators", "arm_rejects",
+                       "dropped_torques", "failures_active")  # fmt: skip
+
+
+def _open_recorder(cfg: PlantNodeConfig, desc, *, health):
     """The plant's Rerun recorder (imported only when asked for: rerun is slow to import)."""
     from bridge.rerun_log import RunRecorder, new_recording_id
     from bridge.rerun_sink import parse_sink
+    from bridge.rerun_state import HEALTH_PLANT
 
-    return RunRecorder(
+    rec = RunRecorder(
         sink=parse_sink(cfg.rerun).for_process("plant"),
         recording_id=cfg.recording_id or new_recording_id(),
         desc=desc,
+        vehicle_panels=True,
     )
+    rec.state.add_probe(HEALTH_PLANT, PLANT_HEALTH_SERIES, health)
+    return rec
 
 
 def run_plant(config: PlantNodeConfig) -> int:
