@@ -30,6 +30,8 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from bridge import rerun_state as state
+
 Array = np.ndarray
 
 TIMELINE = "sim_time"
@@ -280,6 +282,7 @@ def paper_blueprint(*, vehicle: bool = False) -> rrb.Blueprint:
                 plot("plots/adaptive", "adaptive estimate |delta_hat|"),
                 *(_vehicle_cells() if vehicle else ()),
                 grid_columns=2,
+                row_shares=[3, 2, 2, 2] if vehicle else [3, 2, 2],  # Figs 4-5 stack 2 and 3
             ),
             column_shares=[2, 3],
         ),
@@ -293,8 +296,6 @@ def paper_blueprint(*, vehicle: bool = False) -> rrb.Blueprint:
 
 def _vehicle_cells() -> tuple[rrb.View | rrb.Container, ...]:
     """The vehicle's panels: events beside its state and health counters."""
-    from bridge import rerun_state as state
-
     return (
         rrb.TextLogView(origin="events", name="vehicle events, STATUSTEXT (sim time)"),
         rrb.Vertical(

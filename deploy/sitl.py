@@ -166,6 +166,8 @@ class SitlConfig:
                 raise SitlConfigError(f"--rerun: {exc}") from None
         if self.mission is not None:
             object.__setattr__(self, "_mission_s", mission_duration_s(self.mission))
+        # The children run in the repository: a relative DIR is the launcher's.
+        object.__setattr__(self, "out_dir", Path(self.out_dir).absolute())
 
     @property
     def mission_window_s(self) -> float:

@@ -38,35 +38,49 @@ def _first(value: list | None) -> str:
     return str(value[0]) if value else ""
 
 
-def blueprint_views(path: Path) -> list[View]:
-    """The views of every blueprint stored in ``path``, in no particular order."""
+def blueprint_entities(path: Path) -> list[dict[str, dict[str, list]]]:
+    """Each blueprint stored in ``path`` as {entity path: {component: its last value}}."""
     reader = RrdReader(path)
-    found: dict[str, dict] = {}
-    overrides: dict[str, set[str]] = {}
+    out = []
     for store in reader.blueprints():
+        entities: dict[str, dict[str, list]] = {}
         for chunk in reader.stream(store=store):
-            parts = chunk.entity_path.strip("/").split("/")
-            if parts[0] != "view" or len(parts) < 2:
-                continue
-            key = f"{store.recording_id}/{parts[1]}"
-            if len(parts) == 2:
-                batch = chunk.to_record_batch()
-                cols = {n.split(":", 1)[-1]: batch.column(n).to_pylist()[-1] for n in batch.schema.names if n.startswith("ViewBlueprint:")}  # fmt: skip
-                found[key] = cols
-            elif parts[2:4] == ["ViewContents", "overrides"]:
-                # .../overrides/<entity path>/<component>: the entity is all but the last part
-                overrides.setdefault(key, set()).add("/" + "/".join(parts[4:-1]))
-    views = []  # the processes of a run may each store the same blueprint: listed once
-    for key, cols in found.items():
-        origin = "/" + _first(cols.get("space_origin")).strip("/")
-        views.append(
-            View(
+            batch = chunk.to_record_batch()
+            cols = entities.setdefault(chunk.entity_path, {})
+            for name in batch.schema.names:
+                if ":" in name:
+                    cols[name.split(":", 1)[1]] = batch.column(name).to_pylist()[-1]
+        out.append(entities)
+    return out
+
+
+def views_by_id(entities: dict[str, dict[str, list]]) -> dict[str, View]:
+    """The views of one blueprint (`blueprint_entities`), by their entity path ``view/<id>``."""
+    overrides: dict[str, set[str]] = {}
+    for e in entities:
+        parts = e.strip("/").split("/")
+        if parts[0] == "view" and parts[2:4] == ["ViewContents", "overrides"]:
+            # .../overrides/<entity path>/<what>: the entity is all but the last part
+            overrides.setdefault(parts[1], set()).add("/" + "/".join(parts[4:-1]))
+    views = {}
+    for e, cols in entities.items():
+        parts = e.strip("/").split("/")
+        if parts[0] == "view" and len(parts) == 2:
+            views[f"view/{parts[1]}"] = View(
                 kind=_first(cols.get("class_identifier")),
                 name=_first(cols.get("display_name")),
-                origin=origin,
-                overrides=tuple(sorted(overrides.get(key, ()))),
+                origin="/" + _first(cols.get("space_origin")).strip("/"),
+                overrides=tuple(sorted(overrides.get(parts[1], ()))),
             )
-        )
+    return views
+
+
+def blueprint_views(path: Path) -> list[View]:
+    """The views of every blueprint stored in ``path``.
+
+    The processes of a run may each store the same blueprint: each view is listed once.
+    """
+    views = [v for bp in blueprint_entities(path) for v in views_by_id(bp).values()]
     return list(dict.fromkeys(views))
 
 

@@ -220,20 +220,19 @@ def test_sitl_flies_a_short_helix_end_to_end_and_prints_its_figures(procs, tmp_p
     truth = results["adaptive"]
     assert vehicle["pos_rms_m"] == pytest.approx(truth["ee_pos_err_rms_m"], rel=0.15)
     assert results["mission"]["wall_s_to_completion"] < wall_s
-    # and the children are gone, and the Rerun recordings were written
+    # and the children are gone, and the Rerun recording was written: one file, the
+    # processes' shares merged into it
     assert not any(_alive(pid) for pid in procs.pids)
-    # with one sample per simulated frame in each process's share (Rerun's own reader)
+    assert sorted(p.name for p in tmp_path.glob("*.rrd")) == ["run.rrd"]
+    # with one sample per simulated frame from each process (Rerun's own reader)
     from bridge import rerun_scene as scene
     from tests.support.rerun_rows import rows_per_entity
 
-    plant_rows, controller_rows = (
-        rows_per_entity(tmp_path / "run.plant.rrd"),
-        rows_per_entity(tmp_path / "run.controller.rrd"),
-    )
+    rows = rows_per_entity(tmp_path / "run.rrd")
     simulated = round(results["health"]["plant"]["sim_time_s"] / 0.005)  # frames simulated
-    assert plant_rows[f"/{scene.SCALAR_SERIES['rotor_forces_n'][0]}"] == simulated
-    assert controller_rows[f"/{scene.SCALAR_SERIES['ee_pos_err_m'][0]}"] == simulated
-    assert plant_rows[f"/{scene.VEHICLE}"] == simulated // 4  # 3D decimated by 4
+    assert rows[f"/{scene.SCALAR_SERIES['rotor_forces_n'][0]}"] == simulated  # the plant's
+    assert rows[f"/{scene.SCALAR_SERIES['ee_pos_err_m'][0]}"] == simulated  # the controller's
+    assert rows[f"/{scene.VEHICLE}"] == simulated // 4  # 3D decimated by 4
 
 
 # --------------------------------------------------------------- supervision

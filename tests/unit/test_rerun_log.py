@@ -2,16 +2,11 @@
 
 from __future__ import annotations
 
-import base64
-import io
-import json
 import shutil
 import signal
 import subprocess
 import sys
 import textwrap
-import time
-import urllib.request
 from pathlib import Path
 
 import numpy as np
@@ -344,70 +339,14 @@ def test_recorder_arguments_are_checked() -> None:
 
 
 # ----------------------------------------------------------------------- web viewer
-def _free_port() -> int:
-    from bridge.zenoh_link import free_local_port  # below the ephemeral range
-
-    return free_local_port()
-
-
-def _colourful_fraction(png: bytes) -> float:
-    """Share of clearly coloured pixels: the viewer's chrome and its loading screen are grey."""
-    from PIL import Image
-
-    rgb = np.asarray(Image.open(io.BytesIO(png)).convert("RGB"), dtype=float)
-    return float(np.mean(rgb.max(axis=2) - rgb.min(axis=2) > 60))
-
-
-def _screenshot_when_drawn(url: str, *, profile: Path, timeout_s: float) -> tuple[bytes, float]:
-    """Open ``url`` in headless Chromium and poll screenshots (CDP) until it is drawn."""
-    from websockets.sync import client as websockets  # a test dependency (pyproject)
-
-    port = _free_port()
-    browser = subprocess.Popen(
-        ["chromium", "--headless=new", "--no-sandbox", f"--remote-debugging-port={port}",
-         f"--user-data-dir={profile}", "--window-size=1280,800", "--enable-unsafe-swiftshader",
-         "--use-angle=swiftshader", "about:blank"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-    )  # fmt: skip
-    try:
-        deadline = time.monotonic() + timeout_s
-        while True:
-            try:
-                targets = json.load(urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list"))
-                page = next(t for t in targets if t["type"] == "page")
-                break
-            except (OSError, StopIteration):
-                if time.monotonic() > deadline:
-                    raise
-                time.sleep(0.1)
-        with websockets.connect(page["webSocketDebuggerUrl"], max_size=None) as ws:
-            ids = iter(range(1, 1_000_000))
-
-            def call(method: str, **params) -> dict:
-                my_id = next(ids)
-                ws.send(json.dumps({"id": my_id, "method": method, "params": params}))
-                while (msg := json.loads(ws.recv()))["id" if "id" in msg else "method"] != my_id:
-                    pass
-                return msg["result"]
-
-            call("Page.navigate", url=url)
-            png, frac = b"", 0.0
-            while time.monotonic() < deadline and frac < 0.02:
-                time.sleep(1.0)
-                png = base64.b64decode(call("Page.captureScreenshot", format="png")["data"])
-                frac = _colourful_fraction(png)
-            return png, frac
-    finally:
-        browser.terminate()
-        browser.wait(10)
-
-
 @pytest.mark.skipif(
     shutil.which("chromium") is None,
     reason="no headless Chromium here (.ci/run installs Debian's chromium)",
 )
 def test_the_web_viewer_draws_the_scene(tmp_path: Path, desc) -> None:
-    web_port, grpc_port = _free_port(), _free_port()
+    from tests.support.web_viewer import colourful_fraction, free_port, screenshot_when_drawn
+
+    web_port, grpc_port = free_port(), free_port()
     rec = RunRecorder(sink=f"web={web_port}:{grpc_port}", recording_id="web", desc=desc)
     try:
         xi0 = desc.initial_xi()
@@ -415,8 +354,9 @@ def test_the_web_viewer_draws_the_scene(tmp_path: Path, desc) -> None:
             rec.log_step(**synthetic_step(k, xi0))
         rec.flush()
         assert rec.address is not None
-        png, frac = _screenshot_when_drawn(rec.address, profile=tmp_path, timeout_s=60)
+        png = screenshot_when_drawn(rec.address, profile=tmp_path, timeout_s=60)
         (tmp_path / "viewer.png").write_bytes(png)
+        frac = colourful_fraction(png)
         assert frac > 0.02, f"viewer looks blank ({frac:.1%} coloured), see {tmp_path}/viewer.png"
     finally:
         rec.close()

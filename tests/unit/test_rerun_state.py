@@ -17,7 +17,7 @@ from bridge.rerun_sink import RerunSinkError, merge_recordings
 from bridge.vehicle_modes import FlightMode
 from bridge.vehicle_state import CommanderStatus, MissionState, Note
 from controller.tracking_errors import lowlevel_error_norms
-from tests.support.rerun_rows import rows_per_entity
+from tests.support.rerun_rows import rows_per_entity, scalar_rows, text_rows
 from tests.support.rerun_views import blueprint_views, empty_views
 
 
@@ -27,34 +27,6 @@ def _status(**kw) -> CommanderStatus:
         mission_state=MissionState.NO_MISSION, home_W_m=None,
     )  # fmt: skip
     return CommanderStatus(**{**base, **kw})
-
-
-def text_rows(path: Path) -> dict[str, list[tuple[float, str, str]]]:
-    """(sim time [s], text, level) per TextLog entity of a saved recording."""
-    out: dict[str, list] = {}
-    for chunk in RrdReader(path).stream():
-        batch = chunk.to_record_batch()
-        names = batch.schema.names
-        if chunk.is_static or "TextLog:text" not in names:
-            continue
-        t = [d.total_seconds() for d in batch.column("sim_time").to_pylist()]
-        text = [v[0] for v in batch.column("TextLog:text").to_pylist()]
-        level = [v[0] for v in batch.column("TextLog:level").to_pylist()]
-        out.setdefault(chunk.entity_path, []).extend(zip(t, text, level, strict=True))
-    return {k: sorted(v, key=lambda row: row[0]) for k, v in out.items()}  # stable
-
-
-def scalar_rows(path: Path, entity: str) -> tuple[np.ndarray, np.ndarray]:
-    """Times (N,) [s] and values (N, k) of a Scalars entity."""
-    ts, vs = [], []
-    for chunk in RrdReader(path).stream():
-        if chunk.entity_path != entity or chunk.is_static:
-            continue
-        batch = chunk.to_record_batch()
-        ts += [d.total_seconds() for d in batch.column("sim_time").to_pylist()]
-        vs += batch.column("Scalars:scalars").to_pylist()
-    order = np.argsort(ts)
-    return np.asarray(ts)[order], np.asarray(vs, dtype=float)[order]
 
 
 # ----------------------------------------------------------------------- pure parts
