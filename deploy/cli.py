@@ -360,7 +360,11 @@ def _add_sitl_parser(sub) -> None:
     p.add_argument("--api-port", type=int, default=None, help="MAVLink API port (14540+N)")
     p.add_argument("--gcs-port", type=int, default=None, help="MAVLink GCS port (14550)")
     p.add_argument(
-        "--rerun", default=None, help="Rerun sink (default: save=OUT/run.rrd headless, spawn)"
+        "--rerun",
+        default=None,
+        help="Rerun: save=PATH.rrd writes one recording of both processes at PATH after the "
+        "run (default save=OUT/run.rrd headless, spawn with a display); spawn | connect[=URL] | "
+        "web[=PORT[:GRPC_PORT]] show both live",
     )
     p.add_argument("--no-rerun", action="store_true", help="no Rerun recording")
     p.add_argument("--zenoh-config", default=None, help="the controller's Zenoh JSON5 file")
