@@ -242,6 +242,8 @@ class RunRecorder:
         state.last_t_s = t_s
         if t_s >= state.next_sample_s:
             self._guard(state.sample, t_s)
+            if state.pending >= self.flush_every:  # frames without steps flush too
+                self.flush()
 
     def log_text(self, t_s: float, entity: str, text: str, level: str | None = None) -> None:
         """A line on the TextLog ``entity`` at simulated time ``t_s`` [s] (sent at the flush).

@@ -19,6 +19,7 @@ the vehicle endpoint publishes, with the STATUSTEXTs the endpoint hands over
 
 from __future__ import annotations
 
+import functools
 import math
 import queue
 from collections.abc import Callable, Sequence
@@ -106,6 +107,7 @@ class StateLog:
         self.watches: list[Callable[[float], None]] = []
         self.last_t_s = 0.0
         self.next_sample_s = -math.inf
+        self.pending = 0  # samples and lines buffered since the last flush
         self._text: dict[str, tuple[list[float], list[str], list[str]]] = {}
 
     def add_probe(
@@ -130,6 +132,7 @@ class StateLog:
         t.append(float(t_s))
         texts.append(text)
         levels.append(level)
+        self.pending += 1
 
     def sample(self, t_s: float, *, force: bool = False) -> None:
         """Sample the watches and probes if a period has passed since the last sample."""
@@ -142,10 +145,12 @@ class StateLog:
         for p in self.probes:
             p.t.append(t_s)
             p.rows.append(tuple(p.sample()))
+        self.pending += 1
 
     def flush(self) -> None:
         """Send what is buffered, one ``send_columns`` per entity (may raise: the caller guards)."""
         texts, self._text = self._text, {}
+        self.pending = 0
         for entity, (t, lines, levels) in texts.items():
             self.rec.send_columns(
                 entity,
@@ -165,6 +170,7 @@ class StateLog:
 
 
 # --------------------------------------------------------------------- the vehicle
+@functools.cache
 def mode_code(mode: Any) -> int:
     """The ``mode`` series' value: 0 for none, else the mode's place in its Enum + 1."""
     if mode is None:

@@ -25,10 +25,7 @@ def lowlevel_error_norms(xi_r: np.ndarray, xi: np.ndarray) -> tuple[float, float
     |e[0:3]| vehicle position [m], |e[3:6]| vehicle attitude [rad] with the yaw
     difference wrapped to (-pi, pi], |e[6:12]| joints [rad].
     """
-    e = xi_r - xi
+    # Python floats: three numpy norms cost ~3x more, and this runs every control step.
+    e = (np.asarray(xi_r, dtype=float) - xi).tolist()
     e[3] = math.remainder(e[3], 2 * math.pi)
-    return (
-        float(np.linalg.norm(e[0:3])),
-        float(np.linalg.norm(e[3:6])),
-        float(np.linalg.norm(e[6:12])),
-    )
+    return math.hypot(*e[0:3]), math.hypot(*e[3:6]), math.hypot(*e[6:12])

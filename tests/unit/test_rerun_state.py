@@ -218,3 +218,16 @@ def test_reproduce_recordings_fill_every_view_of_their_blueprint(tmp_path: Path,
     views = assert_every_view_has_data(path)
     assert len(views) == 10  # Figs 3-8 and the adaptive norm: no vehicle in-process
     assert all(v.kind != "TextLog" for v in views)
+
+
+def test_frames_without_steps_flush_their_samples_too(tmp_path: Path) -> None:
+    # Given a process that only ticks (disarmed: no control steps), 10 steps a block
+    path = tmp_path / "ticks.rrd"
+    rec = RunRecorder(sink=f"save={path}", recording_id="t", strict=True, flush_every=10)
+    rec.state.add_probe("plots/health/test", ("n",), lambda: (1,))
+    for k in range(50):
+        rec.tick(k * 0.01)
+    # Then its samples go out block by block, not only at close
+    assert rec.flushes == 5 and rec.state.pending == 0
+    rec.close()
+    assert rows_per_entity(path)["/plots/health/test"] == 51  # and the last values at close
