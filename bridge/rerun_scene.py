@@ -301,7 +301,7 @@ def _vehicle_cells() -> tuple[rrb.View | rrb.Container, ...]:
         rrb.Vertical(
             rrb.TimeSeriesView(
                 origin=state.VEHICLE_STATE,
-                name="vehicle: armed, mode, mission state, items reached, failsafe",
+                name="vehicle: armed, mode, mission, items, failsafe",
             ),
             rrb.TimeSeriesView(origin="plots/health", name="health counters"),
         ),

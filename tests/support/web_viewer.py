@@ -105,9 +105,13 @@ def screenshot_when_drawn(
         browser.wait(10)
 
 
-def screenshot_of_file(path: Path, *, profile: Path, timeout_s: float = 120.0) -> bytes:
+def screenshot_of_file(
+    path: Path, *, profile: Path, timeout_s: float = 120.0, settle_s: float = 0.0
+) -> bytes:
     """``rerun --serve-web PATH`` in Chromium; the screenshot once every panel of the file's
     blueprint draws (`tests.support.viewer_layout.empty_panels`), or the last one at the timeout.
+
+    ``settle_s``: seconds more once drawn (a long recording goes on loading).
     """
     from tests.support.viewer_layout import empty_panels, panel_boxes
 
@@ -134,7 +138,9 @@ def screenshot_of_file(path: Path, *, profile: Path, timeout_s: float = 120.0) -
                     raise
                 time.sleep(0.2)
         url = f"http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy"
-        return screenshot_when_drawn(url, profile=profile, timeout_s=timeout_s, drawn=drawn)
+        return screenshot_when_drawn(
+            url, profile=profile, timeout_s=timeout_s, drawn=drawn, settle_s=settle_s
+        )
     finally:
         with contextlib.suppress(ProcessLookupError):
             os.killpg(server.pid, signal.SIGKILL)
