@@ -34,7 +34,7 @@ MARGIN_PX = 6
 MIN_COLOURED = {"TextLog": 0.002}
 DEFAULT_MIN_COLOURED = 0.003
 #: Share of the pixel columns of a view's right half that must hold a coloured pixel.
-MIN_SPREAD = {"TimeSeries": 0.5}
+MIN_SPREAD = {"TimeSeries": 0.2}  # a legend never reaches the right half: any plot there
 
 _KINDS = {1: "tabs", 2: "horizontal", 3: "vertical", 4: "grid"}
 

@@ -231,3 +231,30 @@ def test_frames_without_steps_flush_their_samples_too(tmp_path: Path) -> None:
     assert rec.flushes == 5 and rec.state.pending == 0
     rec.close()
     assert rows_per_entity(path)["/plots/health/test"] == 51  # and the last values at close
+
+
+def test_panels_are_laid_out_from_the_stored_blueprint_and_judged_each(tmp_path: Path) -> None:
+    from tests.support.viewer_layout import empty_panels, inner_box, panel_boxes
+
+    path = tmp_path / "layout.rrd"
+    with RunRecorder(sink=f"save={path}", recording_id="l", vehicle_panels=True) as rec:
+        rec.log_step(t_s=0.0)
+    # Given a 1280 x 657 screenshot: viewport y 37..627 (590 px), the 3D view 2/5 of the
+    # width, a 2-column grid on the rest, its rows 3:2:2:2 of the height (by hand)
+    panels = {p.view.name: p for p in panel_boxes(path, (1280, 657))}
+    assert len(panels) == 13
+    assert panels["Fig. 3: end-effector path (desired blue, actual red)"].box == (0, 37, 512, 627)
+    assert panels["Fig. 6: rotor thrusts [N]"].box == (512, 234, 896, 365)  # 37 + 590 * 3/9
+    assert panels["Fig. 5: joints [rad]"].box == (896, 168, 1280, 234)  # third of 37..234
+    assert panels["health counters"].box == (896, 561, 1280, 627)  # 37 + 590 (7/9 + 1/9)
+    # When only the thrust panel has a line across it, and Fig. 7 only a legend's dots
+    rgb = np.full((657, 1280, 3), 240.0)
+    x0, y0, x1, y1 = inner_box(panels["Fig. 6: rotor thrusts [N]"])
+    rgb[(y0 + y1) // 2, x0:x1] = (200, 40, 40)
+    x0, y0, x1, y1 = inner_box(panels["Fig. 7: joint torques [N m]"])
+    rgb[y0 + 5 : y0 + 40, x0 + 5 : x0 + 60] = (40, 40, 200)
+    # Then every panel but the thrusts' is reported, Fig. 7 for the spread of its pixels
+    empty = empty_panels(rgb, list(panels.values()))
+    assert len(empty) == 12 and not any("Fig. 6" in line for line in empty)
+    (fig7,) = [line for line in empty if "Fig. 7" in line]
+    assert "0% of its right half" in fig7
