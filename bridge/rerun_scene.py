@@ -30,6 +30,8 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from bridge import rerun_state as state
+
 Array = np.ndarray
 
 TIMELINE = "sim_time"
@@ -241,8 +243,13 @@ def log_series_styles(rec: rr.RecordingStream) -> None:
     rec.log(DISTURBANCE, rr.Arrows3D.from_fields(colors=_PURPLE), static=True)
 
 
-def paper_blueprint() -> rrb.Blueprint:
-    """A layout after the paper's Figs 3-8: the 3D scene beside the time series."""
+def paper_blueprint(*, vehicle: bool = False) -> rrb.Blueprint:
+    """A layout after the paper's Figs 3-8: the 3D scene beside the time series.
+
+    ``vehicle``: two more cells, the vehicle's events (text logs of ``events/``)
+    and its state and health counters (``plots/vehicle``, ``plots/health``),
+    which only the SITL processes log (`bridge.rerun_state`).
+    """
     trail_history = rrb.VisibleTimeRanges(
         timeline=TIMELINE,
         start=rr.TimeRangeBoundary.infinite(),
@@ -273,7 +280,9 @@ def paper_blueprint() -> rrb.Blueprint:
                 plot("plots/joint_torque_nm", "Fig. 7: joint torques [N m]"),
                 plot("plots/disturbance_n", "Fig. 8: disturbance d [N]"),
                 plot("plots/adaptive", "adaptive estimate |delta_hat|"),
+                *(_vehicle_cells() if vehicle else ()),
                 grid_columns=2,
+                row_shares=[3, 2, 2, 2] if vehicle else [3, 2, 2],  # Figs 4-5 stack 2 and 3
             ),
             column_shares=[2, 3],
         ),
@@ -282,4 +291,18 @@ def paper_blueprint() -> rrb.Blueprint:
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
         rrb.TimePanel(state="collapsed", timeline=TIMELINE),
+    )
+
+
+def _vehicle_cells() -> tuple[rrb.View | rrb.Container, ...]:
+    """The vehicle's panels: events beside its state and health counters."""
+    return (
+        rrb.TextLogView(origin="events", name="vehicle events, STATUSTEXT (sim time)"),
+        rrb.Vertical(
+            rrb.TimeSeriesView(
+                origin=state.VEHICLE_STATE,
+                name="vehicle: armed, mode, mission, items, failsafe",
+            ),
+            rrb.TimeSeriesView(origin="plots/health", name="health counters"),
+        ),
     )
