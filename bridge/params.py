@@ -22,8 +22,8 @@ Names follow PX4's ``GROUP_NAME`` upper case, at most 16 characters:
 ``COM_*``          link-loss failsafe, PX4's names and defaults
                    (`bridge.vehicle_commander`): ``COM_DL_LOSS_T``,
                    ``COM_OF_LOSS_T``, ``COM_FAIL_ACT_T``
-``SYS_FAILURE_EN``  failure injection allowed (1, the default of this simulator;
-                   PX4's is 0), `controller.vehicle_glue`
+``SYS_FAILURE_EN``  failure injection allowed (0, PX4's default: refused until a
+                   launcher or an operator enables it), `controller.vehicle_glue`
 ``CA_FAILURE_MODE`` motor failure handling, PX4's: 0 ignore, 1 allocate around a
                    failed motor (`controller.allocation`)
 =================  ===========================================================
@@ -444,7 +444,7 @@ def failure_param_specs() -> list[ParamSpec]:
     return [
         ParamSpec(
             name="SYS_FAILURE_EN",
-            default=1.0,
+            default=0.0,
             min=0.0,
             max=1.0,
             unit="",

@@ -141,8 +141,8 @@ class ControllerNodeConfig:
     recording_id : Rerun recording id shared with the other processes of the run.
     zenoh_config, zenoh_credentials : Zenoh JSON5 configuration and credentials files
         (`bridge.zenoh_link.ArmLink.open`); None = the built-in peer configuration.
-    failure_injection : forward MAV_CMD_INJECT_FAILURE to the plant (False: answer
-        DENIED, as PX4 with ``SYS_FAILURE_EN = 0``).
+    failure_injection : ``SYS_FAILURE_EN``'s start value: forward MAV_CMD_INJECT_FAILURE
+        to the plant (False, PX4's default ``SYS_FAILURE_EN = 0``: answer DENIED).
     """
 
     instance: int = 0
@@ -169,7 +169,7 @@ class ControllerNodeConfig:
     recording_id: str | None = None
     zenoh_config: str | None = None
     zenoh_credentials: str | None = None
-    failure_injection: bool = True
+    failure_injection: bool = False
 
     def __post_init__(self) -> None:
         if self.instance < 0:

@@ -37,8 +37,9 @@ detector sees a stuck ESC as healthy); ours holds the plant's thrust bit for bit
 in strict lockstep.
 
 PX4 refuses injection unless ``SYS_FAILURE_EN`` = 1; so does this vehicle, whose
-parameter starts at the controller's ``--failure-injection`` (default on: this is
-a simulator) and can be set at run time. Off,
+parameter starts at 0, PX4's default (the controller's ``--failure-injection``
+starts it at 1; the launcher and the tests that inject pass it), and can be set
+at run time. Off,
 every request is answered DENIED with a STATUSTEXT saying why. A client that
 retries a command while the first one is in flight (MAVSDK resends after
 0.5 s) is not forwarded twice: the pending ACK answers it.

@@ -275,9 +275,9 @@ def _add_controller_parser(sub) -> None:
     p.add_argument(
         "--failure-injection",
         action=argparse.BooleanOptionalAction,
-        default=True,
-        help="forward MAV_CMD_INJECT_FAILURE (MAVSDK failure.inject) to the plant; "
-        "--no-failure-injection answers DENIED, as PX4 with SYS_FAILURE_EN=0 (default: on)",
+        default=False,
+        help="SYS_FAILURE_EN=1 at start: forward MAV_CMD_INJECT_FAILURE (MAVSDK failure.inject) "
+        "to the plant (default: off, DENIED, PX4's SYS_FAILURE_EN=0)",
     )
     p.set_defaults(func=_cmd_controller)
 

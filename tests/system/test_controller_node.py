@@ -448,18 +448,25 @@ def test_sys_failure_en_gates_injection_at_run_time(run) -> None:
                     return None, list(plant.others)
             return None, list(plant.others)
 
-        # When SYS_FAILURE_EN is set to 0 and a failure injected
-        set_param(0.0)
+        # When a failure is injected with nothing enabling it (PX4's default SYS_FAILURE_EN 0)
         result, got = inject()
         # Then it is DENIED and never reaches the plant
         assert result == mavlink.MAV_RESULT_DENIED
         assert not [m for m in got if m.get_type() == "COMMAND_LONG"]
-        # When it is set back to 1, the same injection is forwarded to the plant
+        # When SYS_FAILURE_EN is set to 1, the same injection is forwarded to the plant
         set_param(1.0)
         result, got = inject()
         forwarded = [m for m in got if m.get_type() == "COMMAND_LONG" and m.command == 420]
         assert result is None and len(forwarded) == 1  # (its ACK would come from the plant)
         assert (forwarded[0].param1, forwarded[0].param2, forwarded[0].param3) == (101, 1, 3)
+        # (the fake plant never answers: after 1 s the requester gets FAILED)
+        late = gcs_recv(gcs, "COMMAND_ACK", lambda m: m.command == 420)
+        assert late.result == mavlink.MAV_RESULT_FAILED
+        # When it is set back to 0, injections are DENIED again
+        set_param(0.0)
+        result, got = inject()
+        assert result == mavlink.MAV_RESULT_DENIED
+        assert not [m for m in got if m.get_type() == "COMMAND_LONG"]
     finally:
         gcs.close()
 

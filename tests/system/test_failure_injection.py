@@ -145,6 +145,7 @@ def run_scenario(
         "--law", law,
         "--gcs-link", f"udpout:127.0.0.1:{gcs_port}", "--api-link", f"udpout:127.0.0.1:{api_port}",
         "--log", str(tmp_path / "controller.npz"), "--joint-timeout", "10",
+        "--failure-injection",  # SYS_FAILURE_EN = 1: off by default, as in PX4
     )  # fmt: skip
     plant_lines, ctrl_lines = Lines(plant), Lines(controller)
     gcs = mavutil.mavlink_connection(

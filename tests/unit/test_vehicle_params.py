@@ -102,6 +102,7 @@ def test_mission_limits_follow_the_mis_parameters(store) -> None:
 
 
 def test_ca_failure_mode_takes_0_or_1_only(store) -> None:
+    assert store.get("SYS_FAILURE_EN") == 0.0  # PX4's 0: injection refused until enabled
     assert store.get("CA_FAILURE_MODE") == 1.0  # PX4's 1: allocate around a failed motor
     refused = store.set("CA_FAILURE_MODE", 0.5)
     assert not refused.accepted and refused.value == 1.0 and "whole number" in refused.reason
