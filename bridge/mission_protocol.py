@@ -18,9 +18,15 @@ exactly as it was (atomic). In detail:
   MAV_MISSION_DENIED, with a STATUSTEXT saying why.
 * A second upload from another peer while one runs is MAV_MISSION_ERROR ("busy");
   a new MISSION_COUNT from the same peer restarts its upload.
-* A repeat of the item just received is answered by re-requesting the expected
-  one (the ground station missed our request); any other sequence number ends the
-  upload with MAV_MISSION_INVALID_SEQUENCE. An item of another mission_type ends it
+* An item already received (a late answer to a re-request of ours) is ignored,
+  as PX4 does now (``handle_mission_item_both``: "Item sequence not expected,
+  ignore item"): the re-request timer below covers a request that got lost.
+  Answering it with a request would echo: MAVSDK answers every request with the
+  item again and counts it against its 5 sends per item (``UploadWorkItem::
+  process_mission_request_int``), so one late item would make every later item
+  travel twice, and each further late one once more, until MAVSDK gives up with
+  TIMEOUT. A sequence number ahead of the expected one ends the upload with
+  MAV_MISSION_INVALID_SEQUENCE. An item of another mission_type ends it
   with MAV_MISSION_ERROR; a legacy float MISSION_ITEM with MAV_MISSION_UNSUPPORTED
   (the vehicle asks for MISSION_ITEM_INT and advertises MISSION_INT).
 * No item within ``item_timeout_s``: the request is repeated, ``retries`` times;
@@ -297,10 +303,9 @@ class MissionProtocol:
                 Note(f"mission upload ended: item {item.seq} has mission_type {item.mission_type}"),
                 self._ack(peer, mavlink.MAV_MISSION_ERROR, MISSION),
             ]
-        if item.seq != expected:
-            if item.seq == expected - 1:  # a repeat: our request for `expected` got lost
-                up.deadline_s = now_s + self.item_timeout_s
-                return [self._request(up)]
+        if item.seq < expected:
+            return []  # a late duplicate (module notes): the re-request timer runs on
+        if item.seq > expected:
             self._upload = None
             return [
                 Note(f"mission upload ended: item {item.seq} sent, {expected} requested"),

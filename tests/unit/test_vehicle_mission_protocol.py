@@ -129,10 +129,92 @@ def test_wrong_sequence_ends_the_upload_with_invalid_sequence(proto) -> None:
     assert stored_same(proto, HELIX)
 
 
-def test_repeated_item_is_answered_by_requesting_the_expected_one(proto) -> None:
+def test_an_item_already_received_is_ignored_and_the_timer_runs_on(proto) -> None:
     upload(proto, WAYPOINTS, stop_after=3)
-    out = proto.handle(message_from_item(WAYPOINTS[2], GCS), GCS, 0.1, busy=None)
-    assert [r.seq for r in sent(out, "MISSION_REQUEST_INT")] == [3] and proto.uploading
+    for late in (WAYPOINTS[2], WAYPOINTS[0]):  # answers to re-requests of ours, late
+        assert proto.handle(message_from_item(late, GCS), GCS, 0.1, busy=None) == []
+    assert proto.uploading
+    # the re-request timer still covers a lost request for item 3
+    assert [r.seq for r in sent(proto.poll(TIMEOUT_S), "MISSION_REQUEST_INT")] == [3]
+
+
+class MavsdkUpload:
+    """MAVSDK 4.x's upload retry accounting (``MavlinkMissionTransferClient::UploadWorkItem``).
+
+    Every item sent counts one of ``RETRIES`` (5) sends of that item; a request for
+    the next item starts the count again; a request for an item already sent is
+    answered with it again, or with TIMEOUT once the 5 sends are spent; 0.5 s
+    without a request counts one too (no resend).
+    """
+
+    RETRIES, TIMEOUT_S = 5, 0.5
+
+    def __init__(self, items) -> None:
+        self.items, self.next_seq, self.sends, self.result = items, 0, 1, ""
+        self.deadline_s, self.max_sends = self.TIMEOUT_S, 1
+
+    def on_request(self, seq: int, now_s: float) -> list:
+        if seq > self.next_seq:
+            return []
+        if seq < self.next_seq and self.sends >= self.RETRIES:
+            self.result = "timeout"
+            return []
+        if seq == self.next_seq:
+            self.sends = 0
+        self.deadline_s, self.next_seq = now_s + self.TIMEOUT_S, seq + 1
+        self.sends += 1
+        self.max_sends = max(self.max_sends, self.sends)
+        return [message_from_item(self.items[seq], GCS)]
+
+    def on_clock(self, now_s: float) -> None:
+        if now_s >= self.deadline_s:
+            if self.sends >= self.RETRIES:
+                self.result = "timeout"
+            self.sends, self.deadline_s = self.sends + 1, now_s + self.TIMEOUT_S
+
+
+def fly_upload(proto, items, stalls: list[float], stall_s: float = 0.3) -> MavsdkUpload:
+    """Upload ``items`` from a `MavsdkUpload` whose thread stalls ``stall_s`` at each time
+    in ``stalls`` (a loaded machine), 10 ms each way; the vehicle polls every 10 ms."""
+    client, dt, now = MavsdkUpload(items), 0.01, 0.0
+    to_vehicle = [(dt, count(len(items)))]
+    to_client: list = []
+    while not client.result and now < 60.0:
+        now = round(now + dt, 6)
+        for t, msg in [m for m in to_vehicle if m[0] <= now]:
+            to_vehicle.remove((t, msg))
+            out = proto.handle(msg, GCS, now, busy=None)
+            to_client += [(now + dt, o.msg) for o in out if isinstance(o, Outgoing)]
+        to_client += [(now + dt, o.msg) for o in proto.poll(now) if isinstance(o, Outgoing)]
+        if any(t <= now < t + stall_s for t in stalls):
+            continue  # the client's thread is not scheduled: its messages wait
+        for t, msg in [m for m in to_client if m[0] <= now]:
+            to_client.remove((t, msg))
+            if msg.get_type() == "MISSION_REQUEST_INT":
+                to_vehicle += [(now + dt, m) for m in client.on_request(msg.seq, now)]
+            elif msg.get_type() == "MISSION_ACK":
+                client.result = "accepted" if msg.type == 0 else f"refused {msg.type}"
+        client.on_clock(now)
+    return client
+
+
+def test_late_items_under_load_cost_mavsdk_one_send_each_and_do_not_echo() -> None:
+    # Given a 100-waypoint upload whose client stalls 0.3 s (beyond the vehicle's
+    # 0.25 s re-request) six times, as a loaded machine does
+    items = encode(
+        PoseWaypointTrajectory(
+            [(0.5 * k, [0.2 + 0.001 * k, 0.0, 1.5], [0.0, 0.0, math.pi]) for k in range(100)]
+        )
+    )
+    proto = MissionProtocol(
+        validate=mission_validator(limits=MissionLimits()), item_timeout_s=0.25, retries=20
+    )
+    client = fly_upload(proto, items, stalls=[0.2, 0.6, 1.0, 1.4, 1.8, 2.2])
+    # Then it is accepted and no item needed more than 2 of MAVSDK's 5 sends (with the
+    # old "re-request on a repeat" each stall made every later item travel once more,
+    # and the sixth stall hit MAVSDK's limit: TIMEOUT)
+    assert client.result == "accepted" and stored_same(proto, items)
+    assert client.max_sends == 2
 
 
 def test_invalid_mission_is_refused_with_the_result_of_its_field(proto) -> None:
