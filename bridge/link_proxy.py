@@ -7,9 +7,16 @@ Topology (the vehicle's ``udpout`` link and a client listening as MAVSDK does)::
 
 * **Loss**: each MAVLink *frame* (not datagram: the endpoint packs several frames
   into one datagram) is dropped with probability ``drop_to_client`` /
-  ``drop_to_vehicle``, from one seeded generator per direction, so a run is
-  repeatable given the same traffic (in the spirit of MAVSDK's lossy mission
-  transfer test).
+  ``drop_to_vehicle``, from one seeded generator per direction (in the spirit of
+  MAVSDK's lossy mission transfer test). Which frames that hits depends on how
+  telemetry interleaves with the exchange, i.e. on thread timing, so it is not
+  repeatable under load. ``max_drops_per_content`` bounds the loss so that its
+  worst case is known whatever the timing: a frame whose content (source ids,
+  message id, payload: not the sequence number or the signature) was already
+  dropped that often passes, so a retransmission (the same MISSION_ITEM_INT,
+  MISSION_REQUEST_INT, PARAM_SET, PARAM_VALUE again) is lost at most that many
+  times; ``spare_ids`` are message ids never dropped (a frame no protocol retry
+  covers, such as the final MISSION_ACK of an upload to MAVSDK).
 * **Signing for a client that cannot sign** (MAVSDK's Python binding has no
   signing API): with ``sign_key``, every unsigned frame from the client is
   re-packed as a signed MAVLink 2 frame (same source ids and sequence number,
@@ -36,6 +43,7 @@ import socket
 import sys
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -46,6 +54,28 @@ from bridge.signing import SigningKeyError, is_signed, load_key, timestamp_from_
 _V2, _V1 = mavlink.PROTOCOL_MARKER_V2, mavlink.PROTOCOL_MARKER_V1
 #: Datagrams handled per socket and wake-up, so one direction cannot starve the other.
 _BURST = 64
+
+
+def content_key(frame: bytes) -> bytes:
+    """What identifies a frame's content: source ids, message id, payload.
+
+    The sequence number, the CRC and a signature block are left out, so a
+    retransmission of the same message has the same key.
+    """
+    if frame and frame[0] == _V2 and len(frame) >= mavlink.HEADER_LEN_V2:
+        return frame[5 : mavlink.HEADER_LEN_V2 + frame[1]]
+    if frame and frame[0] == _V1 and len(frame) >= mavlink.HEADER_LEN_V1:
+        return frame[3 : mavlink.HEADER_LEN_V1 + frame[1]]
+    return frame
+
+
+def message_id(frame: bytes) -> int | None:
+    """The message id of a MAVLink frame (None for bytes that are not one)."""
+    if frame and frame[0] == _V2 and len(frame) >= mavlink.HEADER_LEN_V2:
+        return int.from_bytes(frame[7:10], "little")
+    if frame and frame[0] == _V1 and len(frame) >= mavlink.HEADER_LEN_V1:
+        return frame[5]
+    return None
 
 
 def split_frames(data: bytes) -> list[bytes]:
@@ -78,6 +108,7 @@ class DirectionStats:
     frames: int = 0
     dropped: int = 0
     signed: int = 0
+    spared: int = 0  # drawn for dropping, passed by the loss bounds
 
 
 class _Signer:
@@ -125,6 +156,9 @@ class LinkProxy:
         system, source component): two proxies signing for clients with the same ids
         (two MAVSDK instances are both 245/190) need different link ids, or the
         vehicle takes one's frames for replays of the other's.
+    max_drops_per_content : drop a frame only if fewer frames with its content
+        (`content_key`) were dropped before, per direction; None = no bound.
+    spare_ids : message ids never dropped.
     """
 
     def __init__(
@@ -139,6 +173,8 @@ class LinkProxy:
         sign_key: bytes | None = None,
         link_id: int = 200,
         wall_clock: Callable[[], float] = time.time,
+        max_drops_per_content: int | None = None,
+        spare_ids: frozenset[int] = frozenset(),
     ) -> None:
         for p in (drop_to_client, drop_to_vehicle):
             if not 0.0 <= p <= 1.0:
@@ -146,6 +182,9 @@ class LinkProxy:
         self.drop = {True: drop_to_client, False: drop_to_vehicle}
         self._rng = {True: random.Random(seed), False: random.Random(seed + 1)}
         self.stats = {True: DirectionStats(), False: DirectionStats()}  # key: to_client
+        self.max_drops_per_content = max_drops_per_content
+        self.spare_ids = frozenset(spare_ids)
+        self._dropped: dict[bool, Counter[bytes]] = {True: Counter(), False: Counter()}
         self._signer = _Signer(sign_key, link_id, wall_clock) if sign_key is not None else None
         self._client_addr = (host, client_port)
         self._vehicle_addr: tuple[str, int] | None = None
@@ -228,8 +267,10 @@ class LinkProxy:
         for frame in split_frames(data):
             stats.frames += 1
             if rng.random() < p:
-                stats.dropped += 1
-                continue
+                if self._may_drop(frame, to_client):
+                    stats.dropped += 1
+                    continue
+                stats.spared += 1
             if not to_client and self._signer is not None:
                 signed = self._signer.sign(frame)
                 if signed is not None:
@@ -248,6 +289,18 @@ class LinkProxy:
             sock.sendto(b"".join(kept), dest)
         except OSError:
             pass  # the peer is not listening (yet): UDP drops it, as the network would
+
+    def _may_drop(self, frame: bytes, to_client: bool) -> bool:
+        """The loss bounds allow dropping ``frame`` (and count it if so)."""
+        if message_id(frame) in self.spare_ids:
+            return False
+        if self.max_drops_per_content is None:
+            return True
+        seen, key = self._dropped[to_client], content_key(frame)
+        if seen[key] >= self.max_drops_per_content:
+            return False
+        seen[key] += 1
+        return True
 
 
 def main(argv: list[str] | None = None) -> int:
