@@ -49,11 +49,12 @@ key (signing off) is refused too. A new key is used at once and written back to
 the key file.
 
 Link loss: the commander (`bridge.vehicle_commander`) watches each link's peer
-(from its first HEARTBEAT on); ``link_roles`` says which links are ground
-stations' (loss time ``COM_DL_LOSS_T``) and which are API links
-(``COM_OF_LOSS_T``), and a role is lost when all its watched links are silent.
+(from its first MAV_TYPE_GCS HEARTBEAT on, as PX4); ``link_roles`` says which links
+are ground stations' (loss time ``COM_DL_LOSS_T``, fed by GCS heartbeats only) and
+which are API links (``COM_OF_LOSS_T``, fed by any message), and a role is lost
+when all its watched links are silent.
 Its HoldEvent / LandEvent carry the failsafe's ``reason``. MAVSDK sends only
-a 1 Hz HEARTBEAT when idle, too seldom for a 1 s loss time, so on links whose loss
+a 1 Hz HEARTBEAT when idle, too seldom for a 1 s loss time, so on API links whose loss
 time is under 3 s the endpoint sends a PING request every ``ping_interval_s``;
 MAVSDK (and PX4) answer it, and the answer keeps the link alive. The endpoint
 answers PING requests itself, as PX4 does.
@@ -528,8 +529,8 @@ class VehicleEndpoint:
                 if not accepted:
                     continue
                 try:
-                    heartbeat = msg.get_type() == "HEARTBEAT"
-                    self._emit(self.commander.link_heard(i, now, heartbeat=heartbeat))
+                    gcs = msg.get_type() == "HEARTBEAT" and msg.type == mavlink.MAV_TYPE_GCS
+                    self._emit(self.commander.link_heard(i, now, gcs_heartbeat=gcs))
                     self._dispatch(msg, i, now, verdict)
                 except Exception as exc:  # one bad message must not stop the vehicle
                     self.counters["errors"] += 1
@@ -618,6 +619,8 @@ class VehicleEndpoint:
             return
         self._next_probe_s = now + self.config.ping_interval_s
         for link, role in zip(self.links, self._roles, strict=True):
+            if role is LinkRole.GCS:
+                continue  # only GCS heartbeats keep a GCS link alive: a PING answer would not
             if 0.0 < self.params.get(LOSS_TIME_PARAM[role]) < PROBE_BELOW_S:
                 self._ping_seq = (self._ping_seq + 1) % 2**32
                 t_us = int((now - self._boot_s) * 1e6)

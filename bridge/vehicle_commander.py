@@ -34,11 +34,20 @@ mission is COMPLETE (the mode stays MISSION, holding the final pose, as PX4's
 does); entering MISSION again restarts it.
 
 Link-loss failsafe (after PX4's commander and failsafe framework). Each link
-has a role, GCS or API. A link has a *peer* once a HEARTBEAT arrived on it (the
-MAVLink way of saying "I am connected"; PX4 likewise counts a ground station as
-connected from its heartbeat); from then on any accepted message (HEARTBEAT or
-other) keeps it alive. A link that never had a peer is never watched, so a
-script that only sends commands, or no client at all, never trips it. A *role*
+has a role, GCS or API. A link has a *peer* once a HEARTBEAT of type
+MAV_TYPE_GCS arrived on it (the MAVLink way of a ground station, or MAVSDK as
+one, saying "I am connected"). PX4 counts exactly those for ``COM_DL_LOSS_T``:
+its receiver records a heartbeat's type only for MAV_TYPE_GCS or its own system
+(``MavlinkReceiver::handle_message_heartbeat``) and ``Commander::dataLinkCheck``
+takes ``_datalink_last_heartbeat_gcs`` from ``telemetry.heartbeat_type_gcs``
+alone (PX4-Autopilot ``src/modules/commander/Commander.cpp``); a heartbeat of
+any other type (a camera, a companion computer, a stray peer) neither arms nor
+feeds it. So a GCS link stays alive on GCS heartbeats only (its loss time must
+exceed the ground station's heartbeat period, 1 s); an API link, whose loss time
+is short, is kept alive by any accepted message once it has a peer (the PING
+probes of `bridge.vehicle` answer for an idle MAVSDK). A link that never had a
+peer is never watched, so a script that only sends commands, or no client at
+all, never trips it. A *role*
 is lost once nothing arrived on any of its watched links for longer than its
 loss time: ``COM_DL_LOSS_T`` (default 10 s, PX4's value) for GCS,
 ``COM_OF_LOSS_T`` (default 1 s, PX4's offboard-loss value) for API; 0 turns the
@@ -282,16 +291,18 @@ class Commander:
 
     # ------------------------------------------------------ link-loss failsafe
 
-    def link_heard(self, link: int, now_s: float, *, heartbeat: bool = True) -> list[Output]:
-        """An accepted message arrived on ``link`` (its index) from a peer.
+    def link_heard(self, link: int, now_s: float, *, gcs_heartbeat: bool = True) -> list[Output]:
+        """An accepted message arrived on ``link`` (its index).
 
-        Only a HEARTBEAT (``heartbeat`` True) makes a link that has no peer yet
-        one that is watched; afterwards any message keeps it alive.
+        ``gcs_heartbeat``: it is a HEARTBEAT of type MAV_TYPE_GCS. Only such a
+        heartbeat makes a link that has no peer yet one that is watched, and only
+        such heartbeats keep a GCS link alive; any message keeps a watched API
+        link alive (module notes).
         """
-        if self._heard_s[link] is None and not heartbeat:
+        role = self._link_roles[link]
+        if not gcs_heartbeat and (role is LinkRole.GCS or self._heard_s[link] is None):
             return []
         self._heard_s[link] = now_s
-        role = self._link_roles[link]
         if role not in self._lost:
             return []
         self._lost.discard(role)

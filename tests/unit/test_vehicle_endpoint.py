@@ -268,8 +268,8 @@ def test_only_links_with_a_short_loss_time_are_probed(links) -> None:
     assert pings == {"gcs": 0, "api": 8}  # COM_DL_LOSS_T 10 s: the heartbeat is enough
 
 
-def test_api_link_loss_during_a_mission_holds_through_the_endpoint(links) -> None:
-    endpoint, gcs, api, clock = links
+def start_mission(endpoint, gcs, clock) -> None:
+    """A fresh state, a stored mission, then arm and start from ``gcs``."""
     endpoint.publish(
         VehicleState(
             valid=True,
@@ -283,7 +283,6 @@ def test_api_link_loss_during_a_mission_holds_through_the_endpoint(links) -> Non
     )
     endpoint.step()
     endpoint.commander.on_mission(MissionAcceptedEvent(MISSION))
-    api.send(mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3))
     for cmd in (
         mavlink.MAVLink_command_long_message(1, 1, 400, 0, 1, *(math.nan,) * 6),
         mavlink.MAVLink_command_long_message(1, 1, 300, 0, 0, 0, *(math.nan,) * 5),
@@ -292,6 +291,32 @@ def test_api_link_loss_during_a_mission_holds_through_the_endpoint(links) -> Non
         clock.t += 0.01
         endpoint.step()
     assert endpoint.status().mode is FlightMode.MISSION
+
+
+def test_a_heartbeat_of_another_type_arms_no_ground_station_failsafe(links) -> None:
+    endpoint, gcs, _, clock = links
+    # Given one HEARTBEAT of type 18 (onboard controller) from system 77 on the GCS link
+    stray = mavlink.MAVLink_heartbeat_message(18, 8, 0, 0, 0, 3)
+    gcs.sock.sendto(HilEncoder(system_id=77, component_id=1).pack(stray), gcs.vehicle)
+    start_mission(endpoint, gcs, clock)
+    # When nothing more arrives for longer than COM_DL_LOSS_T (10 s)
+    clock.t += 11.0
+    endpoint.step()
+    # Then nothing is lost: PX4 counts only MAV_TYPE_GCS heartbeats
+    assert endpoint.status().mode is FlightMode.MISSION and endpoint.commander.link_losses == 0
+    # And a ground station's heartbeat (type 6) does arm it
+    gcs.send(mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3))
+    clock.t += 0.01
+    endpoint.step()
+    clock.t += 10.1
+    endpoint.step()
+    assert HoldEvent("GCS link lost") in endpoint.poll_events()
+
+
+def test_api_link_loss_during_a_mission_holds_through_the_endpoint(links) -> None:
+    endpoint, gcs, api, clock = links
+    api.send(mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3))
+    start_mission(endpoint, gcs, clock)
     clock.t += 1.2  # the API peer has gone silent for > COM_OF_LOSS_T
     endpoint.step()
     assert HoldEvent("API link lost") in endpoint.poll_events()

@@ -85,21 +85,28 @@ def test_a_link_that_never_had_a_peer_is_never_lost(settings) -> None:
     assert c.tick(1000.0) == [] and c.status().links_lost == ()
 
 
-def test_only_a_heartbeat_makes_a_link_watched(settings) -> None:
+@pytest.mark.parametrize("role", [LinkRole.GCS, LinkRole.API])
+def test_only_a_gcs_heartbeat_makes_a_link_watched(settings, role) -> None:
+    settings["COM_OF_LOSS_T"] = settings["COM_DL_LOSS_T"]  # one timeline for both roles
     c = Commander(
         setting=settings.__getitem__,
         origin_alt_msl_m=ORIGIN_ALT_M,
         state_timeout_s=1e9,
-        link_roles=(LinkRole.GCS,),
+        link_roles=(role,),
     )
     c.on_state(state(), 0.0)
-    c.link_heard(GCS, 0.0, heartbeat=False)  # a script's command: no connected peer yet
+    # a script's command, or a HEARTBEAT of another type (a camera, a stray peer):
+    # no connected ground station yet (the endpoint passes gcs_heartbeat False for both)
+    c.link_heard(0, 0.0, gcs_heartbeat=False)
     fly(c)
     assert c.tick(100.0) == [] and c.mode is FlightMode.MISSION
-    c.link_heard(GCS, 100.0)  # its HEARTBEAT: watched from now on
-    c.link_heard(GCS, 109.0, heartbeat=False)  # any message keeps it alive
-    assert c.tick(119.0) == []
-    assert events(c.tick(119.05)) == [HoldEvent("GCS link lost")]
+    c.link_heard(0, 100.0)  # its GCS HEARTBEAT: watched from now on
+    c.link_heard(0, 109.0, gcs_heartbeat=False)
+    if role is LinkRole.GCS:  # PX4: only GCS heartbeats feed COM_DL_LOSS_T
+        assert events(c.tick(110.05)) == [HoldEvent("GCS link lost")]
+    else:  # any message keeps an API link alive
+        assert c.tick(119.0) == []
+        assert events(c.tick(119.05)) == [HoldEvent("API link lost")]
 
 
 def test_one_ground_station_leaving_while_another_stays_is_no_loss(settings) -> None:
