@@ -25,6 +25,10 @@ Embedding in the controller process (narrow interface, never blocks the caller):
                                           # failsafe, links_lost
     endpoint.stop()
 
+Every command's parameters are checked first, as MAVLink's common.xml and PX4
+define them (`bridge.command_checks`): a malformed one is DENIED with a STATUSTEXT
+saying which parameter and why, counted in ``commands_malformed``, and never acted on.
+
 Commands the controller answers itself (MAV_CMD_INJECT_FAILURE, forwarded to the
 plant): put their ids in ``forward_commands``; each one received becomes a
 `CommandRequest` event and gets no COMMAND_ACK from the endpoint. The controller
@@ -73,6 +77,7 @@ from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from bridge.command_checks import check_command, command_name
 from bridge.frames import PX4_SITL_HOME, GeodeticOrigin
 from bridge.hil import HilDecoder
 from bridge.mission_protocol import MissionProtocol, Validator
@@ -425,6 +430,7 @@ class VehicleEndpoint:
         self.counters: dict[str, int] = {
             "rx": 0,
             "commands": 0,
+            "commands_malformed": 0,
             "ignored": 0,
             "errors": 0,
             "signing_unsigned": 0,
@@ -714,6 +720,18 @@ class VehicleEndpoint:
                 home = self.commander.home_W_m
                 base = self.config.origin.alt_msl_m + (float(home[2]) if home is not None else 0.0)
                 p = (*p[:6], base + float(msg.z))
+        why = check_command(command, p)
+        if why is not None:  # malformed: DENIED before anything reads it
+            self.counters["commands_malformed"] += 1
+            self._emit([Note(f"{command_name(command)} refused: {why}")])
+            self.links[peer.link].send(
+                [
+                    mavlink.MAVLink_command_ack_message(
+                        command, mavlink.MAV_RESULT_DENIED, 0, 0, peer.system_id, peer.component_id
+                    )
+                ]
+            )
+            return
         if command in self.forward_commands:
             self._emit([CommandRequest(command, p, peer)])  # no ACK now: `answer` sends it
             return
@@ -741,7 +759,9 @@ class VehicleEndpoint:
             )
             builder = ON_REQUEST.get(msg_id)
             after = builder(self._context(now)) if builder is not None else []
-            if builder is None:
+            if command == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES and p[0] == 0:
+                result, after = mavlink.MAV_RESULT_ACCEPTED, []  # p1 0: nothing requested
+            elif builder is None:
                 result = mavlink.MAV_RESULT_UNSUPPORTED
             else:
                 result = (

@@ -19,10 +19,17 @@ command                   behaviour
 193 DO_PAUSE_CONTINUE     p1 = 0 holds, p1 = 1 continues the mission.
 17 NAV_LOITER_UNLIM       hold.
 22 NAV_TAKEOFF            armed only; p7 altitude AMSL [m], NaN: home +
-                          MIS_TAKEOFF_ALT. Mode TAKEOFF, then HOLD within 0.2 m.
+                          MIS_TAKEOFF_ALT; the target height must lie within
+                          [MIS_MIN_ALT, the workspace top] (`mission.
+                          validation.MissionLimits`, 30 m). Mode TAKEOFF, then
+                          HOLD within 0.2 m.
 21 NAV_LAND               armed only; mode LAND; disarms once the state reports
                           ON_GROUND.
 ========================  =====================================================
+
+Parameters reach this machine already checked against the MAVLink definitions
+(`bridge.command_checks`); what needs the vehicle's state (home, limits) is
+checked here.
 
 Entering MISSION needs a stored mission, arming and a valid state; starting it
 (not resuming a held one) also needs the end-effector within MIS_START_TOL /
@@ -85,6 +92,7 @@ from enum import Enum
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
+from bridge.command_checks import ARM_FORCE_MAGIC
 from bridge.vehicle_modes import FlightMode, mode_from_px4
 from bridge.vehicle_state import (
     ArmEvent,
@@ -103,10 +111,11 @@ from bridge.vehicle_state import (
     VehicleState,
 )
 from mission.encoding import EndEffectorMission
-from mission.validation import start_pose_error
+from mission.validation import MissionLimits, start_pose_error
 
-ARM_FORCE_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM p2 that forces (PX4, MAVSDK kill())
 TAKEOFF_DONE_M = 0.2
+#: Highest vehicle altitude a takeoff may aim at: the top of the mission workspace [m].
+WORKSPACE_TOP_M = MissionLimits().workspace_max_W_m[2]
 
 
 class LinkRole(Enum):
@@ -152,7 +161,7 @@ class Commander:
     Parameters
     ----------
     setting : ``name -> value`` of the vehicle parameters it uses
-        (MIS_TAKEOFF_ALT, MIS_START_TOL, MIS_START_ATOL, and COM_DL_LOSS_T,
+        (MIS_TAKEOFF_ALT, MIS_MIN_ALT, MIS_START_TOL, MIS_START_ATOL, and COM_DL_LOSS_T,
         COM_OF_LOSS_T, COM_FAIL_ACT_T when it has links), read when needed.
     origin_alt_msl_m : altitude of the world origin [m], to read takeoff p7.
     state_timeout_s : a vehicle state older than this is no state [s].
@@ -442,6 +451,12 @@ class Commander:
                 if math.isfinite(p[6])
                 else home_z + self.setting("MIS_TAKEOFF_ALT")
             )
+            low, high = self.setting("MIS_MIN_ALT"), WORKSPACE_TOP_M
+            if not low <= z <= high:
+                return _denied(
+                    f"takeoff refused: altitude {z:g} m outside [{low:g}, {high:g}] m "
+                    "(MIS_MIN_ALT, the workspace top)"
+                )
             self._takeoff_z_m = z
             self.mode = FlightMode.TAKEOFF
             return _accepted(TakeoffEvent(z))

@@ -35,7 +35,12 @@ from mission.trajectory import PoseWaypointTrajectory
 NAN7 = (math.nan,) * 7
 P_E = np.array([0.2, 0.0, 1.5])
 R_E = rotation_from_ypr([3.0, 0.0, -3.0])
-SETTINGS = {"MIS_TAKEOFF_ALT": 2.5, "MIS_START_TOL": 0.1, "MIS_START_ATOL": 0.35}
+SETTINGS = {
+    "MIS_TAKEOFF_ALT": 2.5,
+    "MIS_MIN_ALT": 0.3,
+    "MIS_START_TOL": 0.1,
+    "MIS_START_ATOL": 0.35,
+}
 ORIGIN_ALT_M = 488.0
 MISSION = decode(
     encode(
@@ -249,6 +254,20 @@ def test_takeoff_then_hold_once_reached(cmd) -> None:
     assert cmd.on_state(state(p_WB_W_m=np.array([0, 0, 4.4])), 0.3) == [HoldEvent()]
     reply = cmd.command(mavlink.MAV_CMD_NAV_TAKEOFF, params(*NAN7[:6], ORIGIN_ALT_M + 3.0), 0.35)
     assert reply.outputs == [TakeoffEvent(3.0)]  # p7 is AMSL
+
+
+@pytest.mark.parametrize("z_m", [3.4e38, 30.01, 0.29, -1.0])
+def test_takeoff_outside_the_mission_altitudes_is_denied(cmd, z_m) -> None:
+    # MIS_MIN_ALT (0.3 m) to the workspace top (30 m); the 3.4e38 m first
+    arm(cmd)
+    reply = cmd.command(mavlink.MAV_CMD_NAV_TAKEOFF, params(*NAN7[:6], ORIGIN_ALT_M + z_m), 0.1)
+    assert reply.result == mavlink.MAV_RESULT_DENIED and cmd.mode is FlightMode.HOLD
+    assert "takeoff refused: altitude" in reply.outputs[0].text
+    for z_ok in (0.31, 29.99):
+        reply = cmd.command(
+            mavlink.MAV_CMD_NAV_TAKEOFF, params(*NAN7[:6], ORIGIN_ALT_M + z_ok), 0.1
+        )
+        assert [e.altitude_W_m for e in reply.outputs] == [pytest.approx(z_ok)]
 
 
 def test_land_then_disarm_on_the_ground(cmd) -> None:

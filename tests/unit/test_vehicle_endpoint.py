@@ -391,3 +391,29 @@ def test_signing_config_is_checked(tmp_path) -> None:
     assert VehicleEndpointConfig(
         links=(*links2, "udpout:127.0.0.1:3"), link_roles=("api",) * 3
     ).names() == ("API", "API2", "API3")
+
+
+@pytest.mark.parametrize(
+    ("command", "params", "why"),
+    [
+        (193, (math.nan, 0, 0, 0, 0, 0, 0), "DO_PAUSE_CONTINUE refused: param1 (continue) nan"),
+        (21, (0, 5, 0, math.nan, 1e9, 0, 0), "NAV_LAND refused: param2 (precision land mode) 5"),
+        (22, (0, 0, 0, math.nan, math.nan, math.nan, 3.4e38), "takeoff refused: altitude"),
+    ],
+    ids=["pause-nan", "land-garbage", "takeoff-3.4e38"],
+)
+def test_malformed_commands_mid_mission_are_denied_with_a_reason(links, command, params, why):
+    endpoint, gcs, _, clock = links
+    start_mission(endpoint, gcs, clock)
+    gcs.recv_all()
+    gcs.send(mavlink.MAVLink_command_long_message(1, 1, command, 0, *params))
+    clock.t += 0.01
+    endpoint.step()
+    got = gcs.recv_all()
+    (ack,) = [m for m in of(got, "COMMAND_ACK") if m.command == command]
+    assert ack.result == mavlink.MAV_RESULT_DENIED
+    assert any(why in m.text for m in of(got, "STATUSTEXT")), [
+        m.text for m in of(got, "STATUSTEXT")
+    ]
+    # and the mission flies on, untouched
+    assert endpoint.status().mode is FlightMode.MISSION
