@@ -202,6 +202,11 @@ class LinkProxy:
         self._thread: threading.Thread | None = None
 
     @property
+    def client_port(self) -> int:
+        """The port the client listens on."""
+        return self._client_addr[1]
+
+    @property
     def to_client(self) -> DirectionStats:
         """Vehicle -> client counts."""
         return self.stats[True]

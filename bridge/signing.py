@@ -73,6 +73,28 @@ class SigningMode(Enum):
     REQUIRED = "required"
 
 
+def link_modes(text: str, n_links: int) -> tuple[str, ...]:
+    """The per-link signing modes of a command-line value (``--signing``).
+
+    ``text`` is one mode for every link (``required``) or one per link, comma
+    separated, in the links' order (``off,required``: the GCS link off, the API
+    link required).
+
+    Raises
+    ------
+    ValueError
+        For an unknown mode or a count other than 1 or ``n_links``.
+    """
+    modes = tuple(m.strip() for m in text.split(","))
+    for m in modes:
+        SigningMode(m)  # ValueError names the bad one
+    if len(modes) == 1:
+        return modes * n_links
+    if len(modes) != n_links:
+        raise ValueError(f"--signing has {len(modes)} modes for {n_links} links")
+    return modes
+
+
 class Verdict(Enum):
     """What :meth:`SignatureChecker.check` found."""
 
@@ -235,6 +257,10 @@ class LinkEncoder:
         return frame
 
 
+#: The verdicts that drop a frame on a link that checks.
+DROP_VERDICTS = (Verdict.UNSIGNED, Verdict.BAD_SIGNATURE, Verdict.REPLAY)
+
+
 @dataclass(frozen=True)
 class Admission:
     """What :meth:`SigningGate.admit` decided: let the frame in, and what its signature was.
@@ -275,6 +301,8 @@ class SigningGate:
         self.checker = SignatureChecker(key) if key is not None else None
         self.dropped = [Counter[Verdict]() for _ in self.modes]  # since the last report
         self.dropped_total = Counter[Verdict]()
+        # per link, since the start; every key present, so another thread may read it
+        self.dropped_by_link = [Counter(dict.fromkeys(DROP_VERDICTS, 0)) for _ in self.modes]
 
     @property
     def key(self) -> bytes | None:
@@ -302,6 +330,7 @@ class SigningGate:
             return Admission(True, verdict)
         self.dropped[link][verdict] += 1
         self.dropped_total[verdict] += 1
+        self.dropped_by_link[link][verdict] += 1
         return Admission(False, verdict)
 
     def take_dropped(self, link: int) -> dict[Verdict, int]:

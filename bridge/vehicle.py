@@ -463,6 +463,29 @@ class VehicleEndpoint:
         """Armed, mode, mission and home as of the last step (an immutable snapshot)."""
         return self._status
 
+    def link_counters(self) -> dict[str, int]:
+        """The endpoint's counters, flat, for a health line or results.json (thread-safe read).
+
+        ``vehicle_<counter>`` for the totals of ``counters`` and, per link (by its
+        name, e.g. ``GCS``, ``API``), ``vehicle_<name>_rx`` (frames decoded),
+        ``_garbage_bytes``, ``_bad_crc``, ``_bad_frames``, ``_unknown_id`` (the
+        malformed input, `bridge.hil.DecoderStats`), ``_signing_unsigned``,
+        ``_signing_bad``, ``_signing_replay`` (frames the signing check dropped) and
+        ``_tx_errors`` (datagrams the socket refused).
+        """
+        out = {f"vehicle_{k}": v for k, v in list(self.counters.items())}
+        names = self.config.names()
+        for i, link in enumerate(self.links):
+            pre, st = f"vehicle_{names[i]}_", link.decoder.stats
+            out[pre + "rx"] = st.frames
+            for name in ("garbage_bytes", "bad_crc", "bad_frames", "unknown_id"):
+                out[pre + name] = getattr(st, name)
+            dropped = self.signing.dropped_by_link[i]
+            for verdict, counter in _DROP_COUNTERS.items():
+                out[pre + counter] = dropped[verdict]
+            out[pre + "tx_errors"] = link.tx_errors
+        return out
+
     def notify(self, text: str, severity: int = mavlink.MAV_SEVERITY_INFO) -> None:
         """Send a STATUSTEXT from the controller (e.g. a failsafe) on every link."""
         self._notes.put(Note(text, severity))

@@ -141,6 +141,9 @@ class ControllerNodeConfig:
     recording_id : Rerun recording id shared with the other processes of the run.
     zenoh_config, zenoh_credentials : Zenoh JSON5 configuration and credentials files
         (`bridge.zenoh_link.ArmLink.open`); None = the built-in peer configuration.
+    signing_key_file : the vehicle's MAVLink 2 signing key (`bridge.signing`); None = none.
+    signing : signing mode per vehicle link (`vehicle_links` order: GCS, API, extra),
+        ``off`` / ``optional`` / ``required``; empty = all off.
     failure_injection : ``SYS_FAILURE_EN``'s start value: forward MAV_CMD_INJECT_FAILURE
         to the plant (False, PX4's default ``SYS_FAILURE_EN = 0``: answer DENIED).
     """
@@ -169,6 +172,8 @@ class ControllerNodeConfig:
     recording_id: str | None = None
     zenoh_config: str | None = None
     zenoh_credentials: str | None = None
+    signing_key_file: str | None = None
+    signing: tuple[str, ...] = ()
     failure_injection: bool = False
 
     def __post_init__(self) -> None:
@@ -194,6 +199,16 @@ class ControllerNodeConfig:
                 raise ControllerConfigError(
                     f"vehicle link {link!r} is not udpout:HOST:PORT or udpin:HOST:PORT"
                 )
+        if self.vehicle:
+            from bridge.signing import SigningKeyError, load_key
+            from bridge.vehicle import VehicleConfigError
+
+            try:
+                self.endpoint_config()
+                if self.signing_key_file is not None:
+                    load_key(self.signing_key_file)  # readable and well formed, or say so now
+            except (VehicleConfigError, SigningKeyError) as exc:
+                raise ControllerConfigError(f"vehicle: {exc}") from None
         if self.rerun is not None:
             from bridge.rerun_sink import RerunSinkError, parse_sink
 
@@ -215,6 +230,14 @@ class ControllerNodeConfig:
         gcs = self.gcs_link or f"udpout:127.0.0.1:{GCS_PORT}"
         api = self.api_link or f"udpout:127.0.0.1:{API_PORT + self.instance}"
         return (gcs, api, *self.extra_links)
+
+    def endpoint_config(self):
+        """The vehicle endpoint's `bridge.vehicle.VehicleEndpointConfig`."""
+        from bridge.vehicle import VehicleEndpointConfig
+
+        return VehicleEndpointConfig(
+            links=self.vehicle_links, signing_key_file=self.signing_key_file, signing=self.signing
+        )
 
     @property
     def tcp_port(self) -> int:
@@ -397,6 +420,7 @@ class ControllerNode:
         self.gate_open = not config.gated
         self.vehicle = None  # bridge.vehicle.VehicleEndpoint once running
         self.failures = None  # controller.vehicle_glue.FailureForwarder with the vehicle
+        self._vehicle_counters: dict[str, int] = {}  # the endpoint's, as last read
         self._held_thrusts_n: dict[int, float] = {}  # failed rotor -> the thrust [N] it is held at
         self._answered_motors = np.zeros(8)  # the motor commands of the last answer
         self.recorder = None  # bridge.rerun_log.RunRecorder with --rerun
@@ -466,14 +490,14 @@ class ControllerNode:
             if cfg.autostart:
                 self._log_path(self.loop.trajectory)
         if cfg.vehicle:
-            from bridge.vehicle import VehicleEndpointConfig, make_vehicle_endpoint
+            from bridge.vehicle import make_vehicle_endpoint
 
             self.vehicle = make_vehicle_endpoint(
-                VehicleEndpointConfig(links=cfg.vehicle_links),
+                cfg.endpoint_config(),
                 controller_config=self.gains,
                 desc=self.desc,
             )
-            # --no-failure-injection is SYS_FAILURE_EN's start value (set before the thread runs)
+            # --failure-injection is SYS_FAILURE_EN's start value (set before the thread runs)
             self.vehicle.params.set("SYS_FAILURE_EN", float(cfg.failure_injection))
             self._open_failure_forwarder()
             self.vehicle.start()
@@ -541,6 +565,7 @@ class ControllerNode:
             if self._done and self.plan.mission is not None:
                 time.sleep(self.config.linger_s)  # the clients hear the end of the mission
             self.vehicle.stop()
+            self._vehicle_counters = self.vehicle.link_counters()  # for the final counters
             self.vehicle = None
         if self.recorder is not None:
             self.recorder.close()
@@ -960,9 +985,11 @@ class ControllerNode:
 
     # ---------------------------------------------------------------- report
     def all_counters(self) -> dict[str, int]:
-        """The process's counters, failure injection's included."""
+        """The process's counters, failure injection's and the vehicle endpoint's included."""
         more = vars(self.failures.counters) if self.failures is not None else {}
-        return {**vars(self.counters), **more}
+        if self.vehicle is not None:
+            self._vehicle_counters = self.vehicle.link_counters()
+        return {**vars(self.counters), **more, **self._vehicle_counters}
 
     def counters_line(self) -> str:
         """One line of the counters."""

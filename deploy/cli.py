@@ -217,12 +217,35 @@ def _cmd_controller(args: argparse.Namespace) -> int:
             recording_id=args.recording_id,
             zenoh_config=args.zenoh_config,
             zenoh_credentials=args.zenoh_credentials,
+            signing_key_file=args.signing_key,
+            signing=_signing_modes(args.signing, 2 + len(args.extra_link)),
             failure_injection=args.failure_injection,
         )
         return run_controller(config)
-    except (ControllerConfigError, GainsError, OSError) as exc:
+    except (ControllerConfigError, GainsError, OSError, ValueError) as exc:
         print(f"amsitl controller: error: {exc}", file=sys.stderr)
         return 2
+
+
+def _signing_modes(text: str | None, n_links: int) -> tuple[str, ...]:
+    """``--signing`` as one mode per link (ValueError for a bad value)."""
+    from bridge.signing import link_modes
+
+    return () if text is None else link_modes(text, n_links)
+
+
+def _add_signing_options(p, links: str) -> None:
+    p.add_argument(
+        "--signing-key",
+        default=None,
+        help="MAVLink 2 signing key file (32 raw bytes or 64 hex characters)",
+    )
+    p.add_argument(
+        "--signing",
+        default=None,
+        help=f"signing mode off|optional|required, one for every link or one per link, "
+        f"comma separated, in the order {links} (default off; needs --signing-key)",
+    )
 
 
 def _add_controller_parser(sub) -> None:
@@ -279,6 +302,7 @@ def _add_controller_parser(sub) -> None:
         help="SYS_FAILURE_EN=1 at start: forward MAV_CMD_INJECT_FAILURE (MAVSDK failure.inject) "
         "to the plant (default: off, DENIED, PX4's SYS_FAILURE_EN=0)",
     )
+    _add_signing_options(p, "GCS,API[,extra links]")
     p.set_defaults(func=_cmd_controller)
 
 
@@ -306,8 +330,11 @@ def _cmd_sitl(args: argparse.Namespace) -> int:
             zenoh_credentials=args.zenoh_credentials,
             plant_zenoh_config=args.plant_zenoh_config,
             plant_zenoh_credentials=args.plant_zenoh_credentials,
+            signing_key_file=args.signing_key,
+            signing=_signing_modes(args.signing, 2),
+            failure_injection=args.failure_injection,
         )
-    except SitlConfigError as exc:
+    except (SitlConfigError, ValueError) as exc:
         print(f"amsitl sitl: error: {exc}", file=sys.stderr)
         return 2
     return run_sitl(config)
@@ -367,6 +394,12 @@ def _add_sitl_parser(sub) -> None:
     p.add_argument("--zenoh-credentials", default=None, help="the controller's credentials")
     p.add_argument("--plant-zenoh-config", default=None, help="the plant's Zenoh JSON5 file")
     p.add_argument("--plant-zenoh-credentials", default=None, help="the plant's credentials")
+    _add_signing_options(p, "GCS,API; API required: the mission client is re-signed by a proxy")
+    p.add_argument(
+        "--failure-injection",
+        action="store_true",
+        help="start the controller with SYS_FAILURE_EN=1 (MAV_CMD_INJECT_FAILURE forwarded)",
+    )
     p.set_defaults(func=_cmd_sitl)
 
 

@@ -35,6 +35,13 @@ Stopping is SIGTERM to the child's process group, then SIGKILL after a grace
 period, always in a ``finally``. Children also get PR_SET_PDEATHSIG (Linux),
 so even a launcher killed with SIGKILL leaves no orphan.
 
+Signing (``--signing-key``, ``--signing``): the controller's links are signed as
+asked; with the API link ``required`` the launcher runs a re-signing
+`bridge.link_proxy.LinkProxy` (its own thread, stopped with the children) between
+the controller's API port and a free port the mission client listens on: MAVSDK
+cannot sign, the proxy signs its frames with the key, so the vehicle reads only
+signed frames on that link.
+
 Rerun: one recording id for the run (`bridge.rerun_log.new_recording_id`);
 ``--rerun SPEC`` goes to the plant and the controller (`bridge.rerun_sink.
 SinkSpec.for_process`: ``save=DIR/run.rrd`` becomes ``run.plant.rrd`` and
@@ -57,6 +64,7 @@ import json
 import math
 import os
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -111,6 +119,11 @@ class SitlConfig:
     rerun : Rerun sink spec; None = the default (module notes); "" = off.
     zenoh_config, zenoh_credentials : the controller's Zenoh files.
     plant_zenoh_config, plant_zenoh_credentials : the plant's.
+    signing_key_file, signing : the controller's MAVLink signing key and modes (GCS,
+        API; `controller.node.ControllerNodeConfig`). With the API link
+        ``required`` the mission client (MAVSDK, which cannot sign) talks through a
+        re-signing `bridge.link_proxy.LinkProxy` the launcher runs (module notes).
+    failure_injection : start the controller with ``SYS_FAILURE_EN`` 1.
     python : interpreter for the children.
     """
 
@@ -132,6 +145,9 @@ class SitlConfig:
     zenoh_credentials: str | None = None
     plant_zenoh_config: str | None = None
     plant_zenoh_credentials: str | None = None
+    signing_key_file: str | None = None
+    signing: tuple[str, ...] = ()
+    failure_injection: bool = False
     python: str = sys.executable
     recording_id: str = field(default_factory=lambda: str(uuid.uuid4()))
     _mission_s: float = field(init=False, default=float("nan"), repr=False)
@@ -163,6 +179,20 @@ class SitlConfig:
                 raise SitlConfigError(f"--rerun: {exc}") from None
         if self.mission is not None:
             object.__setattr__(self, "_mission_s", mission_duration_s(self.mission))
+        if len(self.signing) not in (0, 2) or (self.signing and self.signing_key_file is None):
+            raise SitlConfigError("signing: one mode per link (GCS, API) and a key file")
+        if self.signing_key_file is not None:
+            from bridge.signing import SigningKeyError, load_key
+
+            try:
+                load_key(self.signing_key_file)
+            except SigningKeyError as exc:
+                raise SitlConfigError(str(exc)) from None
+
+    @property
+    def proxied(self) -> bool:
+        """The mission client talks to the API link through the re-signing proxy."""
+        return bool(self.signing) and self.signing[1] == "required" and self.mission is not None
 
     @property
     def mission_window_s(self) -> float:
@@ -244,13 +274,20 @@ class SitlConfig:
             cmd += ["--zenoh-config", self.zenoh_config]
         if self.zenoh_credentials:
             cmd += ["--zenoh-credentials", self.zenoh_credentials]
+        if self.signing:
+            cmd += ["--signing-key", str(self.signing_key_file), "--signing", ",".join(self.signing)]
+        if self.failure_injection:
+            cmd += ["--failure-injection"]
         return cmd + self._rerun_args()
 
-    def mission_command(self) -> list[str] | None:
-        """The mission client's command line (None without a mission)."""
+    def mission_command(self, client_port: int | None = None) -> list[str] | None:
+        """The mission client's command line (None without a mission).
+
+        ``client_port``: the re-signing proxy's client side, when `proxied`.
+        """
         if self.mission is None:
             return None
-        url = f"udpin://127.0.0.1:{self.api_udp_port}"
+        url = f"udpin://127.0.0.1:{client_port or self.api_udp_port}"
         return [self.python, "-m", "deploy.cli", "mission", "fly", *self.mission, "--connect", url]
 
 
@@ -491,13 +528,16 @@ class Launcher:
         repo = Path(__file__).resolve().parents[1]
         t0 = time.monotonic()
         outcome = SitlOutcome(code=EXIT_CHILD_FAILED)
+        proxy = None
         try:
             self._open_viewer()
+            if cfg.proxied:
+                proxy = self._open_signing_proxy()
             self.children = [
                 start_child("plant", cfg.plant_command(), cwd=repo),
                 start_child("controller", cfg.controller_command(), cwd=repo),
             ]
-            mission_cmd = cfg.mission_command()
+            mission_cmd = cfg.mission_command(proxy.client_port if proxy else None)
             if mission_cmd is not None:
                 self.children.append(
                     start_child("mission client", mission_cmd, cwd=repo, stdout=True)
@@ -525,6 +565,8 @@ class Launcher:
         finally:
             for c in self.children:
                 c.stop()
+            if proxy is not None:
+                proxy.stop()
             if self._viewer is not None:
                 self._viewer.disconnect()
         outcome.wall_s = time.monotonic() - t0
@@ -533,6 +575,23 @@ class Launcher:
             outcome.mission_wall_s = done[0] - t0
         self._results(outcome)
         return outcome
+
+    def _open_signing_proxy(self):
+        """The mission client's re-signing proxy on the API link (the launcher's thread)."""
+        from bridge.link_proxy import LinkProxy
+        from bridge.signing import load_key
+
+        with contextlib.closing(socket.socket(socket.AF_INET, socket.SOCK_DGRAM)) as s:
+            s.bind(("127.0.0.1", 0))
+            client_port = s.getsockname()[1]  # a free port for MAVSDK to listen on
+        proxy = LinkProxy(
+            vehicle_port=self.config.api_udp_port,
+            client_port=client_port,
+            sign_key=load_key(str(self.config.signing_key_file)),
+        )
+        proxy.start()
+        self._say(f"API link signed: the mission client listens on {client_port}, re-signed")
+        return proxy
 
     def _open_viewer(self) -> None:
         """For ``spawn`` / ``web`` the launcher opens the viewer; the children connect to it."""

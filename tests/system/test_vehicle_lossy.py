@@ -24,15 +24,26 @@ once, so it completes by its third try, within every retry budget involved:
   re-requests after 0.25 s, 20 times. Worst case 3 sends, leaving 2 for
   re-requests a loaded machine makes spurious (an answer later than 0.25 s; a late
   duplicate is ignored, `bridge.mission_protocol`, so one costs one send only);
-* upload start: MAVSDK resends MISSION_COUNT every 0.5 s, 5 times; each one
+* upload start: MAVSDK resends MISSION_COUNT after its timeout, 5 times; each one
   restarts the vehicle's request for item 0;
-* download, per item: MAVSDK re-requests every 0.5 s, 5 times;
-* parameters: MAVSDK resends PARAM_SET / PARAM_REQUEST_READ every 0.5 s, 3 times.
+* download, per item: MAVSDK re-requests after its timeout, 5 times;
+* parameters: MAVSDK resends PARAM_SET / PARAM_REQUEST_READ after its timeout,
+  3 times.
 
 MISSION_ACK is spared because no retry covers the final one of an upload: MAVSDK
 4.1.0 never resends the last item on its own (its timeout only counts), so a lost
 ACK is a TIMEOUT for MAVSDK although the vehicle stored the mission; that is the
-client's limit, not the link's. Then, still lossy, the helix flies (the fake controller runs its clock 20 times
+client's limit, not the link's.
+
+What the upload waits on under load, besides the link: the vehicle decodes and
+validates the whole mission before its final MISSION_ACK (`bridge.
+mission_protocol`), and MAVSDK waits for that ACK 5 x its timeout (0.5 s by
+default: 2.5 s) after its last item. Measured here at load 14 on 2 cores: 0.1 s of
+CPU became 0.84-2.3 s of wall time (the helix), one upload took 2.45 s of its
+2.5 s. So this client runs with MAVSDK's timeout at ``CLIENT_TIMEOUT_S`` = 1 s
+(``Mavsdk::set_timeout_s``): a 5 s window for the ACK, twice the worst wall time
+measured, and 1 s per retry of the transfers above (within ``LOSSY_BOUND_S``).
+Then, still lossy, the helix flies (the fake controller runs its clock 20 times
 faster): the API link's 1 s link-loss failsafe must not fire, because the PING
 answers keep the link alive through the loss. Measured times are printed and
 recorded as test properties.
@@ -40,6 +51,7 @@ recorded as test properties.
 
 from __future__ import annotations
 
+import ctypes
 import math
 import time
 from collections.abc import Iterator
@@ -62,8 +74,13 @@ from tests.support.vehicle_rig import TIMEOUT_S, FakeController, free_udp_ports,
 
 DROP = 0.05
 SEED = 7
-#: Bound on one transfer under loss [s] (measured: a few seconds at most).
-LOSSY_BOUND_S = 20.0
+#: MAVSDK's message timeout [s] (its retry period; 5 of them for an upload's final ACK).
+CLIENT_TIMEOUT_S = 1.0
+#: Bound on one transfer under loss [s]. Each frame dropped costs a download one
+#: client timeout (1 s): ~10 of the ~200 frames of the 100-item download, 10.2 s
+#: measured at load 14; more than 30 drops is a 6-sigma event (binomial, n 202,
+#: p 0.05). 30 s of retries plus 15 s for a loaded machine.
+LOSSY_BOUND_S = 45.0
 
 
 @pytest.fixture(scope="module")
@@ -94,6 +111,7 @@ def lossy(robot, desc) -> Iterator[tuple]:
         endpoint.start()
         fake.start()
         core = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
+        set_client_timeout(core, CLIENT_TIMEOUT_S)
         core.add_any_connection(f"udpin://127.0.0.1:{client_port}")
         system = core.first_autopilot(TIMEOUT_S)
         assert system is not None, "MAVSDK found no autopilot through the proxy"
@@ -106,6 +124,13 @@ def lossy(robot, desc) -> Iterator[tuple]:
         endpoint.stop()
         proxy.stop()
         assert endpoint.counters["errors"] == 0, endpoint.last_error
+
+
+def set_client_timeout(core: Mavsdk, timeout_s: float) -> None:
+    """MAVSDK's ``Mavsdk::set_timeout_s`` (in the C library; mavsdk 4.1.0 wraps it not)."""
+    fn = core._lib.mavsdk_set_timeout_s
+    fn.argtypes, fn.restype = [ctypes.c_void_p, ctypes.c_double], None
+    fn(core._handle, timeout_s)
 
 
 def missions(p_e: np.ndarray, R_e: np.ndarray) -> dict[str, tuple]:
