@@ -416,3 +416,34 @@ class MissionProtocol:
             ),
             peer,
         )
+
+
+def remembered(validator: Validator, context: Callable[[], object], size: int = 4) -> Validator:
+    """``validator`` answering a repeat of one of the last ``size`` missions at once.
+
+    ``context`` returns (hashable) everything else the result depends on (the
+    limits); a repeat under another context is validated again.
+
+    The final MISSION_ACK of an upload waits for the validation (0.1-0.3 s of CPU,
+    seconds of wall time on a loaded machine) and MAVSDK gives up 2.5 s after its
+    last item; a client uploading the same items again under the same limits (a
+    retry after such a TIMEOUT, a re-upload) gets the same answer without the wait.
+    A refusal is remembered too (the same exception again).
+    """
+    cache: dict[tuple, tuple[object, BaseException | None]] = {}
+
+    def validate(items):
+        key = (tuple(items), context())
+        if key not in cache:
+            try:
+                cache[key] = (validator(items), None)
+            except (EncodingError, MissionRejectedError) as exc:
+                cache[key] = (None, exc)
+            while len(cache) > size:
+                del cache[next(iter(cache))]  # the oldest
+        mission, error = cache[key]
+        if error is not None:
+            raise error
+        return mission
+
+    return validate

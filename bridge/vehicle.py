@@ -69,7 +69,6 @@ from __future__ import annotations
 import math
 import queue
 import select
-import socket
 import threading
 import time
 from collections.abc import Callable
@@ -79,11 +78,9 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from bridge.command_checks import check_command, command_name
 from bridge.frames import PX4_SITL_HOME, GeodeticOrigin
-from bridge.hil import HilDecoder
-from bridge.mission_protocol import MissionProtocol, Validator
+from bridge.mission_protocol import MissionProtocol, Validator, remembered
 from bridge.params import MAV_PARAM_TYPE_REAL32, ParamStore, mission_limits, vehicle_param_store
 from bridge.signing import (
-    LinkEncoder,
     SigningGate,
     SigningKeyError,
     SigningMode,
@@ -99,6 +96,9 @@ from bridge.vehicle_commander import (
     LinkRole,
     param_int,
 )
+from bridge.vehicle_link import LinkError as LinkError  # re-exported
+from bridge.vehicle_link import UdpLink as UdpLink  # re-exported
+from bridge.vehicle_link import VehicleConfigError as VehicleConfigError  # re-exported
 from bridge.vehicle_state import (
     CommanderStatus,
     MissionAcceptedEvent,
@@ -120,9 +120,6 @@ from bridge.vehicle_telemetry import (
 
 GCS_PORT = 14550
 API_PORT = 14540
-MAX_DATAGRAMS_PER_STEP = 256
-#: Frames are batched into datagrams no larger than this (no IP fragmentation on Ethernet).
-MAX_DATAGRAM_BYTES = 1400
 #: Links whose loss time is shorter than this are probed with PING (see the module docstring).
 PROBE_BELOW_S = 3.0
 _MISSION_MESSAGES = frozenset(
@@ -160,14 +157,6 @@ class CommandRequest:
     command: int
     params: tuple[float, ...]
     peer: Peer
-
-
-class VehicleConfigError(ValueError):
-    """The endpoint's configuration is inconsistent (raised at construction)."""
-
-
-class LinkError(VehicleConfigError):
-    """A link URL is malformed."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -257,91 +246,6 @@ class VehicleEndpointConfig:
         """PX4 SITL's ports: GCS 14550, API 14540 + instance, all on 127.0.0.1."""
         links = (f"udpout:127.0.0.1:{GCS_PORT}", f"udpout:127.0.0.1:{API_PORT + instance}")
         return cls(links=links, **overrides)
-
-
-class UdpLink:
-    """One UDP link with its own MAVLink framing (sequence numbers, parser, signing).
-
-    ``key`` signs every frame sent, with ``link_id`` in the signature block and the
-    timestamp ``ticks()`` (`bridge.signing.timestamp_from_unix` of the wall clock).
-    """
-
-    def __init__(
-        self,
-        url: str,
-        *,
-        system_id: int,
-        component_id: int,
-        key: bytes | None = None,
-        link_id: int = 0,
-        ticks: Callable[[], int] = lambda: 0,
-    ) -> None:
-        try:
-            kind, host, port_text = url.split(":")
-            port = int(port_text)
-        except ValueError as exc:
-            raise LinkError(f"link {url!r} is not udpout:HOST:PORT or udpin:HOST:PORT") from exc
-        if kind not in ("udpout", "udpin"):
-            raise LinkError(f"link {url!r}: kind must be udpout or udpin")
-        self.url = url
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.setblocking(False)
-        if kind == "udpout":
-            # Bound to the remote's interface (loopback stays loopback), any port.
-            self.sock.bind((host, 0))
-            self.remote: tuple[str, int] | None = (host, port)
-            self._follow_sender = False
-        else:
-            self.sock.bind((host, port))
-            self.remote = None
-            self._follow_sender = True
-        self.encoder = LinkEncoder(
-            system_id=system_id, component_id=component_id, key=key, link_id=link_id
-        )
-        self._ticks = ticks
-        self.decoder = HilDecoder()
-        self.tx_errors = 0
-
-    def receive(self) -> list[mavlink.MAVLink_message]:
-        """Every message waiting on the socket (never blocks)."""
-        out: list[mavlink.MAVLink_message] = []
-        for _ in range(MAX_DATAGRAMS_PER_STEP):  # a flood must not starve the timers
-            try:
-                data, addr = self.sock.recvfrom(65535)
-            except (BlockingIOError, InterruptedError):
-                return out
-            except OSError:  # e.g. ICMP port unreachable surfacing on Linux
-                return out
-            if self._follow_sender:
-                self.remote = addr
-            out += self.decoder.feed(data)
-        return out
-
-    def send(self, msgs: list[mavlink.MAVLink_message]) -> None:
-        """Pack and send ``msgs``, several frames per datagram up to an Ethernet MTU.
-
-        Dropped while a ``udpin`` link has heard nobody yet.
-        """
-        if self.remote is None or not msgs:
-            return
-        datagram = b""
-        now_ticks = self._ticks() if self.encoder.signs else 0
-        for m in msgs:
-            frame = self.encoder.pack(m, now_ticks=now_ticks)
-            if datagram and len(datagram) + len(frame) > MAX_DATAGRAM_BYTES:
-                self._sendto(datagram)
-                datagram = b""
-            datagram += frame
-        self._sendto(datagram)
-
-    def _sendto(self, data: bytes) -> None:
-        try:
-            self.sock.sendto(data, self.remote)
-        except OSError:
-            self.tx_errors += 1
-
-    def close(self) -> None:
-        self.sock.close()
 
 
 class VehicleEndpoint:
@@ -920,5 +824,8 @@ def make_vehicle_endpoint(
             reach.min_vehicle_altitude_m = params.get("MIS_MIN_ALT")
         return mission_limits(params)
 
-    validator = mission_validator(limits=limits, reachability=reach)
+    validator = remembered(
+        mission_validator(limits=limits, reachability=reach),
+        lambda: (mission_limits(params), params.get("MIS_MIN_ALT")),  # what a result depends on
+    )
     return VehicleEndpoint(config, params=params, validator=validator, clock=clock)

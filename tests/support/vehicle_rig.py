@@ -22,6 +22,29 @@ from bridge.vehicle import VehicleEndpoint
 from bridge.vehicle_state import ArmEvent, HoldEvent, LandEvent, MissionStartEvent, VehicleState
 
 TIMEOUT_S = 10.0
+#: MAVSDK's message timeout in these tests [s]; its default is 0.5 s (module notes).
+MAVSDK_TIMEOUT_S = 1.0
+
+
+def mavsdk_ground_station(url: str, *, timeout_s: float = MAVSDK_TIMEOUT_S):
+    """A MAVSDK core as a ground station on ``url`` whose timeout is ``timeout_s``.
+
+    MAVSDK waits 5 timeouts for the final MISSION_ACK of an upload, and the vehicle
+    sends it after validating the mission (`bridge.mission_protocol`): 0.1 s of CPU,
+    measured at up to 2.3 s of wall time on this 2-core VM at load 14, against the
+    default 2.5 s. ``Mavsdk::set_timeout_s`` (in the C library; mavsdk 4.1.0 does not
+    wrap it) at 1 s gives a 5 s window; retries then come every 1 s.
+    """
+    import ctypes
+
+    from mavsdk import ComponentType, Configuration, Mavsdk
+
+    core = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
+    fn = core._lib.mavsdk_set_timeout_s
+    fn.argtypes, fn.restype = [ctypes.c_void_p, ctypes.c_double], None
+    fn(core._handle, timeout_s)
+    core.add_any_connection(url)
+    return core
 
 
 def free_udp_ports(n: int, start: int = 14640) -> list[int]:

@@ -40,9 +40,11 @@ validates the whole mission before its final MISSION_ACK (`bridge.
 mission_protocol`), and MAVSDK waits for that ACK 5 x its timeout (0.5 s by
 default: 2.5 s) after its last item. Measured here at load 14 on 2 cores: 0.1 s of
 CPU became 0.84-2.3 s of wall time (the helix), one upload took 2.45 s of its
-2.5 s. So this client runs with MAVSDK's timeout at ``CLIENT_TIMEOUT_S`` = 1 s
-(``Mavsdk::set_timeout_s``): a 5 s window for the ACK, twice the worst wall time
-measured, and 1 s per retry of the transfers above (within ``LOSSY_BOUND_S``).
+2.5 s. So this client runs with MAVSDK's timeout at 1 s (`tests.support.vehicle_rig.
+mavsdk_ground_station`): a 5 s window for the ACK, twice the worst wall time
+measured, and 1 s per retry of the transfers above (within ``LOSSY_BOUND_S``); and
+the vehicle answers a repeated upload of the same items from its memory
+(`bridge.mission_protocol.remembered`), so the lossy phase waits on no validation.
 Then, still lossy, the helix flies (the fake controller runs its clock 20 times
 faster): the API link's 1 s link-loss failsafe must not fire, because the PING
 answers keep the link alive through the loss. Measured times are printed and
@@ -51,14 +53,13 @@ recorded as test properties.
 
 from __future__ import annotations
 
-import ctypes
 import math
 import time
 from collections.abc import Iterator
 
 import numpy as np
 import pytest
-from mavsdk import ComponentType, Configuration, LogLevel, Mavsdk, log_subscribe, log_unsubscribe
+from mavsdk import LogLevel, log_subscribe, log_unsubscribe
 from mavsdk.plugins.action import Action
 from mavsdk.plugins.mission_raw import MissionRaw
 from mavsdk.plugins.param import Param
@@ -70,12 +71,16 @@ from bridge.vehicle_state import HoldEvent, LandEvent
 from controller.config import ControllerConfig
 from mission.encoding import encode, from_mavsdk, to_mavsdk
 from mission.trajectory import HelixTrajectory, PoseWaypointTrajectory
-from tests.support.vehicle_rig import TIMEOUT_S, FakeController, free_udp_ports, wait_until
+from tests.support.vehicle_rig import (
+    TIMEOUT_S,
+    FakeController,
+    free_udp_ports,
+    mavsdk_ground_station,
+    wait_until,
+)
 
 DROP = 0.05
 SEED = 7
-#: MAVSDK's message timeout [s] (its retry period; 5 of them for an upload's final ACK).
-CLIENT_TIMEOUT_S = 1.0
 #: Bound on one transfer under loss [s]. Each frame dropped costs a download one
 #: client timeout (1 s): ~10 of the ~200 frames of the 100-item download, 10.2 s
 #: measured at load 14; more than 30 drops is a 6-sigma event (binomial, n 202,
@@ -110,9 +115,7 @@ def lossy(robot, desc) -> Iterator[tuple]:
         proxy.start()
         endpoint.start()
         fake.start()
-        core = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
-        set_client_timeout(core, CLIENT_TIMEOUT_S)
-        core.add_any_connection(f"udpin://127.0.0.1:{client_port}")
+        core = mavsdk_ground_station(f"udpin://127.0.0.1:{client_port}")
         system = core.first_autopilot(TIMEOUT_S)
         assert system is not None, "MAVSDK found no autopilot through the proxy"
         yield endpoint, proxy, system, p_e, R_e, log, fake
@@ -124,13 +127,6 @@ def lossy(robot, desc) -> Iterator[tuple]:
         endpoint.stop()
         proxy.stop()
         assert endpoint.counters["errors"] == 0, endpoint.last_error
-
-
-def set_client_timeout(core: Mavsdk, timeout_s: float) -> None:
-    """MAVSDK's ``Mavsdk::set_timeout_s`` (in the C library; mavsdk 4.1.0 wraps it not)."""
-    fn = core._lib.mavsdk_set_timeout_s
-    fn.argtypes, fn.restype = [ctypes.c_void_p, ctypes.c_double], None
-    fn(core._handle, timeout_s)
 
 
 def missions(p_e: np.ndarray, R_e: np.ndarray) -> dict[str, tuple]:

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
-from mavsdk import ComponentType, Configuration, LogLevel, Mavsdk, log_subscribe, log_unsubscribe
+from mavsdk import LogLevel, log_subscribe, log_unsubscribe
 from mavsdk.plugins.action import Action, ActionError, ActionResult
 from mavsdk.plugins.mission_raw import MissionRaw, MissionRawError
 from mavsdk.plugins.param import Param, ParamError, ParamResult
@@ -48,6 +48,7 @@ from tests.support.vehicle_rig import (
     free_udp_ports,
     gcs_drain,
     gcs_recv,
+    mavsdk_ground_station,
     statustext,
     wait_until,
 )
@@ -104,8 +105,7 @@ def rig() -> Iterator[Rig]:
             f"udpin:127.0.0.1:{gcs_port}", source_system=255, source_component=190, dialect="common"
         )
         assert gcs.wait_heartbeat(timeout=TIMEOUT_S) is not None, "no heartbeat on the GCS link"
-        core = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
-        core.add_any_connection(f"udpin://127.0.0.1:{api_port}")
+        core = mavsdk_ground_station(f"udpin://127.0.0.1:{api_port}")
         system = core.first_autopilot(TIMEOUT_S)
         assert system is not None, "MAVSDK found no autopilot"
         helix = HelixTrajectory(p0_W_m=p_e, R0_WE=R_e)

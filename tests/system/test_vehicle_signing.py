@@ -11,7 +11,7 @@ API   optional  MAVSDK directly (its Python binding cannot sign): the
                 README's recipe for loopback
 API2  required  MAVSDK through ``python -m bridge.link_proxy --sign-key``
                 (a subprocess, the README's command): the recipe for a
-                link that must stay signed
+                link that must stay signed; it uploads and flies the helix
 ====  ========  ==========================================================
 
 A fake controller publishes a hovering vehicle so that arming works. Tests run
@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from mavsdk import ComponentType, Configuration, LogLevel, Mavsdk, log_subscribe, log_unsubscribe
+from mavsdk import LogLevel, log_subscribe, log_unsubscribe
 from mavsdk.plugins.mission_raw import MissionRaw
 from mavsdk.plugins.param import Param
 from pymavlink import mavutil
@@ -54,6 +54,7 @@ from tests.support.vehicle_rig import (
     gcs_collect,
     gcs_drain,
     gcs_recv,
+    mavsdk_ground_station,
     statustext,
     wait_until,
 )
@@ -278,8 +279,7 @@ def test_setup_signing_needs_the_current_key_and_disarmed(rig) -> None:
 
 
 def mavsdk_system(url: str, log: list[str]):
-    core = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
-    core.add_any_connection(url)
+    core = mavsdk_ground_station(url)
     return core, core.first_autopilot(TIMEOUT_S)
 
 
@@ -322,7 +322,23 @@ def test_mavsdk_works_on_the_optional_api_link(rig, mavsdk_log) -> None:
     assert rig.endpoint.counters["signing_unsigned"] == unsigned
 
 
-def test_mavsdk_works_on_a_required_link_through_the_signing_proxy(rig, mavsdk_log) -> None:
+def fly_mission(rig: Rig, system) -> None:
+    """Arm, start the uploaded helix, wait until every item is reached, then kill."""
+    from mavsdk.plugins.action import Action
+
+    action = Action(system)
+    action.arm()
+    MissionRaw(system).start_mission()
+    n = len(rig.endpoint.missions.items)
+    assert wait_until(lambda: rig.endpoint.commander.reached == n, timeout_s=20.0)
+    assert rig.endpoint.status().mission_state.name == "COMPLETE"
+    action.kill()  # forced disarm: the fake vehicle hovers
+    assert wait_until(lambda: not rig.endpoint.status().armed)
+
+
+def test_mavsdk_flies_the_mission_on_a_required_link_through_the_signing_proxy(
+    rig, mavsdk_log
+) -> None:
     unsigned = rig.endpoint.counters["signing_unsigned"]
     cmd = [
         sys.executable,
@@ -344,6 +360,7 @@ def test_mavsdk_works_on_a_required_link_through_the_signing_proxy(rig, mavsdk_l
         core, system = mavsdk_system(f"udpin://127.0.0.1:{rig.client_port}", mavsdk_log)
         assert system is not None, "MAVSDK found no autopilot through the proxy"
         exercise_mavsdk(rig, system)
+        fly_mission(rig, system)  # arm, start, every item reached: all over the signed link
     finally:
         if core is not None:
             core.destroy()
@@ -352,3 +369,9 @@ def test_mavsdk_works_on_a_required_link_through_the_signing_proxy(rig, mavsdk_l
     assert proxy.returncode == 0, out
     assert "to vehicle" in out and " 0 signed" not in out.split("to vehicle")[1], out
     assert rig.endpoint.counters["signing_unsigned"] == unsigned  # the proxy signed all
+    # and the endpoint's own per-link counters say so
+    c = rig.endpoint.link_counters()
+    assert (
+        c["vehicle_GCS2_rx"] > 0 and c["vehicle_GCS2_signing_unsigned"] == 0
+    )  # API2: GCS2 by role
+    assert c["vehicle_GCS_signing_unsigned"] > 0 and c["vehicle_GCS_signing_bad"] > 0

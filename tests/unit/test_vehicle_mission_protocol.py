@@ -14,12 +14,12 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from bridge.mission_protocol import MissionProtocol, message_from_item
+from bridge.mission_protocol import MissionProtocol, message_from_item, remembered
 from bridge.vehicle_state import MissionAcceptedEvent, MissionClearedEvent, Note, Outgoing, Peer
 from controller.coordinates import rotation_from_ypr
 from mission.encoding import encode
 from mission.trajectory import HelixTrajectory, PoseWaypointTrajectory
-from mission.validation import MissionLimits, mission_validator
+from mission.validation import MissionLimits, MissionRejectedError, mission_validator
 
 GCS = Peer(link=0, system_id=255, component_id=190)
 OTHER = Peer(link=1, system_id=245, component_id=190)
@@ -378,3 +378,28 @@ def test_clear_honours_mission_type_and_busy(proto) -> None:
     out = proto.handle(clear(1, 1, 255), GCS, 0.0, busy=None)
     assert ack_of(out) == mavlink.MAV_MISSION_ACCEPTED and proto.items == ()
     assert sent(out, "MISSION_ACK")[0].mission_type == 255
+
+
+def test_a_repeated_upload_is_answered_from_memory_unless_the_limits_changed() -> None:
+    calls: list[int] = []
+    limits = {"v": MissionLimits()}
+    inner = mission_validator(limits=lambda: limits["v"])
+
+    def counting(items):
+        calls.append(len(items))
+        return inner(items)
+
+    validate = remembered(counting, lambda: limits["v"], size=2)
+    first = validate(HELIX)
+    assert validate(list(HELIX)) is first and calls == [5]  # the same items: no work
+    limits["v"] = dataclasses.replace(MissionLimits(), max_speed_m_s=1e-3)
+    with pytest.raises(MissionRejectedError):  # other limits: validated again, refused
+        validate(HELIX)
+    with pytest.raises(MissionRejectedError):  # and the refusal is remembered too
+        validate(HELIX)
+    assert calls == [5, 5]
+    limits["v"] = MissionLimits()
+    validate(WAYPOINTS)
+    validate((*WAYPOINTS[:-1], dataclasses.replace(WAYPOINTS[-1], z=1.625)))
+    validate(HELIX)  # pushed out by the two newer ones (size 2): validated again
+    assert calls == [5, 5, 6, 6, 5]
