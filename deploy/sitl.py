@@ -275,7 +275,8 @@ class SitlConfig:
         if self.zenoh_credentials:
             cmd += ["--zenoh-credentials", self.zenoh_credentials]
         if self.signing:
-            cmd += ["--signing-key", str(self.signing_key_file), "--signing", ",".join(self.signing)]
+            cmd += ["--signing-key", str(self.signing_key_file)]
+            cmd += ["--signing", ",".join(self.signing)]
         if self.failure_injection:
             cmd += ["--failure-injection"]
         return cmd + self._rerun_args()
