@@ -22,6 +22,7 @@ the endpoint, MAVSDK and the proxy process even when a test fails.
 
 from __future__ import annotations
 
+import json
 import math
 import re
 import socket
@@ -375,3 +376,55 @@ def test_mavsdk_flies_the_mission_on_a_required_link_through_the_signing_proxy(
         c["vehicle_GCS2_rx"] > 0 and c["vehicle_GCS2_signing_unsigned"] == 0
     )  # API2: GCS2 by role
     assert c["vehicle_GCS_signing_unsigned"] > 0 and c["vehicle_GCS_signing_bad"] > 0
+
+
+# ------------------------------------------------- the main job, signed end to end
+
+
+@pytest.fixture
+def procs() -> Iterator:
+    from tests.system.test_sitl import Procs
+
+    p = Procs()
+    try:
+        yield p
+    finally:
+        p.cleanup()
+
+
+def test_sitl_flies_the_mission_with_the_api_link_required_through_the_proxy(
+    procs, tmp_path
+) -> None:
+    # Given the whole chain (`amsitl sitl`) with the API link required: MAVSDK, the
+    # mission client, cannot sign, so the launcher re-signs it through its proxy
+    from deploy.sitl import free_instance
+    from tests.system.test_sitl import Lines
+
+    key_file = tmp_path / "vehicle.key"
+    key_file.write_text(KEY.hex() + "\n")
+    n = free_instance()
+    (gcs_port,) = free_udp_ports(1, start=20000 + (n * 13) % 12000)
+    launcher = procs.start(
+        "sitl", "--instance", str(n), "--gcs-port", str(gcs_port), "--out", str(tmp_path),
+        "--turns", "0.25", "--helix-duration", "4", "--hover", "1", "--no-rerun",
+        "--signing-key", str(key_file), "--signing", "off,required",
+    )  # fmt: skip
+    lines = Lines(launcher)
+    m = lines.wait_for(r"started the plant \(pid (\d+)\) and the controller \(pid (\d+)\) "
+                       r"and the mission client \(pid (\d+)\)")  # fmt: skip
+    procs.pids += [int(g) for g in m.groups()]
+    # When it runs to the end
+    code = launcher.wait(timeout=90.0)
+    # Then the mission was flown and completed over the signed link
+    assert code == 0, lines.text()
+    assert "API link signed: the mission client listens on" in lines.text()
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert results["run"]["complete"] is True
+    assert results["mission"]["figures_from_vehicle"] is not None
+    # and results.json holds the endpoint's counters: every frame MAVSDK sent was
+    # signed by the proxy and verified (no unsigned, bad or replayed one on the link)
+    c = results["health"]["controller"]
+    assert c["vehicle_API_rx"] > 50, c
+    assert c["vehicle_API_signing_unsigned"] == c["vehicle_API_signing_bad"] == 0, c
+    assert c["vehicle_API_signing_replay"] == 0 and c["vehicle_API_bad_crc"] == 0, c
+    assert c["vehicle_commands"] >= 2 and c["vehicle_commands_malformed"] == 0, c

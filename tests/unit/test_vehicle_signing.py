@@ -303,3 +303,53 @@ def test_split_frames_finds_every_frame_of_a_batched_datagram() -> None:
 
 def test_ticks_are_integers_for_fractional_times() -> None:
     assert isinstance(timestamp_from_unix(SIGNING_EPOCH_UNIX_S + math.pi), int)
+
+
+# ------------------------------------------------ the --signing options
+
+
+def test_link_modes_one_for_all_or_one_per_link() -> None:
+    from bridge.signing import link_modes
+
+    assert link_modes("required", 3) == ("required",) * 3
+    assert link_modes("off, required", 2) == ("off", "required")
+    with pytest.raises(ValueError, match="'sometimes'"):
+        link_modes("off,sometimes", 2)
+    with pytest.raises(ValueError, match="2 modes for 3 links"):
+        link_modes("off,required", 3)
+
+
+def test_controller_signing_options_are_checked_and_reach_the_endpoint(tmp_path) -> None:
+    from controller.node import ControllerConfigError, ControllerNodeConfig
+    from deploy.cli import main
+
+    key = tmp_path / "vehicle.key"
+    key.write_text(bytes(range(1, 33)).hex())
+    cfg = ControllerNodeConfig(signing_key_file=str(key), signing=("off", "required"))
+    assert [m.value for m in cfg.endpoint_config().signing_modes()] == ["off", "required"]
+    with pytest.raises(ControllerConfigError, match="no signing_key_file"):
+        ControllerNodeConfig(signing=("required", "required"))
+    bad = tmp_path / "bad.key"
+    bad.write_text("short")
+    with pytest.raises(ControllerConfigError, match="32 raw bytes"):
+        ControllerNodeConfig(signing_key_file=str(bad), signing=("off", "required"))
+    # the command line refuses a bad mode with exit 2 before connecting to anything
+    assert main(["controller", "--signing-key", str(key), "--signing", "maybe"]) == 2
+
+
+def test_sitl_passes_signing_to_the_controller_and_proxies_a_required_api_link(tmp_path) -> None:
+    from deploy.sitl import SitlConfig, SitlConfigError
+
+    key = tmp_path / "vehicle.key"
+    key.write_text(bytes(range(1, 33)).hex())
+    cfg = SitlConfig(signing_key_file=str(key), signing=("off", "required"))
+    cmd = cfg.controller_command()
+    assert cmd[cmd.index("--signing-key") + 1] == str(key)
+    assert cmd[cmd.index("--signing") + 1] == "off,required"
+    assert cfg.proxied and cfg.mission_command(client_port=23456)[-1] == "udpin://127.0.0.1:23456"
+    optional = SitlConfig(signing_key_file=str(key), signing=("off", "optional"))
+    assert not optional.proxied and optional.mission_command()[-1].endswith(":14540")
+    assert "--failure-injection" in SitlConfig(failure_injection=True).controller_command()
+    assert "--failure-injection" not in SitlConfig().controller_command()
+    with pytest.raises(SitlConfigError, match="key file"):
+        SitlConfig(signing=("off", "required"))
