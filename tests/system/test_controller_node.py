@@ -459,9 +459,14 @@ def test_sys_failure_en_gates_injection_at_run_time(run) -> None:
         forwarded = [m for m in got if m.get_type() == "COMMAND_LONG" and m.command == 420]
         assert result is None and len(forwarded) == 1  # (its ACK would come from the plant)
         assert (forwarded[0].param1, forwarded[0].param2, forwarded[0].param3) == (101, 1, 3)
-        # (the fake plant never answers: after 1 s the requester gets FAILED)
-        late = gcs_recv(gcs, "COMMAND_ACK", lambda m: m.command == 420)
-        assert late.result == mavlink.MAV_RESULT_FAILED
+        # (the fake plant never answers: after 1 s the requester gets FAILED; frames flow)
+        late, deadline = None, time.monotonic() + 5.0
+        while late is None and time.monotonic() < deadline:
+            k += 1
+            plant.answer(plant.send_frame(k))
+            m = gcs.recv_match(type="COMMAND_ACK", blocking=False)
+            late = m if m is not None and m.command == 420 else None
+        assert late is not None and late.result == mavlink.MAV_RESULT_FAILED
         # When it is set back to 0, injections are DENIED again
         set_param(0.0)
         result, got = inject()
