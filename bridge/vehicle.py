@@ -25,6 +25,10 @@ Embedding in the controller process (narrow interface, never blocks the caller):
                                           # failsafe, links_lost
     endpoint.stop()
 
+Every command's parameters are checked first, as MAVLink's common.xml and PX4
+define them (`bridge.command_checks`): a malformed one is DENIED with a STATUSTEXT
+saying which parameter and why, counted in ``commands_malformed``, and never acted on.
+
 Commands the controller answers itself (MAV_CMD_INJECT_FAILURE, forwarded to the
 plant): put their ids in ``forward_commands``; each one received becomes a
 `CommandRequest` event and gets no COMMAND_ACK from the endpoint. The controller
@@ -49,11 +53,12 @@ key (signing off) is refused too. A new key is used at once and written back to
 the key file.
 
 Link loss: the commander (`bridge.vehicle_commander`) watches each link's peer
-(from its first HEARTBEAT on); ``link_roles`` says which links are ground
-stations' (loss time ``COM_DL_LOSS_T``) and which are API links
-(``COM_OF_LOSS_T``), and a role is lost when all its watched links are silent.
+(from its first MAV_TYPE_GCS HEARTBEAT on, as PX4); ``link_roles`` says which links
+are ground stations' (loss time ``COM_DL_LOSS_T``, fed by GCS heartbeats only) and
+which are API links (``COM_OF_LOSS_T``, fed by any message), and a role is lost
+when all its watched links are silent.
 Its HoldEvent / LandEvent carry the failsafe's ``reason``. MAVSDK sends only
-a 1 Hz HEARTBEAT when idle, too seldom for a 1 s loss time, so on links whose loss
+a 1 Hz HEARTBEAT when idle, too seldom for a 1 s loss time, so on API links whose loss
 time is under 3 s the endpoint sends a PING request every ``ping_interval_s``;
 MAVSDK (and PX4) answer it, and the answer keeps the link alive. The endpoint
 answers PING requests itself, as PX4 does.
@@ -64,7 +69,6 @@ from __future__ import annotations
 import math
 import queue
 import select
-import socket
 import threading
 import time
 from collections.abc import Callable
@@ -72,12 +76,11 @@ from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from bridge.command_checks import check_command, command_name
 from bridge.frames import PX4_SITL_HOME, GeodeticOrigin
-from bridge.hil import HilDecoder
-from bridge.mission_protocol import MissionProtocol, Validator
+from bridge.mission_protocol import MissionProtocol, Validator, remembered
 from bridge.params import MAV_PARAM_TYPE_REAL32, ParamStore, mission_limits, vehicle_param_store
 from bridge.signing import (
-    LinkEncoder,
     SigningGate,
     SigningKeyError,
     SigningMode,
@@ -93,6 +96,9 @@ from bridge.vehicle_commander import (
     LinkRole,
     param_int,
 )
+from bridge.vehicle_link import LinkError as LinkError  # re-exported
+from bridge.vehicle_link import UdpLink as UdpLink  # re-exported
+from bridge.vehicle_link import VehicleConfigError as VehicleConfigError  # re-exported
 from bridge.vehicle_state import (
     CommanderStatus,
     MissionAcceptedEvent,
@@ -114,9 +120,6 @@ from bridge.vehicle_telemetry import (
 
 GCS_PORT = 14550
 API_PORT = 14540
-MAX_DATAGRAMS_PER_STEP = 256
-#: Frames are batched into datagrams no larger than this (no IP fragmentation on Ethernet).
-MAX_DATAGRAM_BYTES = 1400
 #: Links whose loss time is shorter than this are probed with PING (see the module docstring).
 PROBE_BELOW_S = 3.0
 _MISSION_MESSAGES = frozenset(
@@ -154,14 +157,6 @@ class CommandRequest:
     command: int
     params: tuple[float, ...]
     peer: Peer
-
-
-class VehicleConfigError(ValueError):
-    """The endpoint's configuration is inconsistent (raised at construction)."""
-
-
-class LinkError(VehicleConfigError):
-    """A link URL is malformed."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -253,91 +248,6 @@ class VehicleEndpointConfig:
         return cls(links=links, **overrides)
 
 
-class UdpLink:
-    """One UDP link with its own MAVLink framing (sequence numbers, parser, signing).
-
-    ``key`` signs every frame sent, with ``link_id`` in the signature block and the
-    timestamp ``ticks()`` (`bridge.signing.timestamp_from_unix` of the wall clock).
-    """
-
-    def __init__(
-        self,
-        url: str,
-        *,
-        system_id: int,
-        component_id: int,
-        key: bytes | None = None,
-        link_id: int = 0,
-        ticks: Callable[[], int] = lambda: 0,
-    ) -> None:
-        try:
-            kind, host, port_text = url.split(":")
-            port = int(port_text)
-        except ValueError as exc:
-            raise LinkError(f"link {url!r} is not udpout:HOST:PORT or udpin:HOST:PORT") from exc
-        if kind not in ("udpout", "udpin"):
-            raise LinkError(f"link {url!r}: kind must be udpout or udpin")
-        self.url = url
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.setblocking(False)
-        if kind == "udpout":
-            # Bound to the remote's interface (loopback stays loopback), any port.
-            self.sock.bind((host, 0))
-            self.remote: tuple[str, int] | None = (host, port)
-            self._follow_sender = False
-        else:
-            self.sock.bind((host, port))
-            self.remote = None
-            self._follow_sender = True
-        self.encoder = LinkEncoder(
-            system_id=system_id, component_id=component_id, key=key, link_id=link_id
-        )
-        self._ticks = ticks
-        self.decoder = HilDecoder()
-        self.tx_errors = 0
-
-    def receive(self) -> list[mavlink.MAVLink_message]:
-        """Every message waiting on the socket (never blocks)."""
-        out: list[mavlink.MAVLink_message] = []
-        for _ in range(MAX_DATAGRAMS_PER_STEP):  # a flood must not starve the timers
-            try:
-                data, addr = self.sock.recvfrom(65535)
-            except (BlockingIOError, InterruptedError):
-                return out
-            except OSError:  # e.g. ICMP port unreachable surfacing on Linux
-                return out
-            if self._follow_sender:
-                self.remote = addr
-            out += self.decoder.feed(data)
-        return out
-
-    def send(self, msgs: list[mavlink.MAVLink_message]) -> None:
-        """Pack and send ``msgs``, several frames per datagram up to an Ethernet MTU.
-
-        Dropped while a ``udpin`` link has heard nobody yet.
-        """
-        if self.remote is None or not msgs:
-            return
-        datagram = b""
-        now_ticks = self._ticks() if self.encoder.signs else 0
-        for m in msgs:
-            frame = self.encoder.pack(m, now_ticks=now_ticks)
-            if datagram and len(datagram) + len(frame) > MAX_DATAGRAM_BYTES:
-                self._sendto(datagram)
-                datagram = b""
-            datagram += frame
-        self._sendto(datagram)
-
-    def _sendto(self, data: bytes) -> None:
-        try:
-            self.sock.sendto(data, self.remote)
-        except OSError:
-            self.tx_errors += 1
-
-    def close(self) -> None:
-        self.sock.close()
-
-
 class VehicleEndpoint:
     """The vehicle side of MAVLink for the running controller (see the module docstring).
 
@@ -426,6 +336,7 @@ class VehicleEndpoint:
         self.counters: dict[str, int] = {
             "rx": 0,
             "commands": 0,
+            "commands_malformed": 0,
             "ignored": 0,
             "errors": 0,
             "signing_unsigned": 0,
@@ -457,6 +368,29 @@ class VehicleEndpoint:
     def status(self) -> CommanderStatus:
         """Armed, mode, mission and home as of the last step (an immutable snapshot)."""
         return self._status
+
+    def link_counters(self) -> dict[str, int]:
+        """The endpoint's counters, flat, for a health line or results.json (thread-safe read).
+
+        ``vehicle_<counter>`` for the totals of ``counters`` and, per link (by its
+        name, e.g. ``GCS``, ``API``), ``vehicle_<name>_rx`` (frames decoded),
+        ``_garbage_bytes``, ``_bad_crc``, ``_bad_frames``, ``_unknown_id`` (the
+        malformed input, `bridge.hil.DecoderStats`), ``_signing_unsigned``,
+        ``_signing_bad``, ``_signing_replay`` (frames the signing check dropped) and
+        ``_tx_errors`` (datagrams the socket refused).
+        """
+        out = {f"vehicle_{k}": v for k, v in list(self.counters.items())}
+        names = self.config.names()
+        for i, link in enumerate(self.links):
+            pre, st = f"vehicle_{names[i]}_", link.decoder.stats
+            out[pre + "rx"] = st.frames
+            for name in ("garbage_bytes", "bad_crc", "bad_frames", "unknown_id"):
+                out[pre + name] = getattr(st, name)
+            dropped = self.signing.dropped_by_link[i]
+            for verdict, counter in _DROP_COUNTERS.items():
+                out[pre + counter] = dropped[verdict]
+            out[pre + "tx_errors"] = link.tx_errors
+        return out
 
     def notify(self, text: str, severity: int = mavlink.MAV_SEVERITY_INFO) -> None:
         """Send a STATUSTEXT from the controller (e.g. a failsafe) on every link."""
@@ -530,8 +464,8 @@ class VehicleEndpoint:
                 if not accepted:
                     continue
                 try:
-                    heartbeat = msg.get_type() == "HEARTBEAT"
-                    self._emit(self.commander.link_heard(i, now, heartbeat=heartbeat))
+                    gcs = msg.get_type() == "HEARTBEAT" and msg.type == mavlink.MAV_TYPE_GCS
+                    self._emit(self.commander.link_heard(i, now, gcs_heartbeat=gcs))
                     self._dispatch(msg, i, now, verdict)
                 except Exception as exc:  # one bad message must not stop the vehicle
                     self.counters["errors"] += 1
@@ -620,6 +554,8 @@ class VehicleEndpoint:
             return
         self._next_probe_s = now + self.config.ping_interval_s
         for link, role in zip(self.links, self._roles, strict=True):
+            if role is LinkRole.GCS:
+                continue  # only GCS heartbeats keep a GCS link alive: a PING answer would not
             if 0.0 < self.params.get(LOSS_TIME_PARAM[role]) < PROBE_BELOW_S:
                 self._ping_seq = (self._ping_seq + 1) % 2**32
                 t_us = int((now - self._boot_s) * 1e6)
@@ -713,6 +649,18 @@ class VehicleEndpoint:
                 home = self.commander.home_W_m
                 base = self.config.origin.alt_msl_m + (float(home[2]) if home is not None else 0.0)
                 p = (*p[:6], base + float(msg.z))
+        why = check_command(command, p)
+        if why is not None:  # malformed: DENIED before anything reads it
+            self.counters["commands_malformed"] += 1
+            self._emit([Note(f"{command_name(command)} refused: {why}")])
+            self.links[peer.link].send(
+                [
+                    mavlink.MAVLink_command_ack_message(
+                        command, mavlink.MAV_RESULT_DENIED, 0, 0, peer.system_id, peer.component_id
+                    )
+                ]
+            )
+            return
         if command in self.forward_commands:
             self._emit([CommandRequest(command, p, peer)])  # no ACK now: `answer` sends it
             return
@@ -740,7 +688,9 @@ class VehicleEndpoint:
             )
             builder = ON_REQUEST.get(msg_id)
             after = builder(self._context(now)) if builder is not None else []
-            if builder is None:
+            if command == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES and p[0] == 0:
+                result, after = mavlink.MAV_RESULT_ACCEPTED, []  # p1 0: nothing requested
+            elif builder is None:
                 result = mavlink.MAV_RESULT_UNSUPPORTED
             else:
                 result = (
@@ -878,5 +828,8 @@ def make_vehicle_endpoint(
             reach.min_vehicle_altitude_m = params.get("MIS_MIN_ALT")
         return mission_limits(params)
 
-    validator = mission_validator(limits=limits, reachability=reach)
+    validator = remembered(
+        mission_validator(limits=limits, reachability=reach),
+        lambda: (mission_limits(params), params.get("MIS_MIN_ALT")),  # what a result depends on
+    )
     return VehicleEndpoint(config, params=params, validator=validator, clock=clock)

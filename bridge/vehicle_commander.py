@@ -19,10 +19,17 @@ command                   behaviour
 193 DO_PAUSE_CONTINUE     p1 = 0 holds, p1 = 1 continues the mission.
 17 NAV_LOITER_UNLIM       hold.
 22 NAV_TAKEOFF            armed only; p7 altitude AMSL [m], NaN: home +
-                          MIS_TAKEOFF_ALT. Mode TAKEOFF, then HOLD within 0.2 m.
+                          MIS_TAKEOFF_ALT; the target height must lie within
+                          [MIS_MIN_ALT, the workspace top] (`mission.
+                          validation.MissionLimits`, 30 m). Mode TAKEOFF, then
+                          HOLD within 0.2 m.
 21 NAV_LAND               armed only; mode LAND; disarms once the state reports
                           ON_GROUND.
 ========================  =====================================================
+
+Parameters reach this machine already checked against the MAVLink definitions
+(`bridge.command_checks`); what needs the vehicle's state (home, limits) is
+checked here.
 
 Entering MISSION needs a stored mission, arming and a valid state; starting it
 (not resuming a held one) also needs the end-effector within MIS_START_TOL /
@@ -34,11 +41,20 @@ mission is COMPLETE (the mode stays MISSION, holding the final pose, as PX4's
 does); entering MISSION again restarts it.
 
 Link-loss failsafe (after PX4's commander and failsafe framework). Each link
-has a role, GCS or API. A link has a *peer* once a HEARTBEAT arrived on it (the
-MAVLink way of saying "I am connected"; PX4 likewise counts a ground station as
-connected from its heartbeat); from then on any accepted message (HEARTBEAT or
-other) keeps it alive. A link that never had a peer is never watched, so a
-script that only sends commands, or no client at all, never trips it. A *role*
+has a role, GCS or API. A link has a *peer* once a HEARTBEAT of type
+MAV_TYPE_GCS arrived on it (the MAVLink way of a ground station, or MAVSDK as
+one, saying "I am connected"). PX4 counts exactly those for ``COM_DL_LOSS_T``:
+its receiver records a heartbeat's type only for MAV_TYPE_GCS or its own system
+(``MavlinkReceiver::handle_message_heartbeat``) and ``Commander::dataLinkCheck``
+takes ``_datalink_last_heartbeat_gcs`` from ``telemetry.heartbeat_type_gcs``
+alone (PX4-Autopilot ``src/modules/commander/Commander.cpp``); a heartbeat of
+any other type (a camera, a companion computer, a stray peer) neither arms nor
+feeds it. So a GCS link stays alive on GCS heartbeats only (its loss time must
+exceed the ground station's heartbeat period, 1 s); an API link, whose loss time
+is short, is kept alive by any accepted message once it has a peer (the PING
+probes of `bridge.vehicle` answer for an idle MAVSDK). A link that never had a
+peer is never watched, so a script that only sends commands, or no client at
+all, never trips it. A *role*
 is lost once nothing arrived on any of its watched links for longer than its
 loss time: ``COM_DL_LOSS_T`` (default 10 s, PX4's value) for GCS,
 ``COM_OF_LOSS_T`` (default 1 s, PX4's offboard-loss value) for API; 0 turns the
@@ -76,6 +92,7 @@ from enum import Enum
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
+from bridge.command_checks import ARM_FORCE_MAGIC
 from bridge.vehicle_modes import FlightMode, mode_from_px4
 from bridge.vehicle_state import (
     ArmEvent,
@@ -94,10 +111,11 @@ from bridge.vehicle_state import (
     VehicleState,
 )
 from mission.encoding import EndEffectorMission
-from mission.validation import start_pose_error
+from mission.validation import MissionLimits, start_pose_error
 
-ARM_FORCE_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM p2 that forces (PX4, MAVSDK kill())
 TAKEOFF_DONE_M = 0.2
+#: Highest vehicle altitude a takeoff may aim at: the top of the mission workspace [m].
+WORKSPACE_TOP_M = MissionLimits().workspace_max_W_m[2]
 
 
 class LinkRole(Enum):
@@ -143,7 +161,7 @@ class Commander:
     Parameters
     ----------
     setting : ``name -> value`` of the vehicle parameters it uses
-        (MIS_TAKEOFF_ALT, MIS_START_TOL, MIS_START_ATOL, and COM_DL_LOSS_T,
+        (MIS_TAKEOFF_ALT, MIS_MIN_ALT, MIS_START_TOL, MIS_START_ATOL, and COM_DL_LOSS_T,
         COM_OF_LOSS_T, COM_FAIL_ACT_T when it has links), read when needed.
     origin_alt_msl_m : altitude of the world origin [m], to read takeoff p7.
     state_timeout_s : a vehicle state older than this is no state [s].
@@ -282,16 +300,18 @@ class Commander:
 
     # ------------------------------------------------------ link-loss failsafe
 
-    def link_heard(self, link: int, now_s: float, *, heartbeat: bool = True) -> list[Output]:
-        """An accepted message arrived on ``link`` (its index) from a peer.
+    def link_heard(self, link: int, now_s: float, *, gcs_heartbeat: bool = True) -> list[Output]:
+        """An accepted message arrived on ``link`` (its index).
 
-        Only a HEARTBEAT (``heartbeat`` True) makes a link that has no peer yet
-        one that is watched; afterwards any message keeps it alive.
+        ``gcs_heartbeat``: it is a HEARTBEAT of type MAV_TYPE_GCS. Only such a
+        heartbeat makes a link that has no peer yet one that is watched, and only
+        such heartbeats keep a GCS link alive; any message keeps a watched API
+        link alive (module notes).
         """
-        if self._heard_s[link] is None and not heartbeat:
+        role = self._link_roles[link]
+        if not gcs_heartbeat and (role is LinkRole.GCS or self._heard_s[link] is None):
             return []
         self._heard_s[link] = now_s
-        role = self._link_roles[link]
         if role not in self._lost:
             return []
         self._lost.discard(role)
@@ -431,6 +451,12 @@ class Commander:
                 if math.isfinite(p[6])
                 else home_z + self.setting("MIS_TAKEOFF_ALT")
             )
+            low, high = self.setting("MIS_MIN_ALT"), WORKSPACE_TOP_M
+            if not low <= z <= high:
+                return _denied(
+                    f"takeoff refused: altitude {z:g} m outside [{low:g}, {high:g}] m "
+                    "(MIS_MIN_ALT, the workspace top)"
+                )
             self._takeoff_z_m = z
             self.mode = FlightMode.TAKEOFF
             return _accepted(TakeoffEvent(z))

@@ -11,7 +11,7 @@ API   optional  MAVSDK directly (its Python binding cannot sign): the
                 README's recipe for loopback
 API2  required  MAVSDK through ``python -m bridge.link_proxy --sign-key``
                 (a subprocess, the README's command): the recipe for a
-                link that must stay signed
+                link that must stay signed; it uploads and flies the helix
 ====  ========  ==========================================================
 
 A fake controller publishes a hovering vehicle so that arming works. Tests run
@@ -22,6 +22,7 @@ the endpoint, MAVSDK and the proxy process even when a test fails.
 
 from __future__ import annotations
 
+import json
 import math
 import re
 import socket
@@ -34,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from mavsdk import ComponentType, Configuration, LogLevel, Mavsdk, log_subscribe, log_unsubscribe
+from mavsdk import LogLevel, log_subscribe, log_unsubscribe
 from mavsdk.plugins.mission_raw import MissionRaw
 from mavsdk.plugins.param import Param
 from pymavlink import mavutil
@@ -54,6 +55,7 @@ from tests.support.vehicle_rig import (
     gcs_collect,
     gcs_drain,
     gcs_recv,
+    mavsdk_ground_station,
     statustext,
     wait_until,
 )
@@ -278,8 +280,7 @@ def test_setup_signing_needs_the_current_key_and_disarmed(rig) -> None:
 
 
 def mavsdk_system(url: str, log: list[str]):
-    core = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
-    core.add_any_connection(url)
+    core = mavsdk_ground_station(url)
     return core, core.first_autopilot(TIMEOUT_S)
 
 
@@ -322,7 +323,23 @@ def test_mavsdk_works_on_the_optional_api_link(rig, mavsdk_log) -> None:
     assert rig.endpoint.counters["signing_unsigned"] == unsigned
 
 
-def test_mavsdk_works_on_a_required_link_through_the_signing_proxy(rig, mavsdk_log) -> None:
+def fly_mission(rig: Rig, system) -> None:
+    """Arm, start the uploaded helix, wait until every item is reached, then kill."""
+    from mavsdk.plugins.action import Action
+
+    action = Action(system)
+    action.arm()
+    MissionRaw(system).start_mission()
+    n = len(rig.endpoint.missions.items)
+    assert wait_until(lambda: rig.endpoint.commander.reached == n, timeout_s=20.0)
+    assert rig.endpoint.status().mission_state.name == "COMPLETE"
+    action.kill()  # forced disarm: the fake vehicle hovers
+    assert wait_until(lambda: not rig.endpoint.status().armed)
+
+
+def test_mavsdk_flies_the_mission_on_a_required_link_through_the_signing_proxy(
+    rig, mavsdk_log
+) -> None:
     unsigned = rig.endpoint.counters["signing_unsigned"]
     cmd = [
         sys.executable,
@@ -344,6 +361,7 @@ def test_mavsdk_works_on_a_required_link_through_the_signing_proxy(rig, mavsdk_l
         core, system = mavsdk_system(f"udpin://127.0.0.1:{rig.client_port}", mavsdk_log)
         assert system is not None, "MAVSDK found no autopilot through the proxy"
         exercise_mavsdk(rig, system)
+        fly_mission(rig, system)  # arm, start, every item reached: all over the signed link
     finally:
         if core is not None:
             core.destroy()
@@ -352,3 +370,61 @@ def test_mavsdk_works_on_a_required_link_through_the_signing_proxy(rig, mavsdk_l
     assert proxy.returncode == 0, out
     assert "to vehicle" in out and " 0 signed" not in out.split("to vehicle")[1], out
     assert rig.endpoint.counters["signing_unsigned"] == unsigned  # the proxy signed all
+    # and the endpoint's own per-link counters say so
+    c = rig.endpoint.link_counters()
+    assert (
+        c["vehicle_GCS2_rx"] > 0 and c["vehicle_GCS2_signing_unsigned"] == 0
+    )  # API2: GCS2 by role
+    assert c["vehicle_GCS_signing_unsigned"] > 0 and c["vehicle_GCS_signing_bad"] > 0
+
+
+# ------------------------------------------------- the main job, signed end to end
+
+
+@pytest.fixture
+def procs() -> Iterator:
+    from tests.system.test_sitl import Procs
+
+    p = Procs()
+    try:
+        yield p
+    finally:
+        p.cleanup()
+
+
+def test_sitl_flies_the_mission_with_the_api_link_required_through_the_proxy(
+    procs, tmp_path
+) -> None:
+    # Given the whole chain (`amsitl sitl`) with the API link required: MAVSDK, the
+    # mission client, cannot sign, so the launcher re-signs it through its proxy
+    from deploy.sitl import free_instance
+    from tests.system.test_sitl import Lines
+
+    key_file = tmp_path / "vehicle.key"
+    key_file.write_text(KEY.hex() + "\n")
+    n = free_instance()
+    (gcs_port,) = free_udp_ports(1, start=20000 + (n * 13) % 12000)
+    launcher = procs.start(
+        "sitl", "--instance", str(n), "--gcs-port", str(gcs_port), "--out", str(tmp_path),
+        "--turns", "0.25", "--helix-duration", "4", "--hover", "1", "--no-rerun",
+        "--signing-key", str(key_file), "--signing", "off,required",
+    )  # fmt: skip
+    lines = Lines(launcher)
+    m = lines.wait_for(r"started the plant \(pid (\d+)\) and the controller \(pid (\d+)\) "
+                       r"and the mission client \(pid (\d+)\)")  # fmt: skip
+    procs.pids += [int(g) for g in m.groups()]
+    # When it runs to the end
+    code = launcher.wait(timeout=90.0)
+    # Then the mission was flown and completed over the signed link
+    assert code == 0, lines.text()
+    assert "API link signed: the mission client listens on" in lines.text()
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert results["run"]["complete"] is True
+    assert results["mission"]["figures_from_vehicle"] is not None
+    # and results.json holds the endpoint's counters: every frame MAVSDK sent was
+    # signed by the proxy and verified (no unsigned, bad or replayed one on the link)
+    c = results["health"]["controller"]
+    assert c["vehicle_API_rx"] > 50, c
+    assert c["vehicle_API_signing_unsigned"] == c["vehicle_API_signing_bad"] == 0, c
+    assert c["vehicle_API_signing_replay"] == 0 and c["vehicle_API_bad_crc"] == 0, c
+    assert c["vehicle_commands"] >= 2 and c["vehicle_commands_malformed"] == 0, c
