@@ -63,13 +63,32 @@ def run_laws(scenario: Scenario, laws=LAWS, *, jobs: int = 1) -> tuple[dict, dic
     return {law: m for law, m, _ in done}, {law: a for law, _, a in done}
 
 
+def diverged(r: dict) -> str | None:
+    """Why the run of metrics ``r`` was lost ("diverged at t = ... s: why"); None if it flew."""
+    outcome = r.get("outcome", {"kind": "ok"})
+    if outcome["kind"] == "ok":
+        return None
+    return f"{outcome['kind']} at t = {outcome['t_s']:.3f} s: {outcome['reason']}"
+
+
+def _flies(r: dict) -> tuple[bool, str]:
+    lost = diverged(r)
+    if lost is not None:
+        return False, f"physics {lost} (figures over the {r['flown_s']:.2f} s flown)"
+    peak = r["ee_pos_err_max_m"]
+    return peak is not None and peak < DIVERGED_EE_ERROR_M, f"max {_cm(peak)}"
+
+
 def assess(results: dict, *, max_force_n: float) -> list[Check]:
-    """The issue's acceptance checks on the per-law metrics (pure)."""
+    """The issue's acceptance checks on the per-law metrics (pure).
+
+    A run whose physics diverged fails its "flies the helix" check with the time
+    and the reason; its other figures cover only what was flown.
+    """
     checks = [
         Check(
             f"{law} flies the helix (ee error < {DIVERGED_EE_ERROR_M} m throughout)",
-            r["ee_pos_err_max_m"] < DIVERGED_EE_ERROR_M,
-            f"max {_cm(r['ee_pos_err_max_m'])}",
+            *_flies(r),
         )
         for law, r in results.items()
     ]
@@ -95,18 +114,19 @@ def assess(results: dict, *, max_force_n: float) -> list[Check]:
             checks.append(
                 Check(
                     f"RMS {key}: adaptive < model_based < pid",
-                    v[0] < v[1] < v[2],
-                    " < ".join(f"{x:.4g}" for x in v),
+                    None not in v and v[0] < v[1] < v[2],
+                    " < ".join("n/a" if x is None else f"{x:.4g}" for x in v),
                 )
             )
     for law, r in results.items():
-        ok = r["thrust_min_n"] >= 0.0 and r["thrust_max_n"] <= max_force_n + 1e-9
+        lo, hi = r["thrust_min_n"], r["thrust_max_n"]
+        ok = lo is not None and lo >= 0.0 and hi <= max_force_n + 1e-9
         sat = r["saturated_steps"]
         checks.append(
             Check(
                 f"{law}: rotor forces in [0, f_max]",
                 ok,
-                f"[{r['thrust_min_n']:.3f}, {r['thrust_max_n']:.3f}] N of f_max {max_force_n:.2f} N"
+                f"[{_num(lo, fmt='.3f')}, {_num(hi, fmt='.3f')}] N of f_max {max_force_n:.2f} N"
                 + (f"; saturated (allocation limited) in {sat} steps" if sat else ""),
             )
         )
@@ -126,11 +146,12 @@ def results_markdown(results: dict, checks: list[Check], scenario: Scenario) -> 
         ("RMS vehicle position error [cm]", lambda r: _num(r["lowlevel_rms"]["vehicle_position_m"], 100)),
         ("RMS vehicle attitude error [rad]", lambda r: _num(r["lowlevel_rms"]["vehicle_attitude_rad"])),
         ("RMS joint error [rad]", lambda r: _num(r["lowlevel_rms"]["joints_rad"])),
-        ("rotor thrust min / max [N]", lambda r: f"{r['thrust_min_n']:.2f} / {r['thrust_max_n']:.2f}"),
+        ("rotor thrust min / max [N]", lambda r: f"{_num(r['thrust_min_n'], fmt='.2f')} / {_num(r['thrust_max_n'], fmt='.2f')}"),
         ("joint torque max [N m]", lambda r: _num(r["torque_max_nm"])),
-        ("disturbance peak x, y, z [N]", lambda r: ", ".join(f"{v:.2f}" for v in r["disturbance_peak_n"].values())),
+        ("disturbance peak x, y, z [N]", lambda r: ", ".join(_num(v, fmt=".2f") for v in r["disturbance_peak_n"].values())),
         ("allocation-saturated steps", lambda r: str(r["saturated_steps"])),
         ("guard-status steps (Remark 3.2)", lambda r: str(r["guard_steps"])),
+        ("simulated time flown [s]", lambda r: f"{r['flown_s']:.2f}" + (" (diverged)" if diverged(r) else "")),
     ]  # fmt: skip
     laws = list(results)
     paper = {
@@ -158,8 +179,8 @@ def results_markdown(results: dict, checks: list[Check], scenario: Scenario) -> 
     return "\n".join(lines) + "\n"
 
 
-def _num(x: float | None, scale: float = 1.0) -> str:
-    return "n/a" if x is None else f"{scale * x:.3g}"
+def _num(x: float | None, scale: float = 1.0, *, fmt: str = ".3g") -> str:
+    return "n/a" if x is None else f"{scale * x:{fmt}}"
 
 
 def write_recordings(logs: dict, out_dir: Path, *, seed: int) -> list[Path]:
@@ -207,9 +228,14 @@ def reproduce(
     doc["scenario"] = {"seed": seed, "duration_s": duration_s}
     (out_dir / "results.json").write_text(json.dumps(doc, indent=2) + "\n")
     (out_dir / "results.md").write_text(results_markdown(results, checks, scenario))
-    figures = write_figures(logs, out_dir)
-    recordings = write_recordings(logs, out_dir, seed=seed) if rerun else []
+    flown = {law: a for law, a in logs.items() if len(a["t_s"])}  # a run lost at once: no curve
+    figures = write_figures(flown, out_dir) if flown else []
+    recordings = write_recordings(flown, out_dir, seed=seed) if rerun else []
     for law, r in results.items():
+        lost = diverged(r)
+        if lost is not None:
+            print(f"{law:<12} DIVERGED: physics {lost} ({r['wall_time_s']:.1f} s wall)")
+            continue
         print(
             f"{law:<12} ee peak after 20 s {_cm(r['ee_pos_err_peak_after_20s_m']):>9}  "
             f"RMS {_cm(r['ee_pos_err_rms_m']):>9}  saturated steps {r['saturated_steps']:>5}  "

@@ -12,7 +12,7 @@ Everything runs in one process, deterministically for a seed.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
@@ -24,6 +24,7 @@ from controller.loop import ControlLoop
 from controller.model import RobotModel
 from plant.description import RobotDescription
 from plant.disturbances import DisturbanceConfig
+from plant.failures import physics_fault
 from plant.physics import MeasurementNoise, Plant, PoseFeedNoise
 
 LAWS = ("adaptive", "model_based", "pid")
@@ -71,9 +72,34 @@ class RotorFailure:
         return 0.0 if self.stuck_n is None else self.stuck_n
 
 
+@dataclass(frozen=True)
+class Outcome:
+    """How a run ended.
+
+    ``kind``: "ok" (flown to the end) or "diverged" (the physics guard,
+    `plant.failures.physics_fault`, tripped: a MuJoCo warning or reset, a
+    non-finite or physically absurd state). ``t_s``: the simulated time the
+    run stopped at [s] (the end of the frame the fault was seen in; None when
+    ok). ``reason``: the guard's words.
+    """
+
+    kind: str  # "ok" | "diverged"
+    t_s: float | None = None
+    reason: str = ""
+
+
+OUTCOME_OK = Outcome("ok")
+
+
 @dataclass
 class RunLog:
-    """Per-control-step time series (N samples at the control rate)."""
+    """Per-control-step time series (N samples at the control rate), and how the run ended.
+
+    ``outcome`` and ``flown_s`` are not series: ``arrays()`` and ``row()`` leave
+    them out. A diverged run's series stop before the frame it diverged in, so
+    they hold only what was flown; ``flown_s`` is the simulated time they cover
+    (None: not known, `metrics` infers it from the samples).
+    """
 
     t_s: list = field(default_factory=list)
     xi: list = field(default_factory=list)  # true configuration (12,)
@@ -90,6 +116,8 @@ class RunLog:
     delta_hat_norm: list = field(default_factory=list)
     status: list = field(default_factory=list)
     saturated: list = field(default_factory=list)
+    outcome: Outcome = OUTCOME_OK
+    flown_s: float | None = None
 
     def record(
         self,
@@ -143,11 +171,15 @@ class RunLog:
 
     def row(self, i: int) -> dict:
         """Step i as keyword arguments of `bridge.rerun_log.RunRecorder.log_step`."""
-        return {k: v[i] for k, v in self.__dict__.items()}
+        return {k: getattr(self, k)[i] for k in SERIES}
 
     def arrays(self) -> dict[str, np.ndarray]:
-        """The log as numpy arrays."""
-        return {k: np.asarray(v) for k, v in self.__dict__.items()}
+        """The series as numpy arrays (``outcome`` and ``flown_s`` are not series)."""
+        return {k: np.asarray(getattr(self, k)) for k in SERIES}
+
+
+#: The per-step series of a `RunLog`, in order.
+SERIES = tuple(f.name for f in fields(RunLog) if f.name not in ("outcome", "flown_s"))
 
 
 class PoseWire:
@@ -210,6 +242,11 @@ def run_in_process(
     its commands held over the next ``physics_rate / control_rate`` physics steps.
     ``recorder`` (a `bridge.rerun_log.RunRecorder`) gets every logged step live;
     it only reads copies, so the results are the same with or without it.
+
+    After every control step the plant process's physics guard
+    (`plant.failures.physics_fault`) judges the state; if it trips, the run
+    stops there: ``log.outcome`` is ``diverged`` with the time and the reason,
+    and the series end before the step that diverged (what was flown).
     """
     desc = desc or RobotDescription.load()
     config = config or ControllerConfig.load()
@@ -233,7 +270,9 @@ def run_in_process(
     wire = PoseWire(scenario.noise) if scenario.wire_float32 else None
     outage = scenario.pose_outage_s
     log = RunLog()
-    for k in range(control_steps(duration, loop.period_us)):
+    steps = control_steps(duration, loop.period_us)
+    period_s = controller.loop.sim_time_s(loop.period_us)  # flown_s = steps x this, as metrics'
+    for k in range(steps):
         t_us = k * loop.period_us
         t = controller.loop.sim_time_s(t_us)
         xi_true = plant.xi()
@@ -257,6 +296,12 @@ def run_in_process(
             plant.set_controls(forces, out.joint_torques_nm)
         applied = plant.applied_controls()
         plant.step(steps_per_control)
+        why = physics_fault(plant.data)
+        if why is not None:
+            t_end = controller.loop.sim_time_s(t_us + loop.period_us)
+            log.outcome = Outcome("diverged", t_s=t_end, reason=why)
+            log.flown_s = k * period_s
+            return log
         if out is not None:
             log.record(
                 robot,
@@ -273,39 +318,62 @@ def run_in_process(
             )
             if recorder is not None:
                 recorder.log_step(**log.row(-1))
+    log.flown_s = steps * period_s
     return log
 
 
+def _flown_s(log: RunLog, t_s: np.ndarray) -> float:
+    """Simulated time a log covers [s]: its own ``flown_s``, else samples x their spacing."""
+    if log.flown_s is not None:
+        return float(log.flown_s)
+    return float(len(t_s) * (t_s[1] - t_s[0])) if len(t_s) >= 2 else 0.0
+
+
 def metrics(log: RunLog, *, t_w_s: float = 20.0) -> dict:
-    """The figures of `amsitl reproduce` (results.json) from one run's log."""
+    """The figures of `amsitl reproduce` (results.json) from one run's log.
+
+    Defined on any log, also a short or empty one (a run that diverged early):
+    a figure over no samples is None (e.g. the peaks after ``t_w_s`` of a run
+    that ended before it). ``outcome`` says how the run ended, ``flown_s`` what
+    simulated time the figures cover.
+    """
     a = log.arrays()
     after = a["t_s"] >= t_w_s
+    n = len(a["t_s"])
 
     def rms(x):
-        return float(np.sqrt(np.mean(np.square(x))))
+        return float(np.sqrt(np.mean(np.square(x)))) if n else None
+
+    def peak(x, where=None):
+        x = x if where is None else x[where]
+        return float(np.max(x)) if len(x) else None
 
     return {
-        "ee_pos_err_peak_after_20s_m": float(np.max(a["ee_pos_err_m"][after]))
-        if after.any()
-        else None,
+        "outcome": {
+            "kind": log.outcome.kind,
+            "t_s": log.outcome.t_s,
+            "reason": log.outcome.reason,
+        },
+        "flown_s": _flown_s(log, a["t_s"]),
+        "ee_pos_err_peak_after_20s_m": peak(a["ee_pos_err_m"], after),
         "ee_pos_err_rms_m": rms(a["ee_pos_err_m"]),
-        "ee_ori_err_peak_after_20s_rad": float(np.max(a["ee_ori_err_rad"][after]))
-        if after.any()
-        else None,
+        "ee_ori_err_peak_after_20s_rad": peak(a["ee_ori_err_rad"], after),
         "ee_ori_err_rms_rad": rms(a["ee_ori_err_rad"]),
         "lowlevel_rms": {
             "vehicle_position_m": rms(a["vehicle_pos_err_m"]),
             "vehicle_attitude_rad": rms(a["vehicle_att_err_rad"]),
             "joints_rad": rms(a["joint_err_rad"]),
         },
-        "thrust_min_n": float(np.min(a["rotor_forces_n"])),
-        "thrust_max_n": float(np.max(a["rotor_forces_n"])),
-        "torque_max_nm": float(np.max(np.abs(a["joint_torques_nm"]))),
+        "thrust_min_n": float(np.min(a["rotor_forces_n"])) if n else None,
+        "thrust_max_n": peak(a["rotor_forces_n"]),
+        "torque_max_nm": peak(np.abs(a["joint_torques_nm"])),
         "disturbance_peak_n": dict(
             zip("xyz", np.max(np.abs(a["disturbance_n"]), axis=0).tolist(), strict=True)
-        ),
+        )
+        if n
+        else {"x": None, "y": None, "z": None},
         "saturated_steps": int(np.sum(a["saturated"])),
         "guard_steps": int(np.sum(a["status"] != 0)),
-        "control_steps": len(a["t_s"]),
-        "ee_pos_err_max_m": float(np.max(a["ee_pos_err_m"])),
+        "control_steps": n,
+        "ee_pos_err_max_m": peak(a["ee_pos_err_m"]),
     }

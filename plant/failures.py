@@ -71,8 +71,11 @@ Physics guards
 `physics_fault` reads MuJoCo's warning counters after a frame: on a NaN,
 infinite or huge (> 1e10) position, velocity or acceleration MuJoCo prints
 "Nan, Inf or huge value in QACC/QVEL/QPOS", *resets the data* (time 0,
-``qpos0``) and carries on. The plant must not continue from that reset, so the
-shell exits (`plant.node.EXIT_DIVERGED`). `CrashDetector` reports the vehicle
+``qpos0``) and carries on. It also trips on any other MuJoCo warning and on a
+finite but physically absurd state (`StateBounds`: far outside the workspace,
+speeds and rates no vehicle reaches). The plant must not continue from either,
+so the shell exits (`plant.node.EXIT_DIVERGED`) and the in-process run ends
+with a ``diverged`` outcome (`deploy.scenario.Outcome`). `CrashDetector` reports the vehicle
 hitting the floor faster than a limit, or tilting past a limit (a flip).
 """
 
@@ -472,30 +475,80 @@ _STATE_WARNINGS = {
 }
 
 
-def physics_fault(data: mujoco.MjData) -> str | None:
+@dataclass(frozen=True)
+class StateBounds:
+    """Bounds of a physically possible state of the aerial manipulator (docs/assumptions.md).
+
+    Far beyond anything flight, a crash or a limp arm produces, and far below
+    what breaks the sensor models (the ISA barometer holds to 11 km) or MuJoCo
+    (1e10): a state outside them is a simulation that has lost the vehicle.
+
+    Attributes
+    ----------
+    max_distance_m : vehicle CoM distance from the world origin [m] (the workspace is a few m).
+    max_speed_m_s : vehicle CoM speed [m/s] (free fall from 1 km reaches ~140 m/s in vacuum;
+        multirotors fly below ~40 m/s).
+    max_body_rate_rad_s : vehicle angular rate [rad/s] (PX4's acro limit is 1800 deg/s = 31 rad/s).
+    max_joint_rate_rad_s : any arm joint rate [rad/s] (servos turn below ~10 rad/s; a limp wrist
+        under eq. (74) stays below ~20 rad/s, one without friction below ~700 rad/s).
+    """
+
+    max_distance_m: float = 1000.0
+    max_speed_m_s: float = 200.0
+    max_body_rate_rad_s: float = 200.0
+    max_joint_rate_rad_s: float = 2000.0
+
+
+DEFAULT_STATE_BOUNDS = StateBounds()
+
+
+def physics_fault(data: mujoco.MjData, bounds: StateBounds = DEFAULT_STATE_BOUNDS) -> str | None:
     """Why the physics state can no longer be trusted after a step; None if it can.
 
-    MuJoCo's check of qpos/qvel/qacc (NaN, Inf or > 1e10) resets the data and
-    leaves its warning counter at 1 (the reset clears the counters, then the
-    check counts itself), so any non-zero counter means "reset during the
-    step". A NaN control (mjWARN_BADCTRL: MuJoCo zeroes the controls) means
-    an invalid value got past the plant's validation, which is a bug worth
-    stopping for too. Non-finite qpos/qvel covers MuJoCo's auto-reset being off.
+    The one divergence test of the plant process (`plant.node`) and the
+    in-process run (`deploy.scenario.run_in_process`). MuJoCo's check of
+    qpos/qvel/qacc (NaN, Inf or > 1e10) resets the data and leaves its warning
+    counter at 1 (the reset clears the counters, then the check counts
+    itself), so any non-zero counter means "reset during the step". A NaN
+    control (mjWARN_BADCTRL: MuJoCo zeroes the controls) means an invalid value
+    got past the plant's validation, which is a bug worth stopping for too; so
+    is any other MuJoCo warning (full contact or constraint buffers, a bad
+    inertia). Non-finite qpos/qvel covers MuJoCo's auto-reset being off, and
+    ``bounds`` a state that is finite but physically absurd.
     """
     counts = data.warning.number  # one array read: each data.warning[i] costs ~1 us
-    for warning, what in _STATE_WARNINGS.items():
-        if counts[warning]:
+    if counts.any():
+        for warning, what in _STATE_WARNINGS.items():
+            if counts[warning]:
+                return (
+                    f"MuJoCo warning: a NaN, Inf or huge value in {what} at DOF "
+                    f"{data.warning[warning].lastinfo}; MuJoCo reset the state"
+                )
+        if counts[mujoco.mjtWarning.mjWARN_BADCTRL]:
             return (
-                f"MuJoCo found a NaN, Inf or huge value in {what} at DOF "
-                f"{data.warning[warning].lastinfo} and reset the state"
+                "MuJoCo warning: a NaN, Inf or huge control reached actuator "
+                f"{data.warning[mujoco.mjtWarning.mjWARN_BADCTRL].lastinfo}"
             )
-    if counts[mujoco.mjtWarning.mjWARN_BADCTRL]:
-        return (
-            "a NaN, Inf or huge control reached actuator "
-            f"{data.warning[mujoco.mjtWarning.mjWARN_BADCTRL].lastinfo}"
-        )
-    if not (np.isfinite(data.qpos).all() and np.isfinite(data.qvel).all()):
+        warning = mujoco.mjtWarning(int(np.flatnonzero(counts)[0]))
+        return f"MuJoCo warning: {warning.name} (info {data.warning[warning].lastinfo})"
+    qpos, qvel = data.qpos.tolist(), data.qvel.tolist()  # floats: math below is ~10x numpy's
+    if not all(map(math.isfinite, qpos + qvel)):
         return "non-finite qpos or qvel"
+    x, y, z = qpos[0:3]
+    if (r := math.sqrt(x * x + y * y + z * z)) > bounds.max_distance_m:
+        return (
+            f"vehicle position {r:.3g} m from the origin, outside the workspace "
+            f"(limit {bounds.max_distance_m:g} m)"
+        )
+    vx, vy, vz, wx, wy, wz = qvel[0:6]
+    if (v := math.sqrt(vx * vx + vy * vy + vz * vz)) > bounds.max_speed_m_s:
+        return f"vehicle speed {v:.3g} m/s (limit {bounds.max_speed_m_s:g} m/s)"
+    if (w := math.sqrt(wx * wx + wy * wy + wz * wz)) > bounds.max_body_rate_rad_s:
+        return f"vehicle angular rate {w:.3g} rad/s (limit {bounds.max_body_rate_rad_s:g} rad/s)"
+    dq = max(map(abs, qvel[6:]))
+    if dq > bounds.max_joint_rate_rad_s:
+        i = [abs(v) for v in qvel[6:]].index(dq)
+        return f"joint {i + 1} rate {dq:.3g} rad/s (limit {bounds.max_joint_rate_rad_s:g} rad/s)"
     return None
 
 
