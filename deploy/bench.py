@@ -127,3 +127,94 @@ def bench_scenario(*, duration_s: float = 60.0) -> dict[str, float]:
         rtf[name] = duration_s / wall
         print(f"{name + ' (in-process)':<24}  {wall:7.2f}  {rtf[name]:8.1f}")
     return rtf
+
+
+def _integrator_run(args: tuple[str, int, str, float | None]) -> tuple[tuple[str, int, str], dict]:
+    from deploy.scenario import Scenario, metrics, run_in_process
+
+    law, seed, integrator, duration_s = args
+    m = metrics(
+        run_in_process(law, Scenario(seed=seed, duration_s=duration_s, integrator=integrator))
+    )
+    return (law, seed, integrator), m
+
+
+def bench_integrators(
+    *,
+    integrators: tuple[str, ...] = ("RK4", "implicit"),
+    seeds: tuple[int, ...] = (0, 1, 2, 3, 4),
+    duration_s: float | None = None,
+    jobs: int = 1,
+) -> dict:
+    """The reproduction's figures (every law, ``seeds``) under each integrator, side by side.
+
+    Prints a markdown table: per law and seed, the end-effector error peak after
+    20 s and its RMS [cm] for each integrator, and the largest relative
+    difference from the first integrator [%] (docs/assumptions.md, "Integrator").
+    Then the plant's cost: microseconds of `plant.physics.Plant.step` per
+    simulated millisecond for each integrator, measured interleaved in this run.
+    """
+    from concurrent.futures import ProcessPoolExecutor
+
+    from deploy.scenario import LAWS
+    from plant.description import RobotDescription
+    from plant.physics import Plant
+
+    work = [(law, s, i, duration_s) for law in LAWS for s in seeds for i in integrators]
+    if jobs > 1:
+        with ProcessPoolExecutor(max_workers=jobs) as pool:
+            results = dict(pool.map(_integrator_run, work))
+    else:
+        results = dict(map(_integrator_run, work))
+    ref = integrators[0]
+    keys = (("ee_pos_err_peak_after_20s_m", "peak"), ("ee_pos_err_rms_m", "RMS"))
+    head = " | ".join(f"{label} {i} [cm]" for _, label in keys for i in integrators)
+    print(f"| law | seed | {head} | max diff vs {ref} [%] |")
+    print("|---|---|" + "---|" * (len(keys) * len(integrators) + 1))
+    worst = 0.0
+    for law in LAWS:
+        for s in seeds:
+            ms = {i: results[(law, s, i)] for i in integrators}
+            lost = [i for i, m in ms.items() if m["outcome"]["kind"] != "ok"]
+            cells, diff = [], 0.0
+            for key, _ in keys:
+                for i in integrators:
+                    v = ms[i][key]
+                    cells.append("n/a" if v is None else f"{100 * v:.3f}")
+                    if v is not None and ms[ref][key]:
+                        diff = max(diff, abs(v / ms[ref][key] - 1.0))
+            worst = max(worst, diff)
+            note = f" (diverged: {', '.join(lost)})" if lost else ""
+            print(f"| {law} | {s} | {' | '.join(cells)} | {100 * diff:.2f}{note} |")
+    print(f"largest relative difference: {100 * worst:.2f} %")
+    cost = step_cost_us_per_ms(
+        integrators=integrators, plant_factory=Plant, desc=RobotDescription.load()
+    )
+    for i in integrators:
+        print(f"plant step, {i}: {cost[i]:.1f} us per simulated ms (median of interleaved runs)")
+    return {"results": results, "max_rel_diff": worst, "step_cost_us_per_ms": cost}
+
+
+def step_cost_us_per_ms(
+    *, integrators: tuple[str, ...], plant_factory, desc, seconds: int = 2, rounds: int = 5
+) -> dict[str, float]:
+    """Wall microseconds of ``Plant.step`` per simulated ms, hovering open loop with eq. (74).
+
+    The integrators take turns, ``rounds`` times, ``seconds`` simulated seconds
+    each (restarted every second: open-loop hover is unstable), so machine load
+    hits them alike; the median per integrator.
+    """
+    plants = {i: plant_factory(desc, integrator=i) for i in integrators}
+    times: dict[str, list[float]] = {i: [] for i in integrators}
+    for _ in range(rounds):
+        for i, plant in plants.items():
+            hover = plant.model.key("hover").ctrl
+            wall = 0.0
+            for _ in range(seconds):
+                plant.reset()
+                plant.set_controls(hover[:8], hover[8:])
+                t0 = time.perf_counter()
+                plant.step(1000)
+                wall += time.perf_counter() - t0
+            times[i].append(wall / (seconds * 1000) * 1e6)
+    return {i: float(np.median(t)) for i, t in times.items()}

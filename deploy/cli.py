@@ -28,6 +28,10 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from deploy.bench_sitl import bench_sitl
 
         bench_sitl(duration_s=args.duration)
+    elif args.what == "integrators":
+        bench.bench_integrators(
+            duration_s=args.duration, seeds=tuple(range(args.seeds)), jobs=args.jobs
+        )
     return 0
 
 
@@ -35,11 +39,21 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from deploy.reproduce import default_jobs, reproduce
+    from plant.mjcf import IntegratorError
 
     jobs = args.jobs or default_jobs()
-    return reproduce(
-        Path(args.out), seed=args.seed, duration_s=args.duration, jobs=jobs, rerun=not args.no_rerun
-    )
+    try:
+        return reproduce(
+            Path(args.out),
+            seed=args.seed,
+            duration_s=args.duration,
+            jobs=jobs,
+            rerun=not args.no_rerun,
+            **_integrator(args),
+        )
+    except IntegratorError as exc:
+        print(f"amsitl reproduce: error: {exc}", file=sys.stderr)
+        return 2
 
 
 def _cmd_plant(args: argparse.Namespace) -> int:
@@ -86,12 +100,29 @@ def _cmd_plant(args: argparse.Namespace) -> int:
                 max_impact_speed_m_s=args.crash_speed, max_tilt_rad=math.radians(args.crash_tilt)
             ),
             on_crash=args.on_crash,
+            **_integrator(args),
             **_plant_file_tables(args.plant_file),
         )
     except (LockstepConfigError, PlantConfigError, CrashConfigError) as exc:
         print(f"amsitl plant: error: {exc}", file=sys.stderr)
         return 2
     return run_plant(config)
+
+
+def _add_integrator_option(p: argparse.ArgumentParser) -> None:
+    # Checked where it is used (plant.mjcf.check_integrator): importing plant.mjcf here
+    # would cost --help ~0.8 s.
+    p.add_argument(
+        "--integrator",
+        default=None,
+        help="MuJoCo integrator: implicit (default), implicitfast, RK4 or Euler "
+        "(docs/assumptions.md, Integrator)",
+    )
+
+
+def _integrator(args: argparse.Namespace) -> dict:
+    """The ``integrator`` keyword of the configs, when --integrator was given."""
+    return {} if args.integrator is None else {"integrator": args.integrator}
 
 
 def _plant_file_tables(plant_file) -> dict:
@@ -148,6 +179,7 @@ def _add_plant_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="noise seed")
     p.add_argument("--stale-after-ms", type=float, default=20.0, help="arm command max age")
     p.add_argument("--stale-action", choices=["hold", "limp"], default="hold")
+    _add_integrator_option(p)
     p.add_argument(
         "--connect-timeout", type=float, default=30.0, help="wait for an autopilot [s]; 0 = forever"
     )
@@ -306,6 +338,7 @@ def _cmd_sitl(args: argparse.Namespace) -> int:
             zenoh_credentials=args.zenoh_credentials,
             plant_zenoh_config=args.plant_zenoh_config,
             plant_zenoh_credentials=args.plant_zenoh_credentials,
+            **_integrator(args),
         )
     except SitlConfigError as exc:
         print(f"amsitl sitl: error: {exc}", file=sys.stderr)
@@ -344,6 +377,7 @@ def _add_sitl_parser(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="noise seed")
     p.add_argument("--instance", type=int, default=0, help="vehicle instance N (ports 4560+N)")
     p.add_argument("--config", default=None, help="controller gains TOML")
+    _add_integrator_option(p)
     p.add_argument("--timeout", type=float, default=1.0, help="strict lockstep timeout [s]")
     p.add_argument(
         "--no-mission",
@@ -473,11 +507,13 @@ def build_parser() -> argparse.ArgumentParser:
     check.set_defaults(func=_cmd_check)
 
     bench = sub.add_parser("bench", help="benchmarks that print figures")
-    bench.add_argument("what", choices=["model", "controller", "scenario", "sitl"])
+    bench.add_argument("what", choices=["model", "controller", "scenario", "sitl", "integrators"])
     bench.add_argument("--calls", type=int, default=5000, help="timed calls per row")
     bench.add_argument(
         "--duration", type=float, default=60.0, help="scenario: simulated seconds per law"
     )
+    bench.add_argument("--seeds", type=int, default=5, help="integrators: seeds 0..N-1")
+    bench.add_argument("--jobs", type=int, default=1, help="integrators: parallel runs")
     bench.set_defaults(func=_cmd_bench)
 
     rep = sub.add_parser(
@@ -492,6 +528,7 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument(
         "--no-rerun", action="store_true", help="do not write the <law>.rrd recordings"
     )
+    _add_integrator_option(rep)
     rep.set_defaults(func=_cmd_reproduce)
 
     parser.plant_parser = _add_plant_parser(sub)

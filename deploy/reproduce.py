@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from deploy.scenario import LAWS, Scenario, metrics, run_in_process
+from plant.mjcf import DEFAULT_INTEGRATOR
 
 # What the paper reports (Sec. 6, Figs. 4 and 8); None where it gives no number.
 PAPER = {
@@ -161,7 +162,7 @@ def results_markdown(results: dict, checks: list[Check], scenario: Scenario) -> 
     lines = [
         "# Reproduction of the paper's case study (Sec. 6)",
         "",
-        f"Seed {scenario.seed}; plant {scenario.physics_rate_hz:g} Hz, controller "
+        f"Seed {scenario.seed}; plant {scenario.physics_rate_hz:g} Hz ({scenario.integrator}), controller "
         f"{scenario.control_rate_hz:g} Hz; eq. (73) from 20 s, eq. (74), measurement noise "
         f"{'on' if scenario.noise else 'off'}. Written by `amsitl reproduce`.",
         "",
@@ -213,19 +214,24 @@ def reproduce(
     duration_s: float | None = None,
     jobs: int = 1,
     rerun: bool = True,
+    integrator: str = DEFAULT_INTEGRATOR,
 ) -> int:
-    """Run the case study, write figures and results into ``out_dir``; 0 if every check passes."""
+    """Run the case study, write figures and results into ``out_dir``; 0 if every check passes.
+
+    ``integrator``: MuJoCo's (`plant.mjcf.INTEGRATORS`); an unknown one raises
+    `plant.mjcf.IntegratorError` before anything is written.
+    """
     from deploy.figures import write_figures
     from plant.description import RobotDescription
 
+    scenario = Scenario(seed=seed, duration_s=duration_s, integrator=integrator)
     out_dir.mkdir(parents=True, exist_ok=True)
-    scenario = Scenario(seed=seed, duration_s=duration_s)
     results, logs = run_laws(scenario, jobs=jobs)
     checks = assess(results, max_force_n=RobotDescription.load().max_rotor_force_n)
     doc = {law: {k: v for k, v in r.items() if k != "wall_time_s"} for law, r in results.items()}
     doc["paper"] = PAPER
     doc["checks"] = [c.__dict__ for c in checks]
-    doc["scenario"] = {"seed": seed, "duration_s": duration_s}
+    doc["scenario"] = {"seed": seed, "duration_s": duration_s, "integrator": integrator}
     (out_dir / "results.json").write_text(json.dumps(doc, indent=2) + "\n")
     (out_dir / "results.md").write_text(results_markdown(results, checks, scenario))
     flown = {law: a for law, a in logs.items() if len(a["t_s"])}  # a run lost at once: no curve

@@ -25,6 +25,7 @@ from controller.model import RobotModel
 from plant.description import RobotDescription
 from plant.disturbances import DisturbanceConfig
 from plant.failures import physics_fault
+from plant.mjcf import DEFAULT_INTEGRATOR, check_integrator
 from plant.physics import MeasurementNoise, Plant, PoseFeedNoise
 
 LAWS = ("adaptive", "model_based", "pid")
@@ -48,6 +49,12 @@ class Scenario:
     # The pose feed off over [start, end) [s]: position and attitude NaN, as the plant's
     # pose feed (unit 6) OFF sends them; the joints stay measured. None: never.
     pose_outage_s: tuple[float, float] | None = None
+    # MuJoCo's integrator (plant.mjcf.INTEGRATORS): the default integrates eq. (74)
+    # implicitly; "RK4" for reference runs (docs/assumptions.md, "Integrator").
+    integrator: str = DEFAULT_INTEGRATOR
+
+    def __post_init__(self) -> None:
+        check_integrator(self.integrator)
 
 
 @dataclass(frozen=True)
@@ -257,7 +264,10 @@ def run_in_process(
         )
     robot = RobotModel(desc)
     plant = Plant(
-        desc, disturbances=scenario.disturbances, timestep_s=1.0 / scenario.physics_rate_hz
+        desc,
+        disturbances=scenario.disturbances,
+        timestep_s=1.0 / scenario.physics_rate_hz,
+        integrator=scenario.integrator,
     )
     steps_per_control = round(scenario.physics_rate_hz / scenario.control_rate_hz)
     loop = ControlLoop(

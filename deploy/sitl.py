@@ -75,6 +75,10 @@ _POLL_S = 0.02
 _STOP_GRACE_S = 3.0
 #: Wall time one process may take to follow another that ended normally [s].
 _FOLLOW_GRACE_S = 5.0
+# The plant's exit codes for its own faults (plant.node.EXIT_DIVERGED, EXIT_CRASHED; a test
+# pins them), and how long a peer's failure waits for one (the plant writes its record first).
+_PLANT_FAULTS = {6: "physics diverged", 7: "crashed"}
+_ROOT_CAUSE_GRACE_S = 3.0
 #: Simulated time flown after the mission's end [s]: its last step must be flown.
 MISSION_TAIL_S = 0.5
 PLANT_RECORD = "plant_record.npz"
@@ -111,6 +115,7 @@ class SitlConfig:
     rerun : Rerun sink spec; None = the default (module notes); "" = off.
     zenoh_config, zenoh_credentials : the controller's Zenoh files.
     plant_zenoh_config, plant_zenoh_credentials : the plant's.
+    integrator : the plant's MuJoCo integrator (`plant.mjcf.INTEGRATORS`).
     python : interpreter for the children.
     """
 
@@ -132,6 +137,7 @@ class SitlConfig:
     zenoh_credentials: str | None = None
     plant_zenoh_config: str | None = None
     plant_zenoh_credentials: str | None = None
+    integrator: str = "implicit"  # plant.mjcf.DEFAULT_INTEGRATOR (a test pins the two equal)
     python: str = sys.executable
     recording_id: str = field(default_factory=lambda: str(uuid.uuid4()))
     _mission_s: float = field(init=False, default=float("nan"), repr=False)
@@ -141,6 +147,12 @@ class SitlConfig:
 
         if self.law not in LAWS:
             raise SitlConfigError(f"law must be one of {LAWS}, got {self.law!r}")
+        from plant.mjcf import IntegratorError, check_integrator
+
+        try:
+            check_integrator(self.integrator)
+        except IntegratorError as exc:
+            raise SitlConfigError(str(exc)) from None
         if self.duration_s is not None and not self.duration_s > 0.0:
             raise SitlConfigError(f"duration must be > 0 s, got {self.duration_s}")
         if self.mission is not None and self.duration_s is not None:
@@ -221,6 +233,7 @@ class SitlConfig:
             cmd += ["--zenoh-config", self.plant_zenoh_config]
         if self.plant_zenoh_credentials:
             cmd += ["--zenoh-credentials", self.plant_zenoh_credentials]
+        cmd += ["--integrator", self.integrator]
         return cmd + self._rerun_args()
 
     def controller_command(self) -> list[str]:
@@ -569,8 +582,12 @@ class Launcher:
             for c in self.children:
                 code = codes[c.name]
                 if code is not None and code != 0:
+                    c, code = self._root_cause(c, code)
                     how = f" (killed by {signal.Signals(-code).name})" if code < 0 else ""
-                    last = c.lines[-1] if c.lines else "none"
+                    if c.name == "plant" and code in _PLANT_FAULTS:
+                        how += f" ({_PLANT_FAULTS[code]})"
+                    errors = [x for x in c.lines if "error:" in x]
+                    last = (errors or c.lines or ["none"])[-1]
                     outcome.error = (
                         f"the {c.name} (pid {c.pid}) exited with code {code}{how}; "
                         f"its last message: {last}"
@@ -592,6 +609,18 @@ class Launcher:
                     self._say(f"error: {outcome.error}")
                 return EXIT_CHILD_FAILED
             time.sleep(_POLL_S)
+
+    def _root_cause(self, failed: Child, code: int) -> tuple[Child, int]:
+        """The child to name for a failure, and its code: the plant if its physics diverged
+        or it crashed (its own faults), which the controller, losing its peer, reports
+        first while the plant still writes its record; else ``failed``."""
+        plant = next(c for c in self.children if c.name == "plant")
+        if failed is not plant:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                plant_code = plant.proc.wait(_ROOT_CAUSE_GRACE_S)
+                if plant_code in _PLANT_FAULTS:
+                    return plant, plant_code
+        return failed, code
 
     def _results(self, outcome: SitlOutcome) -> None:
         """Write results.json from the records; after a failure, over what was flown."""

@@ -19,6 +19,12 @@ import numpy as np
 from controller.coordinates import mujoco_qpos_from_xi, quat_wxyz_from_rotation
 from plant.description import GRAVITY_M_S2, N_JOINTS, RobotDescription
 
+#: MuJoCo integrators the plant accepts; the first is the default (docs/assumptions.md,
+#: "Integrator": implicit damping for eq. (74), and the Coriolis terms' derivative that
+#: keeps a frictionless wrist at ~1000 rad/s stable, where implicitfast diverges).
+INTEGRATORS = ("implicit", "implicitfast", "RK4", "Euler")
+DEFAULT_INTEGRATOR = INTEGRATORS[0]
+
 ROTOR_ACTUATORS = [f"rotor{i}" for i in range(8)]
 JOINT_ACTUATORS = [f"joint{i + 1}" for i in range(N_JOINTS)]
 
@@ -165,8 +171,19 @@ def hover_controls(model, qpos: np.ndarray) -> np.ndarray:
     return ctrl
 
 
+class IntegratorError(ValueError):
+    """An integrator MuJoCo does not have."""
+
+
+def check_integrator(name: str) -> str:
+    """``name`` if it is one of `INTEGRATORS`; `IntegratorError` otherwise."""
+    if name not in INTEGRATORS:
+        raise IntegratorError(f"integrator must be one of {', '.join(INTEGRATORS)}, got {name!r}")
+    return name
+
+
 def generate_mjcf(
-    desc: RobotDescription, *, timestep_s: float = 0.001, integrator: str = "RK4"
+    desc: RobotDescription, *, timestep_s: float = 0.001, integrator: str = DEFAULT_INTEGRATOR
 ) -> str:
     """MJCF text of the robot with the ``hover`` keyframe.
 
@@ -174,10 +191,16 @@ def generate_mjcf(
     ----------
     desc : the robot description.
     timestep_s : physics step [s] (1 ms: the paper's 1 kHz plant).
-    integrator : MuJoCo integrator; RK4 conserves energy to ~1e-9 over 1 s here
-        (see ``tests/unit/test_mjcf.py``), semi-implicit Euler does not.
+    integrator : MuJoCo integrator, one of `INTEGRATORS`. ``implicit`` (the
+        default) and ``implicitfast`` integrate joint damping implicitly, which is
+        how the plant makes eq. (74) unconditionally stable (`plant.physics.Plant`);
+        ``RK4`` is the reference for runs without fast joints (it conserves energy
+        to ~1e-9 over 1 s here, ``tests/unit/test_mjcf.py``, but treats damping
+        explicitly). Measured side by side in docs/assumptions.md.
     """
     import mujoco
+
+    check_integrator(integrator)
 
     def fill(xml: str) -> str:
         return xml.replace("{timestep}", repr(float(timestep_s))).replace(

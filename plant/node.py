@@ -104,6 +104,7 @@ from plant.failures import (
     FailureState,
     physics_fault,
 )
+from plant.mjcf import DEFAULT_INTEGRATOR, IntegratorError, check_integrator
 from plant.motor import HOLD_BANDWIDTH_RAD_S, HoldGains, RotorMotors, hold_torque_nm
 from plant.physics import MeasurementNoise, Plant, PoseFeedNoise
 from plant.sensors import (
@@ -170,6 +171,7 @@ class PlantNodeConfig:
     failure_injection : accept MAV_CMD_INJECT_FAILURE (False: every one DENIED).
     crash : what counts as a crash (`plant.failures.CrashConfig`).
     on_crash : continue (report only) or exit with `EXIT_CRASHED`.
+    integrator : MuJoCo integrator (`plant.mjcf.INTEGRATORS`).
     """
 
     instance: int = 0
@@ -197,8 +199,13 @@ class PlantNodeConfig:
     failure_injection: bool = True
     crash: CrashConfig = field(default_factory=CrashConfig)
     on_crash: OnCrash = OnCrash.CONTINUE
+    integrator: str = DEFAULT_INTEGRATOR
 
     def __post_init__(self) -> None:
+        try:
+            check_integrator(self.integrator)
+        except IntegratorError as exc:
+            raise PlantConfigError(str(exc)) from None
         object.__setattr__(self, "stale_action", StaleAction(self.stale_action))
         object.__setattr__(self, "on_crash", OnCrash(self.on_crash))
         if self.instance < 0:
@@ -536,7 +543,10 @@ class PlantNode:
         self.log = log or sys.stderr
         desc = desc or RobotDescription.load()
         self.plant = Plant(
-            desc, disturbances=config.disturbances, timestep_s=config.physics_step_us * 1e-6
+            desc,
+            disturbances=config.disturbances,
+            timestep_s=config.physics_step_us * 1e-6,
+            integrator=config.integrator,
         )
         self.failures = FailureState(seed=config.seed, enabled=config.failure_injection)
         self.frames = FrameBuilder(self.plant, config, self.failures)

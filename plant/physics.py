@@ -3,12 +3,14 @@
 Pure simulation (no sockets, clocks or files): the in-process runner and the
 plant process shell both drive this class. Controls are held (zero-order hold)
 between `set_controls` calls; every `step` applies the aerodynamic wrench -d of
-eq. (73) at the vehicle CoM and the joint friction of eq. (74), both evaluated
-from the state at the start of the step.
+eq. (73) at the vehicle CoM, evaluated from the state at the start of the step,
+and the joint friction of eq. (74) as a joint damping that MuJoCo integrates
+implicitly (`Plant._apply_joint_friction`).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import mujoco
@@ -21,7 +23,7 @@ from controller.coordinates import (
 )
 from plant.description import RobotDescription
 from plant.disturbances import DisturbanceConfig
-from plant.mjcf import generate_mjcf
+from plant.mjcf import DEFAULT_INTEGRATOR, generate_mjcf
 
 
 @dataclass(frozen=True)
@@ -75,6 +77,7 @@ class Plant:
     desc : robot description.
     disturbances : eq. (73)-(74) settings (paper defaults).
     timestep_s : physics step (1 ms).
+    integrator : MuJoCo integrator (`plant.mjcf.INTEGRATORS`; default ``implicit``).
     """
 
     def __init__(
@@ -83,15 +86,16 @@ class Plant:
         *,
         disturbances: DisturbanceConfig | None = None,
         timestep_s: float = 0.001,
+        integrator: str = DEFAULT_INTEGRATOR,
     ) -> None:
         self.desc = desc
-        self.model = mujoco.MjModel.from_xml_string(generate_mjcf(desc, timestep_s=timestep_s))
+        self.model = mujoco.MjModel.from_xml_string(
+            generate_mjcf(desc, timestep_s=timestep_s, integrator=integrator)
+        )
         # Sensors are read only by the HIL shell (it asks for them explicitly).
         self.data = mujoco.MjData(self.model)
         self.disturbances = disturbances or DisturbanceConfig()
         self._vehicle = self.model.body("vehicle").id
-        # Diagonal of M in data.M (CSR, lower triangle: the last entry of each row).
-        self._joint_madr = (self.model.M_rowadr + self.model.M_rownnz - 1)[6:].copy()
         self._ee = self.model.site("ee").id
         self.disturbance_W = np.zeros(6)  # d of eq. (73) applied (as -d) in the last step
         self._cache_step_views()
@@ -104,14 +108,12 @@ class Plant:
         lookup on MjData builds a new numpy wrapper (~0.1 us), each temporary ~0.3 us.
         """
         data = self.data
-        self._timestep = float(self.model.opt.timestep)
         self._quat = data.qpos[3:7]
         self._v_W = data.qvel[0:3]
         self._omega_B = data.qvel[3:6]
         self._dq = data.qvel[6:]
         self._xfrc_vehicle = data.xfrc_applied[self._vehicle]
-        self._qfrc_joints = data.qfrc_applied[6:]
-        self._M = data.M
+        self._joint_damping = self.model.dof_damping[6:]  # this plant's own model: ours to set
         self._ctrl_lo, self._ctrl_hi = self.model.actuator_ctrlrange.T.copy()
 
     @property
@@ -162,17 +164,21 @@ class Plant:
         self.disturbance_W = d
 
     def _apply_joint_friction(self, dist: DisturbanceConfig) -> None:
-        """Apply tau_f of eq. (74) to the joints, from this state, capped (see below).
+        """Eq. (74), tau_f = -F ||dq|| dq with F = f I, as the joint damping b = f ||dq_k||.
 
-        Eq. (74) is applied explicitly, and its slope 2 F |dq| makes the explicit step
-        unstable on the light wrist above ~6 rad/s (a crash, a tumble). Friction never does
-        more than stop a joint within one step: cap it there (M_ii |dq_i| / h).
+        MuJoCo's damping force is -b dq; with b from the state at the start of step
+        k it is eq. (74) there. Applied explicitly, eq. (74)'s slope 2 f ||dq|| makes
+        the step unstable on the light wrist above ~6 rad/s (1/(M^-1)_ii ~ 1.3e-4
+        kg m^2): a limp arm gets there within a second. ``implicitfast``, ``implicit``
+        and ``Euler`` integrate damping implicitly, dq_k+1 = (M + h B)^-1 (M dq_k + h
+        tau), and with B >= 0 friction then only ever removes kinetic energy, at any
+        speed and step. The coefficient is lagged one step, so the step differs from
+        the explicit one by O(h^2) per step (first order, as eq. (74) applied
+        explicitly: tests/unit/test_physics.py). RK4 evaluates the damping at its
+        four stages, explicitly: stable only below ~3x the explicit speed limit.
         """
         dq = self._dq
-        cap = self._M.take(self._joint_madr)
-        cap *= np.abs(dq)  # in place: the same products and quotient, fewer temporaries
-        cap /= self._timestep
-        dist.joint_friction_torque(dq).clip(-cap, cap, out=self._qfrc_joints)
+        self._joint_damping.fill(dist.joint_friction_gain * math.sqrt(dq.dot(dq)))
 
     # ------------------------------------------------------------------ state
     def xi(self) -> np.ndarray:

@@ -19,7 +19,9 @@ Models (all noise white, zero-mean Gaussian, independent per axis):
 * barometer: International Standard Atmosphere (troposphere, < 11 km) at home
   altitude + world height: absolute pressure hPa, pressure altitude m (the
   ISA altitude of the *measured* pressure, so it carries the pressure noise),
-  temperature °C (noise-free);
+  temperature °C (noise-free); outside the model's range (`BARO_ALT_RANGE_M`)
+  it saturates at the range's end, as a real sensor at the end of its range,
+  so that no altitude gives a complex or non-finite reading;
 * GPS: latitude/longitude by PX4's projection about home
   (`bridge.frames.geodetic_from_world`), altitude MSL, world velocity, course
   over ground (NaN when slower than a threshold), claimed accuracies.
@@ -63,6 +65,10 @@ ISA_EXPONENT = (
     _ISA_G0_M_S2 * _ISA_MOLAR_MASS_KG_MOL / (_ISA_GAS_CONSTANT_J_MOL_K * ISA_LAPSE_RATE_K_M)
 )
 _KELVIN_OFFSET = 273.15
+#: Altitudes MSL [m] the barometer model covers: the ISA troposphere (to 11 km) and
+#: the Dead Sea shore (-430 m) with margin. Beyond 44.3 km the formula's base turns
+#: negative and the power complex.
+BARO_ALT_RANGE_M = (-1000.0, 11_000.0)
 
 #: Earth field at PX4's SITL home (47.40 N, 8.55 E), NED [gauss]: declination
 #: about +3.0 deg, inclination about +63.4 deg, total about 0.481 gauss (WMM,
@@ -295,8 +301,13 @@ def isa_pressure_altitude_m(pressure_pa: float) -> float:
 def sample_barometer(
     *, p_WB_W_m: Array, config: SensorConfig, rng: np.random.Generator | None
 ) -> BaroSample:
-    """Barometer sample at altitude home + world z; pressure noise is per sample [Pa]."""
-    alt_m = config.home.alt_msl_m + float(p_WB_W_m[2])
+    """Barometer sample at altitude home + world z; pressure noise is per sample [Pa].
+
+    The altitude saturates at the ends of `BARO_ALT_RANGE_M` (every reading real and finite
+    for any finite position).
+    """
+    lo, hi = BARO_ALT_RANGE_M
+    alt_m = min(max(config.home.alt_msl_m + float(p_WB_W_m[2]), lo), hi)
     noise_pa = float(_white(rng, config.noise.baro_pressure_std_pa, 1)[0])
     pressure_pa = isa_pressure_pa(alt_m) + noise_pa
     return BaroSample(

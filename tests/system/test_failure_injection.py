@@ -127,18 +127,20 @@ def run_scenario(
     schedule: list[tuple[float, int, int, int]],
     extra: Callable[[int], Callable[[int, int, int], int]] | None = None,
     law: str = "adaptive",
+    plant_args: tuple[str, ...] = (),
 ) -> Run:
     """Fly the helix from t = 0 and inject ``schedule`` = [(t after connect [s], unit, type, inst)].
 
     With ``extra`` (api port -> inject function) the commands go through that client
     (MAVSDK) instead of the raw ground station; its return values are the results.
+    ``plant_args``: more ``amsitl plant`` options.
     """
     n = free_instance()
     gcs_port, api_port = free_udp_ports(2, start=20000 + (n * 7) % 20000)
     plant = procs.start(
         "plant", "--instance", str(n), "--lockstep", "strict", "--duration", repr(duration_s),
         "--seed", "0", "--timeout", "10", "--speed-factor", "1", "--health-period", "0.5",
-        "--record", str(tmp_path / "plant.npz"),
+        "--record", str(tmp_path / "plant.npz"), *plant_args,
     )  # fmt: skip
     controller = procs.start(
         "controller", "--instance", str(n), "--autostart", "--duration", repr(duration_s),
@@ -343,6 +345,36 @@ def test_arm_torque_stream_off_is_held_by_the_watchdog(procs, tmp_path, robot):
         ("arm stream OFF", f"{t_ok - t_off:.2f} s: before {before:.2f} cm, during "
          f"{during:.2f} cm peak, 1 s after OK {last:.2f} cm; stale episodes "
          f"{run.counters['plant_stale_arm']}")
+    )  # fmt: skip
+
+
+def test_arm_torque_stream_off_for_2_s_with_the_limp_action_does_not_diverge(
+    procs, tmp_path, robot
+):
+    """Zero joint torques (limp) for 2 s: explicit eq. (74) diverged after ~1.2 s of this."""
+    # When the arm torque stream goes off at about 1 s (simulated time lags the wall's
+    # under load, never leads it) and stays off to the end, the watchdog going limp
+    duration_s = 3.5
+    run = run_scenario(
+        procs, tmp_path, robot, duration_s=duration_s, plant_args=("--stale-action", "limp"),
+        schedule=[(T_FAIL_S, SERVO, OFF, 0)],
+    )  # fmt: skip
+    assert run.acks == [mavlink.MAV_RESULT_ACCEPTED], run.controller_text
+    (t_off,) = run.inject_t_s
+    assert duration_s - t_off >= 2.0, t_off
+    # Then the plant ran to the end (no exit 6) and its watchdog went limp
+    assert run.plant_code == 0 and run.controller_code == 0, run.plant_text
+    assert "physics diverged" not in run.plant_text
+    assert re.search(
+        r"arm torque command stale at t=\S+ s \(older than \d+ us\): limp", run.plant_text
+    )
+    # with zero joint torques applied from the stale age on and a finite state throughout
+    limp = run.plant_t_s > t_off + 0.05
+    assert limp.sum() >= 390 and np.all(run.applied[limp, 8:] == 0.0)
+    assert np.all(np.isfinite(run.err_m)) and np.all(np.isfinite(run.applied))
+    FIGURES.append(
+        ("arm stream OFF, limp", f"{duration_s - t_off:.2f} s limp to the end: peak error "
+         f"{run.peak_cm(t_off, 99.0):.1f} cm")
     )  # fmt: skip
 
 

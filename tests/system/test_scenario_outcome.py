@@ -14,7 +14,8 @@ from deploy.scenario import SERIES, Outcome, RunLog, Scenario, metrics, run_in_p
 from plant.disturbances import DisturbanceConfig
 
 # Eq. (73) with a gain 1e4 x the paper's: the explicit aerodynamic force overshoots and
-# MuJoCo's state blows up (measured: reset at 1.596 s, DOF 10).
+# the state blows up (measured: 2.9 km/s at 1.595 s, past the guard's 200 m/s; under RK4
+# MuJoCo's own check and reset at 1.596 s).
 LOST = DisturbanceConfig(force_gain=1e5, t_w_s=0.5)
 
 
@@ -28,7 +29,7 @@ def lost_log(tmp_path_factory) -> RunLog:
 def test_a_diverged_run_stops_with_the_guards_outcome_and_only_what_was_flown(lost_log):
     out = lost_log.outcome
     assert out.kind == "diverged"
-    assert out.reason.startswith("MuJoCo warning: a NaN, Inf or huge value in")
+    assert out.reason.startswith(("vehicle speed", "MuJoCo warning: a NaN, Inf or huge value"))
     assert 0.5 < out.t_s < 3.0
     a = lost_log.arrays()
     n = len(a["t_s"])
@@ -90,8 +91,9 @@ def test_reproduce_reports_a_diverged_law_by_name_time_and_reason(tmp_path, monk
     assert code == 1
     printed = capsys.readouterr().out
     (line,) = [x for x in printed.splitlines() if x.startswith("pid")]
-    assert "DIVERGED: physics diverged at t = 1." in line and "MuJoCo warning" in line
     doc = json.loads((tmp_path / "out" / "results.json").read_text())
+    reason = doc["pid"]["outcome"]["reason"]
+    assert "DIVERGED: physics diverged at t = 1." in line and reason and reason in line
     assert doc["pid"]["outcome"]["kind"] == "diverged"
     assert doc["adaptive"]["outcome"]["kind"] == "ok"
     (flies,) = [c for c in doc["checks"] if c["name"].startswith("pid flies")]

@@ -12,6 +12,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from plant.description import RobotDescription
 from plant.failures import (
+    DEFAULT_STATE_BOUNDS,
     HIL_SENSOR_ALL,
     ODOMETRY_QUALITY_FAILED,
     ODOMETRY_QUALITY_OK,
@@ -27,6 +28,7 @@ from plant.failures import (
     Injection,
     MavResult,
     Outcome,
+    StateBounds,
     parse_injection,
     physics_fault,
 )
@@ -401,6 +403,44 @@ def test_physics_fault_sees_non_finite_state_without_autoreset(desc, tmp_path, m
     plant.model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_AUTORESET
     plant.data.qpos[0] = math.nan
     assert physics_fault(plant.data) == "non-finite qpos or qvel"
+
+
+@pytest.mark.parametrize(
+    ("index", "value", "words"),
+    [
+        (("qpos", 2), 1.6e5, "vehicle position 1.6e+05 m from the origin, outside the workspace"),
+        (("qpos", 0), -1001.0, "outside the workspace (limit 1000 m)"),
+        (("qvel", 1), 250.0, "vehicle speed 250 m/s (limit 200 m/s)"),
+        (("qvel", 5), -300.0, "vehicle angular rate 300 rad/s (limit 200 rad/s)"),
+        (("qvel", 11), 5000.0, "joint 6 rate 5e+03 rad/s (limit 2000 rad/s)"),
+    ],
+)
+def test_physics_fault_trips_on_physically_absurd_states(desc, index, value, words) -> None:
+    """Finite states MuJoCo accepts (< 1e10) that no vehicle reaches: a sim that lost it."""
+    plant = Plant(desc)
+    name, i = index
+    getattr(plant.data, name)[i] = value
+    fault = physics_fault(plant.data)
+    assert fault is not None and words in fault
+
+
+def test_physics_fault_passes_the_bounds_edges_and_flight(desc) -> None:
+    plant = Plant(desc)
+    B = DEFAULT_STATE_BOUNDS
+    plant.data.qpos[0:3] = [B.max_distance_m * 0.999, 0.0, 0.0]
+    plant.data.qvel[0:3] = [0.0, 0.0, -B.max_speed_m_s * 0.999]
+    plant.data.qvel[3:6] = [B.max_body_rate_rad_s * 0.999, 0.0, 0.0]
+    plant.data.qvel[6:] = -B.max_joint_rate_rad_s * 0.999
+    assert physics_fault(plant.data) is None
+    assert physics_fault(plant.data, StateBounds(max_joint_rate_rad_s=10.0)) == (
+        "joint 1 rate 2e+03 rad/s (limit 10 rad/s)"
+    )
+
+
+def test_physics_fault_trips_on_any_mujoco_warning(desc) -> None:
+    plant = Plant(desc)
+    plant.data.warning[mujoco.mjtWarning.mjWARN_CONTACTFULL].number = 1
+    assert physics_fault(plant.data) == "MuJoCo warning: mjWARN_CONTACTFULL (info 0)"
 
 
 def test_crash_config_is_validated() -> None:

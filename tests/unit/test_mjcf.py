@@ -76,15 +76,17 @@ def test_hover_keyframe_is_the_gravity_balance_from_the_model(mj_model, robot, d
     assert np.all((f > 0) & (f < desc.max_rotor_force_n))
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_free_motion_conserves_kinetic_energy(mj_model, seed):
-    model = mj_model.__copy__()
+def _free_motion_energy_change(desc, seed: int, *, integrator: str, timestep_s: float) -> float:
+    """Relative kinetic-energy change over 1 s of torque-free motion without gravity."""
+    from plant.mjcf import load_model
+
+    model = load_model(desc, integrator=integrator, timestep_s=timestep_s)
     model.opt.gravity[:] = 0.0
     data = mujoco.MjData(model)
     mujoco.mj_resetDataKeyframe(model, data, model.key("hover").id)
     data.ctrl[:] = 0.0
     rng = np.random.default_rng(seed)
-    data.qvel[:] = rng.normal(scale=[0.5] * 3 + [1.0] * 3 + [2.0] * 6)
+    data.qvel[:] = rng.normal(scale=[0.5] * 3 + [1.0] * 3 + [2.0] * 6)  # no joint limit in 1 s
     mujoco.mj_forward(model, data)
     M = np.zeros((model.nv, model.nv))
 
@@ -93,6 +95,24 @@ def test_free_motion_conserves_kinetic_energy(mj_model, seed):
         return 0.5 * data.qvel @ M @ data.qvel
 
     e0 = kinetic()
-    for _ in range(1000):
+    for _ in range(round(1.0 / timestep_s)):
         mujoco.mj_step(model, data)
-    assert abs(kinetic() - e0) / e0 < 1e-6
+    return (kinetic() - e0) / e0
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_free_motion_conserves_kinetic_energy(desc, seed):
+    """A model that does spurious work (a wrong Coriolis term, a force in the wrong frame)
+    drifts whatever the step; an integrator's error vanishes with it.
+
+    RK4, the reference: < 1e-6 over 1 s (measured 3e-10, 5e-11). The default, implicit
+    (first order, numerically dissipative): < 5e-3 over 1 s at 1 ms (measured -2.0e-3,
+    -2.6e-3), and halving the step halves it (measured 0.504, 0.504).
+    """
+    assert abs(_free_motion_energy_change(desc, seed, integrator="RK4", timestep_s=1e-3)) < 1e-6
+    full, half = (
+        _free_motion_energy_change(desc, seed, integrator="implicit", timestep_s=h)
+        for h in (1e-3, 5e-4)
+    )
+    assert abs(full) < 5e-3
+    assert half / full == pytest.approx(0.5, abs=0.05)

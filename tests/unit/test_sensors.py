@@ -115,6 +115,52 @@ def test_pressure_altitude_inverts_pressure() -> None:
         )
 
 
+def test_barometer_saturates_outside_its_model_and_never_reads_complex() -> None:
+    """1.6e5 m once gave a complex pressure (TypeError in the encoder, exit 1)."""
+    lo, hi = (h - NOISE_FREE.home.alt_msl_m for h in sensors.BARO_ALT_RANGE_M)
+    top = sensors.sample_barometer(p_WB_W_m=np.array([0, 0, hi]), config=NOISE_FREE, rng=None)
+    bottom = sensors.sample_barometer(p_WB_W_m=np.array([0, 0, lo]), config=NOISE_FREE, rng=None)
+    assert math.isclose(top.pressure_alt_m, 11_000.0, abs_tol=1e-6)
+    assert top.abs_pressure_hpa == sensors.isa_pressure_pa(11_000.0) / 100.0  # 226.3 hPa
+    for z in (1.6e5, 1e10, 1e300):
+        assert (
+            sensors.sample_barometer(p_WB_W_m=np.array([0, 0, z]), config=NOISE_FREE, rng=None)
+            == top
+        )
+        assert (
+            sensors.sample_barometer(p_WB_W_m=np.array([0, 0, -z]), config=NOISE_FREE, rng=None)
+            == bottom
+        )
+
+
+def test_every_sensor_reads_real_and_finite_on_the_physics_guards_bounds() -> None:
+    """The plant samples sensors only from states `plant.failures.physics_fault` passes:
+    at its bounds (position 1 km any way, speed 200 m/s, rate 200 rad/s) all is finite."""
+    from plant.failures import DEFAULT_STATE_BOUNDS as B
+
+    rng = np.random.default_rng(0)
+    config = SensorConfig()
+    for _ in range(200):
+        u = rng.normal(size=(3, 3))
+        u /= np.linalg.norm(u, axis=1, keepdims=True)
+        p, v, w = B.max_distance_m * u[0], B.max_speed_m_s * u[1], B.max_body_rate_rad_s * u[2]
+        R = rotation_from_ypr(rng.uniform(-math.pi, math.pi, 3))
+        imu = _imu(R, 100.0 * v, w, config=config, rng=rng)
+        mag = sensors.sample_magnetometer(R_WB=R, dt_s=0.004, config=config, rng=rng)
+        baro = sensors.sample_barometer(p_WB_W_m=p, config=config, rng=rng)
+        gps = sensors.sample_gps(p_WB_W_m=p, v_WB_W_m_s=v, config=config, rng=rng)
+        values = [*imu.accel_B_m_s2, *imu.gyro_B_rad_s, *mag, *vars(baro).values()]
+        values += [
+            gps.lat_deg,
+            gps.lon_deg,
+            gps.alt_msl_m,
+            *gps.v_W_m_s,
+            gps.course_over_ground_deg,
+        ]
+        for x in values:
+            assert isinstance(x, (float, np.floating)) and math.isfinite(x), (p, v, w)
+
+
 # ---------------------------------------------------------------------------- GPS
 
 
