@@ -61,10 +61,10 @@ def test_tracking_figures_of_the_three_laws(reproduction):
     """What the reproduction achieves on the default seed (docs/assumptions.md).
 
     The issue's bound (adaptive <= 1.5 cm) holds on seed 0 (1.48 cm; seeds 1-2 give
-    2.24 / 2.02 cm); of the low-level RMS ordering the vehicle part is not met (the PID's
-    stiffer position loop, docs/assumptions.md) and the joint part only by 2 % on this
-    seed (a tie across seeds, so not pinned); these assertions pin what we do reach so
-    that a regression shows.
+    2.24 / 2.01 cm with the implicit integrator, 2.25 / 2.03 with RK4); of the low-level
+    RMS ordering the vehicle part is not met (the PID's stiffer position loop,
+    docs/assumptions.md) and the joint part only by 2 % on this seed (a tie across seeds,
+    so not pinned); these assertions pin what we do reach so that a regression shows.
     """
     doc = json.loads((reproduction[0] / "results.json").read_text())
     peak = {
