@@ -133,9 +133,13 @@ class ControllerConfig:
     @classmethod
     def load(cls, path: str | Path = DEFAULT_PATH) -> ControllerConfig:
         """Read and validate a gains TOML file (see ``controller/gains.toml``)."""
+        with open(path, "rb") as f:
+            return cls.from_dict(tomllib.load(f), source=str(path))
+
+    @classmethod
+    def from_dict(cls, raw: dict, *, source: str = "gains") -> ControllerConfig:
+        """Validate the tables of a gains file already parsed (``raw``: its TOML as a dict)."""
         try:
-            with open(path, "rb") as f:
-                raw = tomllib.load(f)
             mb, ad, pid = raw["model_based"], raw["adaptive"], raw["pid"]
             meas = raw["measurement"]
             model_based = ModelBasedGains(
@@ -212,4 +216,4 @@ class ControllerConfig:
                 pid=pid_gains,
             )
         except (KeyError, TypeError) as exc:
-            raise GainsError(f"{path}: missing or malformed value: {exc}") from exc
+            raise GainsError(f"{source}: missing or malformed value: {exc}") from exc

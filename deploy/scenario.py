@@ -22,8 +22,10 @@ from controller.config import ControllerConfig
 from controller.coordinates import rotation_from_ypr, ypr_from_rotation
 from controller.loop import ControlLoop
 from controller.model import RobotModel
+from mission.trajectory import EndEffectorTrajectory
 from plant.description import RobotDescription
 from plant.disturbances import DisturbanceConfig
+from plant.mjcf import Payload
 from plant.physics import MeasurementNoise, Plant, PoseFeedNoise
 
 LAWS = ("adaptive", "model_based", "pid")
@@ -47,6 +49,12 @@ class Scenario:
     # The pose feed off over [start, end) [s]: position and attitude NaN, as the plant's
     # pose feed (unit 6) OFF sends them; the joints stay measured. None: never.
     pose_outage_s: tuple[float, float] | None = None
+    # An unmodelled point mass on the last link, in the plant only (`plant.mjcf.Payload`):
+    # mass [kg], offset from the end-effector origin along the end-effector axes [m].
+    payload_kg: float = 0.0
+    payload_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    # The end-effector reference (`mission.trajectory`); None: the paper's helix.
+    trajectory: EndEffectorTrajectory | None = None
 
 
 @dataclass(frozen=True)
@@ -219,12 +227,22 @@ def run_in_process(
             f"{config.control_rate_hz} Hz"
         )
     robot = RobotModel(desc)
+    payload = (
+        Payload(scenario.payload_kg, scenario.payload_offset_m) if scenario.payload_kg else None
+    )
     plant = Plant(
-        desc, disturbances=scenario.disturbances, timestep_s=1.0 / scenario.physics_rate_hz
+        desc,
+        disturbances=scenario.disturbances,
+        timestep_s=1.0 / scenario.physics_rate_hz,
+        payload=payload,
     )
     steps_per_control = round(scenario.physics_rate_hz / scenario.control_rate_hz)
     loop = ControlLoop(
-        law_name, robot=robot, config=config, float32_motor_commands=scenario.wire_float32
+        law_name,
+        robot=robot,
+        config=config,
+        trajectory=scenario.trajectory,
+        float32_motor_commands=scenario.wire_float32,
     )
     duration = (
         loop.trajectory.total_duration_s if scenario.duration_s is None else scenario.duration_s

@@ -14,13 +14,53 @@ controls that balance gravity, computed from the compiled model itself.
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
+
 import numpy as np
 
 from controller.coordinates import mujoco_qpos_from_xi, quat_wxyz_from_rotation
-from plant.description import GRAVITY_M_S2, N_JOINTS, RobotDescription
+from plant.description import GRAVITY_M_S2, N_JOINTS, DescriptionError, RobotDescription
 
 ROTOR_ACTUATORS = [f"rotor{i}" for i in range(8)]
 JOINT_ACTUATORS = [f"joint{i + 1}" for i in range(N_JOINTS)]
+
+
+@dataclass(frozen=True)
+class Payload:
+    """An unmodelled point mass fixed to the last link, in the plant only.
+
+    ``offset_E_m`` (3,) [m] places it from the end-effector origin (DH frame 6) along
+    the end-effector axes. The controller's model (`controller.model.RobotModel`, from
+    the same `RobotDescription`) does not know it: that is the point of the setting.
+    """
+
+    mass_kg: float = 0.0
+    offset_E_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        offset = tuple(float(x) for x in self.offset_E_m)
+        if not (math.isfinite(self.mass_kg) and self.mass_kg >= 0.0):
+            raise DescriptionError(
+                f"payload mass must be a finite number >= 0 kg, got {self.mass_kg!r}"
+            )
+        if len(offset) != 3 or not all(math.isfinite(x) for x in offset):
+            raise DescriptionError(
+                f"payload offset must be 3 finite numbers [m], got {self.offset_E_m!r}"
+            )
+        object.__setattr__(self, "offset_E_m", offset)
+
+
+def _payload_xml(desc: RobotDescription, payload: Payload | None) -> str:
+    """A welded body of the payload's mass (zero inertia: a point) inside the last link."""
+    if payload is None or payload.mass_kg == 0.0:
+        return ""
+    X = desc.end_effector_placement()
+    p_J = X[:3, :3] @ np.asarray(payload.offset_E_m) + X[:3, 3]
+    return (
+        f'<body name="payload" pos="{_fmt(p_J)}">'
+        f'<inertial pos="0 0 0" mass="{float(payload.mass_kg)!r}" diaginertia="0 0 0"/></body>'
+    )
 
 
 def _fmt(values) -> str:
@@ -39,7 +79,9 @@ def _link_geom(i: int, p_next: np.ndarray, radius: float) -> str:
     return f'<geom {common} type="capsule" size="{radius!r}" fromto="0 0 0 {_fmt(p_next)}"/>'
 
 
-def _body_xml(desc: RobotDescription, *, with_keyframe_ctrl: np.ndarray | None) -> str:
+def _body_xml(
+    desc: RobotDescription, *, with_keyframe_ctrl: np.ndarray | None, payload: Payload | None = None
+) -> str:
     c = desc.drag_to_thrust_m
     f_max = desc.max_rotor_force_n
     ixx, iyy, izz = desc.vehicle_inertia_kg_m2
@@ -75,6 +117,7 @@ def _body_xml(desc: RobotDescription, *, with_keyframe_ctrl: np.ndarray | None) 
         ee_site = ""
         if i == N_JOINTS - 1:
             ee_site = f'<site name="ee" {_pose_attrs(desc.end_effector_placement())} size="0.015"/>'
+            ee_site += _payload_xml(desc, payload)
         links.append(
             f'<body name="link{i + 1}" {pose}>'
             f'<joint name="joint{i + 1}" type="hinge" axis="0 0 1" range="{_fmt([lo, hi])}"/>'
@@ -166,7 +209,11 @@ def hover_controls(model, qpos: np.ndarray) -> np.ndarray:
 
 
 def generate_mjcf(
-    desc: RobotDescription, *, timestep_s: float = 0.001, integrator: str = "RK4"
+    desc: RobotDescription,
+    *,
+    timestep_s: float = 0.001,
+    integrator: str = "RK4",
+    payload: Payload | None = None,
 ) -> str:
     """MJCF text of the robot with the ``hover`` keyframe.
 
@@ -176,6 +223,8 @@ def generate_mjcf(
     timestep_s : physics step [s] (1 ms: the paper's 1 kHz plant).
     integrator : MuJoCo integrator; RK4 conserves energy to ~1e-9 over 1 s here
         (see ``tests/unit/test_mjcf.py``), semi-implicit Euler does not.
+    payload : an unmodelled point mass on the last link (None or 0 kg: none); the
+        ``hover`` keyframe's controls balance it too.
     """
     import mujoco
 
@@ -184,12 +233,11 @@ def generate_mjcf(
             "{integrator}", integrator
         )
 
-    draft = mujoco.MjModel.from_xml_string(fill(_body_xml(desc, with_keyframe_ctrl=None)))
-    return fill(
-        _body_xml(
-            desc, with_keyframe_ctrl=hover_controls(draft, mujoco_qpos_from_xi(desc.initial_xi()))
-        )
+    draft = fill(_body_xml(desc, with_keyframe_ctrl=None, payload=payload))
+    ctrl = hover_controls(
+        mujoco.MjModel.from_xml_string(draft), mujoco_qpos_from_xi(desc.initial_xi())
     )
+    return fill(_body_xml(desc, with_keyframe_ctrl=ctrl, payload=payload))
 
 
 def load_model(desc: RobotDescription | None = None, **kwargs):

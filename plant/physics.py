@@ -21,7 +21,7 @@ from controller.coordinates import (
 )
 from plant.description import RobotDescription
 from plant.disturbances import DisturbanceConfig
-from plant.mjcf import generate_mjcf
+from plant.mjcf import Payload, generate_mjcf
 
 
 @dataclass(frozen=True)
@@ -75,6 +75,7 @@ class Plant:
     desc : robot description.
     disturbances : eq. (73)-(74) settings (paper defaults).
     timestep_s : physics step (1 ms).
+    payload : an unmodelled point mass on the last link (`plant.mjcf.Payload`); None: none.
     """
 
     def __init__(
@@ -83,9 +84,12 @@ class Plant:
         *,
         disturbances: DisturbanceConfig | None = None,
         timestep_s: float = 0.001,
+        payload: Payload | None = None,
     ) -> None:
         self.desc = desc
-        self.model = mujoco.MjModel.from_xml_string(generate_mjcf(desc, timestep_s=timestep_s))
+        self.model = mujoco.MjModel.from_xml_string(
+            generate_mjcf(desc, timestep_s=timestep_s, payload=payload)
+        )
         # Sensors are read only by the HIL shell (it asks for them explicitly).
         self.data = mujoco.MjData(self.model)
         self.disturbances = disturbances or DisturbanceConfig()
