@@ -29,7 +29,8 @@ import time
 from pathlib import Path
 from typing import TextIO
 
-from deploy.campaign_spec import ROOT, Campaign, Inputs, Run, code_commit, load_spec
+from deploy.campaign_runs import ROOT, Inputs, code_commit
+from deploy.campaign_spec import Campaign, Run, load_spec
 
 EXIT_OK = 0
 EXIT_SPEC = 2
@@ -62,8 +63,9 @@ def run_row(run: Run, law: str, scenario, config) -> dict:
     t0 = time.perf_counter()
     try:
         log = run_in_process(law, scenario, config=config)
-        m = flat_metrics(metrics(log))
-        m.pop("outcome", None)  # the outcome's own columns below
+        m = metrics(log)
+        m.pop("outcome")  # the outcome's own columns below
+        m = flat_metrics(m)
         row.update(
             outcome=log.outcome.kind, outcome_t_s=log.outcome.t_s, outcome_reason=log.outcome.reason
         )
@@ -109,9 +111,9 @@ def record_run(run: Run, law: str, scenario, config, name: str) -> tuple[bytes, 
             rec.log_desired_path(arrays["p_e_d"][::10])
             rec.log_run(SimpleNamespace(**arrays))
         data = path.read_bytes()
-    m = flat_metrics(metrics(log))
-    m.pop("outcome", None)
-    return data, m
+    m = metrics(log)
+    m.pop("outcome")
+    return data, flat_metrics(m)
 
 
 # ------------------------------------------------------------------ the row store
@@ -284,7 +286,10 @@ def run_campaign(
     stale = {r.get("code_commit") for k, r in rows.items() if k in {x.key for x in campaign.runs}}
     stale.discard(commit)
     if stale:
-        print(f"note: rows kept from other code commits: {', '.join(sorted(map(str, stale)))}", file=stream)
+        print(
+            f"note: rows kept from other code commits: {', '.join(sorted(map(str, stale)))}",
+            file=stream,
+        )
     print(
         f"campaign {campaign.name}: {len(campaign.runs)} runs, {len(campaign.runs) - len(todo)} "
         f"already in {out}, {len(todo)} to run",
@@ -293,13 +298,16 @@ def run_campaign(
     need_ray = bool(todo) or record_worst > 0
     interrupted = False
     driver = None
+    owned = False  # a caller's Ray session (tests) is used and left running
     try:
         if need_ray:
-            startup = start_ray(workers, address)
             import ray
 
+            owned = not ray.is_initialized()
+            if owned:
+                startup = start_ray(workers, address)
+                print(f"Ray {'joined' if address else 'started'} in {startup:.2f} s", file=stream)
             n = workers or int(ray.cluster_resources().get("CPU", 1))
-            print(f"Ray {'joined' if address else 'started'} in {startup:.2f} s, {n} workers", file=stream)
             driver = Driver(campaign, Inputs(campaign.path.parent), workers=n, local=not address)
         if todo:
             progress = Progress(len(campaign.runs), len(campaign.runs) - len(todo), stream)
@@ -317,17 +325,24 @@ def run_campaign(
                 interrupted = True
             finally:
                 progress.close()
-            print(f"ran {progress.session} runs in {time.perf_counter() - t0:.1f} s", file=stream)
+            print(
+                f"ran {progress.session} runs in {time.perf_counter() - t0:.1f} s "
+                f"on {driver.workers} workers",
+                file=stream,
+            )
         done = [rows[r.key] for r in campaign.runs if r.key in rows]
-        files = report.write_all(campaign, done, out)
+        files: list[Path] = []
+        if todo or not (out / "summary.md").exists():
+            files = report.write_all(campaign, done, out)
         if record_worst > 0 and not interrupted:
             files += _record_worst(driver, campaign, done, record_worst, out, stream)
     finally:
-        if need_ray:
+        if owned:
             import ray
 
             ray.shutdown()
-    print(f"wrote {', '.join(str(f.relative_to(out)) for f in files)} in {out}", file=stream)
+    if files:
+        print(f"wrote {', '.join(str(f.relative_to(out)) for f in files)} in {out}", file=stream)
     if interrupted:
         print(
             f"interrupted: {len(done)} of {len(campaign.runs)} runs done; run the same command "

@@ -120,10 +120,16 @@ def summary_markdown(campaign, rows: list[dict], *, worst: int = 10) -> str:
                 else "n/a"
             )
         lines.append(f"| {label} | {len(members)} | " + " | ".join(counts + stats) + " |")
-    shown = [k for k in (*keys, "seed", *campaign.sampled) if k in (*campaign.factors, *campaign.sampled)]
+    shown = [
+        k for k in (*keys, "seed", *campaign.sampled) if k in (*campaign.factors, *campaign.sampled)
+    ]
     bad = worst_rows(rows, worst)
     lines += ["", f"## The {len(bad)} worst runs", ""]
-    lines += ["| key | " + " | ".join(shown) + " | outcome | t [s] | ee peak after 20 s [cm] | ee max [cm] | reason |"]
+    lines += [
+        "| key | "
+        + " | ".join(shown)
+        + " | outcome | t [s] | ee peak after 20 s [cm] | ee max [cm] | reason |"
+    ]
     lines += ["|---|" + "---|" * (len(shown) + 5)]
     for r in bad:
         peak, top = r.get("ee_pos_err_peak_after_20s_m"), r.get("ee_pos_err_max_m")
@@ -159,7 +165,9 @@ def write_plots(campaign, rows: list[dict], out: Path) -> list[Path]:
     for ax, (col, head, scale) in zip(axes[:, 0], MAIN_METRICS[:2], strict=True):
         data = [scale * _finite([r for r in ok if _label(r, keys) == lab], col) for lab in labels]
         ax.boxplot(data, showfliers=True)
-        ax.set_xticks(range(1, len(labels) + 1), [lab.replace(", ", "\n") for lab in labels], fontsize=7)
+        ax.set_xticks(
+            range(1, len(labels) + 1), [lab.replace(", ", "\n") for lab in labels], fontsize=7
+        )
         ax.set_ylabel(head)
         ax.grid(axis="y", alpha=0.3)
     axes[0, 0].set_title(f"{campaign.name}: end-effector error per group (ok runs)")
@@ -183,7 +191,8 @@ def write_plots(campaign, rows: list[dict], out: Path) -> list[Path]:
             ax.set_xlabel(k)
             ax.set_ylabel(head)
             ax.grid(alpha=0.3)
-        axes[0, 0].legend(fontsize=8)
+        if axes[0, 0].get_legend_handles_labels()[0]:
+            axes[0, 0].legend(fontsize=8)
         fig.suptitle(f"{campaign.name}: metrics against {k} (ok runs)")
         fig.tight_layout()
         paths.append(out / f"vs_{k}.png")
@@ -194,7 +203,7 @@ def write_plots(campaign, rows: list[dict], out: Path) -> list[Path]:
 
 def write_all(campaign, rows: list[dict], out: Path) -> list[Path]:
     """Tables, summary and plots of the rows done so far (in run order)."""
-    from deploy.campaign_spec import SETTINGS
+    from deploy.campaign_runs import SETTINGS
 
     setting_keys = sorted({*SETTINGS, *(k for r in campaign.runs for k in r.settings)})
     files = write_tables(rows, columns(rows, setting_keys), out)

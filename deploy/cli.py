@@ -42,11 +42,46 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     )
 
 
+def _cmd_campaign(args: argparse.Namespace) -> int:
+    from deploy.campaign import EXIT_SPEC, run_campaign
+    from deploy.campaign_spec import SpecError
+
+    try:
+        return run_campaign(
+            args.spec,
+            args.out,
+            workers=args.workers,
+            address=args.address,
+            record_worst=args.record_worst,
+        )
+    except SpecError as exc:
+        print(f"amsitl campaign: error: {exc}", file=sys.stderr)
+        return EXIT_SPEC
+
+
+def _add_campaign_parser(sub) -> None:
+    p = sub.add_parser("campaign", help="many in-process scenarios of a TOML spec, on Ray")
+    p.add_argument("spec", metavar="SPEC.toml", help="the campaign spec (README, Campaigns)")
+    p.add_argument("--out", required=True, help="output directory (resumed if it has rows)")
+    p.add_argument("--workers", type=int, default=None, help="parallel runs (default: CPUs)")
+    p.add_argument(
+        "--address",
+        default=None,
+        help="join a Ray cluster: auto | ray://HOST:PORT (default: local)",
+    )
+    p.add_argument(
+        "--record-worst", type=int, default=0, metavar="K", help="rerun the K worst with Rerun on"
+    )
+    p.set_defaults(func=_cmd_campaign)
+
+
 def _cmd_plant(args: argparse.Namespace) -> int:
     import math
 
     from bridge.lockstep import LockstepConfig, LockstepConfigError
+    from plant.description import DescriptionError
     from plant.failures import CrashConfig, CrashConfigError
+    from plant.mjcf import Payload
     from plant.node import PlantConfigError, PlantNodeConfig, run_plant
 
     speed = args.speed_factor
@@ -86,9 +121,10 @@ def _cmd_plant(args: argparse.Namespace) -> int:
                 max_impact_speed_m_s=args.crash_speed, max_tilt_rad=math.radians(args.crash_tilt)
             ),
             on_crash=args.on_crash,
+            payload=Payload(args.payload_kg, args.payload_offset) if args.payload_kg else None,
             **_plant_file_tables(args.plant_file),
         )
-    except (LockstepConfigError, PlantConfigError, CrashConfigError) as exc:
+    except (LockstepConfigError, PlantConfigError, CrashConfigError, DescriptionError) as exc:
         print(f"amsitl plant: error: {exc}", file=sys.stderr)
         return 2
     return run_plant(config)
@@ -108,6 +144,16 @@ def _plant_file_tables(plant_file) -> dict:
     if plant_file.disturbances is not None:
         out["disturbances"] = plant_file.disturbances
     return out
+
+
+def _add_payload_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--payload-kg", type=float, default=0.0, help="unmodelled point mass on the last link [kg]"
+    )
+    p.add_argument(
+        "--payload-offset", type=float, nargs=3, metavar=("X", "Y", "Z"), default=(0.0, 0.0, 0.0),
+        help="its offset from the end-effector origin, end-effector axes [m] (0 0 0)",
+    )  # fmt: skip
 
 
 def _add_plant_parser(sub) -> argparse.ArgumentParser:
@@ -146,6 +192,7 @@ def _add_plant_parser(sub) -> argparse.ArgumentParser:
         "--no-arm-lockstep", action="store_true", help="strict mode: do not wait for arm torques"
     )
     p.add_argument("--seed", type=int, default=0, help="noise seed")
+    _add_payload_options(p)
     p.add_argument("--stale-after-ms", type=float, default=20.0, help="arm command max age")
     p.add_argument("--stale-action", choices=["hold", "limp"], default="hold")
     p.add_argument(
@@ -306,6 +353,8 @@ def _cmd_sitl(args: argparse.Namespace) -> int:
             zenoh_credentials=args.zenoh_credentials,
             plant_zenoh_config=args.plant_zenoh_config,
             plant_zenoh_credentials=args.plant_zenoh_credentials,
+            payload_kg=args.payload_kg,
+            payload_offset_m=tuple(args.payload_offset),
         )
     except SitlConfigError as exc:
         print(f"amsitl sitl: error: {exc}", file=sys.stderr)
@@ -342,6 +391,7 @@ def _add_sitl_parser(sub) -> None:
     p.add_argument("--duration", type=float, default=None, help="sim seconds (default: 60)")
     p.add_argument("--out", default="sitl_out", help="output directory (results.json)")
     p.add_argument("--seed", type=int, default=0, help="noise seed")
+    _add_payload_options(p)
     p.add_argument("--instance", type=int, default=0, help="vehicle instance N (ports 4560+N)")
     p.add_argument("--config", default=None, help="controller gains TOML")
     p.add_argument("--timeout", type=float, default=1.0, help="strict lockstep timeout [s]")
@@ -494,6 +544,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     rep.set_defaults(func=_cmd_reproduce)
 
+    _add_campaign_parser(sub)
     parser.plant_parser = _add_plant_parser(sub)
     _add_controller_parser(sub)
     _add_sitl_parser(sub)

@@ -112,6 +112,8 @@ class SitlConfig:
     zenoh_config, zenoh_credentials : the controller's Zenoh files.
     plant_zenoh_config, plant_zenoh_credentials : the plant's.
     python : interpreter for the children.
+    payload_kg, payload_offset_m : an unmodelled point mass on the last link, in the plant
+        only (``amsitl plant --payload-kg --payload-offset``).
     """
 
     law: str = "adaptive"
@@ -133,6 +135,8 @@ class SitlConfig:
     plant_zenoh_config: str | None = None
     plant_zenoh_credentials: str | None = None
     python: str = sys.executable
+    payload_kg: float = 0.0
+    payload_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     recording_id: str = field(default_factory=lambda: str(uuid.uuid4()))
     _mission_s: float = field(init=False, default=float("nan"), repr=False)
 
@@ -152,6 +156,13 @@ class SitlConfig:
             raise SitlConfigError(f"speed factor must be > 0, got {self.speed_factor}")
         if self.instance < 0:
             raise SitlConfigError(f"instance must be >= 0, got {self.instance}")
+        from plant.description import DescriptionError
+        from plant.mjcf import Payload
+
+        try:
+            Payload(self.payload_kg, self.payload_offset_m)
+        except DescriptionError as exc:
+            raise SitlConfigError(str(exc)) from None
         if not self.start_timeout_s > 0.0:
             raise SitlConfigError(f"start timeout must be > 0 s, got {self.start_timeout_s}")
         if self.rerun:
@@ -221,6 +232,9 @@ class SitlConfig:
             cmd += ["--zenoh-config", self.plant_zenoh_config]
         if self.plant_zenoh_credentials:
             cmd += ["--zenoh-credentials", self.plant_zenoh_credentials]
+        if self.payload_kg:
+            cmd += ["--payload-kg", repr(self.payload_kg)]
+            cmd += ["--payload-offset", *map(repr, self.payload_offset_m)]
         return cmd + self._rerun_args()
 
     def controller_command(self) -> list[str]:

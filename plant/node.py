@@ -104,6 +104,7 @@ from plant.failures import (
     FailureState,
     physics_fault,
 )
+from plant.mjcf import Payload
 from plant.motor import HOLD_BANDWIDTH_RAD_S, HoldGains, RotorMotors, hold_torque_nm
 from plant.physics import MeasurementNoise, Plant, PoseFeedNoise
 from plant.sensors import (
@@ -170,6 +171,7 @@ class PlantNodeConfig:
     failure_injection : accept MAV_CMD_INJECT_FAILURE (False: every one DENIED).
     crash : what counts as a crash (`plant.failures.CrashConfig`).
     on_crash : continue (report only) or exit with `EXIT_CRASHED`.
+    payload : an unmodelled point mass on the last link (`plant.mjcf.Payload`); None: none.
     """
 
     instance: int = 0
@@ -197,6 +199,7 @@ class PlantNodeConfig:
     failure_injection: bool = True
     crash: CrashConfig = field(default_factory=CrashConfig)
     on_crash: OnCrash = OnCrash.CONTINUE
+    payload: Payload | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "stale_action", StaleAction(self.stale_action))
@@ -536,7 +539,10 @@ class PlantNode:
         self.log = log or sys.stderr
         desc = desc or RobotDescription.load()
         self.plant = Plant(
-            desc, disturbances=config.disturbances, timestep_s=config.physics_step_us * 1e-6
+            desc,
+            disturbances=config.disturbances,
+            timestep_s=config.physics_step_us * 1e-6,
+            payload=config.payload,
         )
         self.failures = FailureState(seed=config.seed, enabled=config.failure_injection)
         self.frames = FrameBuilder(self.plant, config, self.failures)
