@@ -145,15 +145,23 @@ def _typed(where: str, key: str, v: Any) -> Any:
 
 
 def _flatten(table: dict, prefix: str = "") -> dict[str, Any]:
-    """Nested TOML tables -> dotted keys; a dict holding a range or distribution is a value."""
+    """Nested TOML tables -> dotted keys; a dict under a setting's name is its value."""
     out: dict[str, Any] = {}
     for k, v in table.items():
         name = prefix + k
-        if isinstance(v, dict) and not ({"range", "linspace", *DISTRIBUTIONS} & set(v)):
+        if isinstance(v, dict) and not _is_setting(name):
             out.update(_flatten(v, name + "."))
         else:
             out[name] = v
     return out
+
+
+def _is_setting(name: str) -> bool:
+    try:
+        _check_key("", name)
+        return True
+    except SpecError:
+        return False
 
 
 def _levels(key: str, v: Any) -> list[Any]:

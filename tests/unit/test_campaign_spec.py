@@ -1,0 +1,169 @@
+"""Campaign specs: the grid, the draws, the keys, the settings each run builds, and every
+bad spec refused with its key named before anything starts."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from deploy.campaign_runs import Inputs
+from deploy.campaign_spec import SpecError, load_spec
+from deploy.cli import main
+from deploy.scenario import Scenario
+from mission.trajectory import HelixTrajectory, PoseWaypointTrajectory
+from plant.disturbances import DisturbanceConfig
+from plant.physics import MeasurementNoise
+
+
+def _spec(tmp_path, text: str, name: str = "spec.toml"):
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+def _build(tmp_path, campaign, run):
+    return Inputs(tmp_path).build(campaign.runs[run].settings)
+
+
+def test_the_grid_in_order_with_ranges_and_lists(tmp_path):
+    c = load_spec(
+        _spec(
+            tmp_path,
+            '[campaign]\nname = "g"\nduration_s = 2.0\n'
+            '[factors]\nseed = { range = [0, 3] }\nlaw = ["adaptive", "pid"]\n',
+        )
+    )
+    assert c.name == "g" and c.factors == ("seed", "law")
+    assert [(r.settings["seed"], r.settings["law"]) for r in c.runs] == [
+        (0, "adaptive"), (0, "pid"), (1, "adaptive"), (1, "pid"), (2, "adaptive"), (2, "pid"),
+    ]  # fmt: skip
+    assert [r.index for r in c.runs] == list(range(6))
+    assert len({r.key for r in c.runs}) == 6
+
+
+def test_a_default_run_is_the_reproduce_scenario(tmp_path):
+    c = load_spec(_spec(tmp_path, "[campaign]\nduration_s = 2.0\n[factors]\nseed = [3]\n"))
+    law, scenario, config = _build(tmp_path, c, 0)
+    assert law == "adaptive"
+    assert scenario == Scenario(seed=3, duration_s=2.0)  # what `amsitl reproduce --seed 3` flies
+    assert config.control_rate_hz == 200.0
+
+
+def test_factors_map_to_the_scenario(tmp_path):
+    c = load_spec(
+        _spec(
+            tmp_path,
+            "[campaign]\npayload_offset_m = [0.0, 0.0, 0.05]\ndisturbance_start_s = 5.0\n"
+            "[factors]\npayload_kg = [0.25]\ndisturbance_gain = [2.0]\n"
+            "pose_noise_scale = [0.5]\nfriction_gain = [3.0]\n",
+        )
+    )
+    _, s, _ = _build(tmp_path, c, 0)
+    assert s.payload_kg == 0.25 and s.payload_offset_m == (0.0, 0.0, 0.05)
+    assert s.disturbances == DisturbanceConfig(
+        force_gain=20.0, torque_gain=2.0, t_w_s=5.0, joint_friction_gain=0.06
+    )
+    assert s.noise == MeasurementNoise(
+        vehicle_position_m=0.5e-3, vehicle_orientation_rad=2.5e-3, joint_rad=2.5e-4
+    )
+
+
+def test_gains_by_dotted_name_quoted_or_as_tables(tmp_path):
+    c = load_spec(
+        _spec(
+            tmp_path,
+            '[campaign]\n"gains.model_based.K_pP" = 10.0\n'
+            "[campaign.gains.adaptive]\nrho = 50.0\n"
+            "[factors]\ngains.adaptive.beta = [2.0, 7.5]\n",
+        )
+    )
+    assert [r.settings["gains.adaptive.beta"] for r in c.runs] == [2.0, 7.5]
+    configs = [_build(tmp_path, c, i)[2] for i in range(2)]
+    assert [cfg.adaptive.beta for cfg in configs] == [2.0, 7.5]
+    assert np.array_equal(configs[0].model_based.K_pP, [10.0, 10.0, 10.0])  # one number: all
+    assert configs[1].adaptive.rho == 50.0
+    assert c.factors == ("gains.adaptive.beta",)
+
+
+def test_draws_on_top_of_the_grid_are_seeded_and_shared(tmp_path):
+    text = (
+        '[factors]\nlaw = ["adaptive", "pid"]\n'
+        "[sample]\nn = 5\nseed = 7\ndisturbance_gain = { uniform = [0.5, 1.5] }\n"
+        "pose_noise_scale = { normal = [1.0, 0.1] }\n"
+    )
+    c = load_spec(_spec(tmp_path, text))
+    assert len(c.runs) == 10 and c.sampled == ("disturbance_gain", "pose_noise_scale")
+    gains = [r.settings["disturbance_gain"] for r in c.runs]
+    assert gains[:5] == gains[5:]  # every law flies the same draws
+    assert all(0.5 <= g <= 1.5 for g in gains) and len(set(gains)) == 5
+    rng = np.random.default_rng(7)
+    first = rng.uniform(0.5, 1.5)
+    assert gains[0] == first
+    again = load_spec(_spec(tmp_path, text, "again.toml"))
+    assert [r.key for r in again.runs] == [r.key for r in c.runs]
+
+
+def test_keys_hash_the_full_settings(tmp_path):
+    plain = load_spec(_spec(tmp_path, "[factors]\nseed = [0, 1]\n", "a.toml"))
+    explicit = load_spec(
+        _spec(tmp_path, "[campaign]\npayload_kg = 0.0\n[factors]\nseed = [0, 1]\n", "b.toml")
+    )
+    other = load_spec(
+        _spec(tmp_path, "[campaign]\npayload_kg = 0.1\n[factors]\nseed = [0, 1]\n", "c.toml")
+    )
+    assert [r.key for r in plain.runs] == [r.key for r in explicit.runs]  # defaults filled in
+    assert not {r.key for r in plain.runs} & {r.key for r in other.runs}
+
+
+def test_helix_parameters_and_waypoint_files(tmp_path):
+    c = load_spec(_spec(tmp_path, "[factors]\nhelix.turns = [1.0, 2.0]\n", "h.toml"))
+    traj = _build(tmp_path, c, 0)[1].trajectory
+    assert isinstance(traj, HelixTrajectory) and traj.turns == 1.0
+    assert traj.total_duration_s == 60.0
+    (tmp_path / "wp.csv").write_text(
+        "t_s,x_m,y_m,z_m,yaw_deg,pitch_deg,roll_deg\n0,1.25,0,1.5,180,0,180\n5,1.25,0.2,1.5,180,0,180\n"
+    )
+    w = load_spec(_spec(tmp_path, '[campaign]\nwaypoints = "wp.csv"\n', "w.toml"))
+    assert isinstance(_build(tmp_path, w, 0)[1].trajectory, PoseWaypointTrajectory)
+    key = w.runs[0].key
+    (tmp_path / "wp.csv").write_text(
+        "t_s,x_m,y_m,z_m,yaw_deg,pitch_deg,roll_deg\n0,1.25,0,1.5,180,0,180\n6,1.25,0.2,1.5,180,0,180\n"
+    )
+    assert load_spec(tmp_path / "w.toml").runs[0].key != key  # the file's contents are keyed
+
+
+BAD = [
+    ("[factors]\npaylod_kg = [0.1]\n", r"factors\.paylod_kg: unknown key \(did you mean 'payload_kg'"),
+    ('[factors]\npayload_kg = ["heavy"]\n', r"factors\.payload_kg: expected a finite number, got 'heavy'"),
+    ("[factors]\nseed = [0.5]\n", r"factors\.seed: expected an integer"),
+    ("[factors]\nlaw = []\n", r"factors\.law: empty list: no run"),
+    ("[factors]\nseed = { range = [5, 5] }\n", r"factors\.seed: range \[5, 5\] makes no run"),
+    ('[factors]\nlaw = ["lqr"]\n', r"factors\.law: must be one of adaptive, model_based, pid"),
+    ("[factors]\npayload_kg = [-0.1]\n", r"factors\.payload_kg: must be >= 0"),
+    ("[campaign]\nduration = 2.0\n", r"campaign\.duration: unknown key \(did you mean 'duration_s'"),
+    ("[factor]\nseed = [1]\n", r"factor: unknown table"),
+    ("[factors]\n\"gains.adaptive.betta\" = [1.0]\n", r"factors\.gains\.adaptive\.betta: no such value"),
+    ("[factors]\n\"gains.model_based.K_pP\" = [[1.0, 2.0]]\n", r"factors\.gains\.model_based\.K_pP: expected 3 numbers"),
+    ("[campaign]\n\"gains.adaptive.beta\" = -1.0\n", r"gains\.adaptive\.beta: .*beta must be a positive number"),
+    ("[campaign]\nhelix.radius_m = -1.0\n", r"helix: radius_m"),
+    ("[campaign]\nseed = 1\n[factors]\nseed = [2]\n", r"factors\.seed: already set in \[campaign\]"),
+    ("[sample]\ndisturbance_gain = { uniform = [0.5, 1.5] }\n", r"sample\.n: expected an integer >= 1"),
+    ("[sample]\nn = 3\npose_noise_scale = { normal = [0.0, 1.0] }\n", r"sample\.pose_noise_scale: must be >= 0"),
+    ("[sample]\nn = 3\nfriction_gain = { gauss = [1, 2] }\n", r"sample\.friction_gain: expected one of"),
+    ('[campaign]\nwaypoints = "missing.csv"\n', r"waypoints: .*missing\.csv"),
+    ("[factors\n", r"not TOML"),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize(("text", "message"), BAD, ids=[m.split(":")[0] for _, m in BAD])
+def test_a_bad_spec_names_its_key(tmp_path, text, message):
+    with pytest.raises(SpecError, match=message):
+        load_spec(_spec(tmp_path, text))
+
+
+def test_the_command_refuses_a_bad_spec_and_starts_nothing(tmp_path, capsys):
+    spec = _spec(tmp_path, "[factors]\nlaw = []\n")
+    out = tmp_path / "out"
+    assert main(["campaign", str(spec), "--out", str(out)]) == 2
+    assert "amsitl campaign: error: factors.law: empty list: no run" in capsys.readouterr().err
+    assert not out.exists()
