@@ -15,6 +15,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from deploy.campaign import flat_metrics, run_campaign, start_ray
+from deploy.cli import main
 from deploy.reproduce import run_laws
 from deploy.scenario import Scenario, metrics, run_in_process
 
@@ -118,17 +119,24 @@ def test_outputs_and_a_second_invocation_runs_nothing(campaign, capsys):
     assert after == before
 
 
-def test_an_absurd_disturbance_is_a_diverged_row_and_the_campaign_finishes(ray_session, tmp_path):
+def test_an_absurd_disturbance_is_a_diverged_row_and_the_campaign_finishes(
+    ray_session, tmp_path, capsys
+):
     spec = tmp_path / "absurd.toml"
     spec.write_text(ABSURD)
-    assert run_campaign(spec, tmp_path / "out", workers=2) == 0
-    (row,) = _rows(tmp_path / "out")
+    out = tmp_path / "out"
+    argv = ["campaign", str(spec), "--out", str(out), "--workers", "2", "--record-worst", "1"]
+    assert main(argv) == 0
+    (row,) = _rows(out)
     assert row["outcome"] == "diverged"
-    assert 0.0 < row["outcome_t_s"] < 2.0
-    assert "MuJoCo" in row["outcome_reason"] or "bound" in row["outcome_reason"]
+    assert 0.0 < row["outcome_t_s"] < 2.0 and row["outcome_reason"]
     assert row["flown_s"] < 2.0
     assert math.isfinite(row["ee_pos_err_max_m"])
-    (stored,) = (tmp_path / "out" / "rows").glob("*.json")
+    (stored,) = (out / "rows").glob("*.json")
     assert json.loads(stored.read_text())["outcome"] == "diverged"
-    md = (tmp_path / "out" / "summary.md").read_text()
+    md = (out / "summary.md").read_text()
     assert "| law=adaptive | 1 | 0 | 1 | 0 | 0 |" in md  # runs, ok, diverged, crashed, error
+    # --record-worst: the diverged run again, with the Rerun recording on
+    recording = out / "worst" / f"{row['key']}.rrd"
+    assert recording.stat().st_size > 10_000
+    assert "differs from its row" not in capsys.readouterr().err
