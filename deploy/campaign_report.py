@@ -170,6 +170,7 @@ def write_plots(campaign, rows: list[dict], out: Path) -> list[Path]:
         )
         ax.set_ylabel(head)
         ax.grid(axis="y", alpha=0.3)
+        _log_if_spread(ax, np.concatenate(data))
     axes[0, 0].set_title(f"{campaign.name}: end-effector error per group (ok runs)")
     fig.tight_layout()
     paths.append(out / "errors_by_group.png")
@@ -183,22 +184,34 @@ def write_plots(campaign, rows: list[dict], out: Path) -> list[Path]:
     for k in numeric:
         fig, axes = plt.subplots(2, 3, figsize=(13, 7), squeeze=False)
         for ax, (col, head, scale) in zip(axes.ravel(), MAIN_METRICS, strict=True):
+            ys = []
             for law in laws:
                 pts = [(r[k], r.get(col)) for r in ok if r["law"] == law and r.get(col) is not None]
                 if pts:
                     x, y = np.array(pts, float).T
                     ax.plot(x, scale * y, "o", ms=3, alpha=0.6, label=law)
+                    ys.append(scale * y)
+            _log_if_spread(ax, np.concatenate(ys) if ys else np.array([]))
             ax.set_xlabel(k)
             ax.set_ylabel(head)
             ax.grid(alpha=0.3)
-        if axes[0, 0].get_legend_handles_labels()[0]:
-            axes[0, 0].legend(fontsize=8)
+        handles = max(
+            (ax.get_legend_handles_labels() for ax in axes.ravel()), key=lambda h: len(h[0])
+        )
+        if handles[0]:
+            fig.legend(*handles, loc="upper right", fontsize=8)
         fig.suptitle(f"{campaign.name}: metrics against {k} (ok runs)")
         fig.tight_layout()
         paths.append(out / f"vs_{k}.png")
         fig.savefig(paths[-1], dpi=110)
         plt.close(fig)
     return paths
+
+
+def _log_if_spread(ax, values: np.ndarray) -> None:
+    """A log axis when positive values span more than a decade (lost runs sit far above)."""
+    if values.size and values.min() > 0 and values.max() > 10 * values.min():
+        ax.set_yscale("log")
 
 
 def write_all(campaign, rows: list[dict], out: Path) -> list[Path]:
