@@ -130,7 +130,7 @@ class Lines:
 # --------------------------------------------------------------- equivalence
 
 
-def _launch(tmp_path: Path, name: str, seed: int) -> tuple[dict, dict]:
+def _launch(tmp_path: Path, name: str, seed: int, **settings) -> tuple[dict, dict]:
     """One SITL run through `Launcher` (children killed in its finally); (results, log arrays)."""
     import io
 
@@ -143,6 +143,7 @@ def _launch(tmp_path: Path, name: str, seed: int) -> tuple[dict, dict]:
         lockstep_timeout_s=10.0,  # a loaded CI machine must not turn a slow frame into a failure
         mission=None,  # --no-mission: the controller --autostarts the helix at t = 0
         rerun="",
+        **settings,
     )
     sink = io.StringIO()
     outcome = Launcher(config, log=sink).launch()
@@ -178,6 +179,17 @@ def test_sitl_equals_the_in_process_run_and_repeats_itself(tmp_path) -> None:
     assert plant["frames"] == 501 and plant["timeouts"] == 0 and plant["stale_arm"] == 0
     assert first["health"]["controller"]["invalid_pose"] == 0
     assert second["health"]["plant"]["answers"] == plant["answers"]
+
+
+def test_sitl_with_a_payload_equals_the_in_process_run(tmp_path) -> None:
+    # An unmodelled 0.1 kg 5 cm beyond the end-effector, in the plant process only
+    payload = {"payload_kg": 0.1, "payload_offset_m": (0.0, 0.0, 0.05)}
+    reference = run_in_process("adaptive", Scenario(seed=1, duration_s=SIM_S, **payload)).arrays()
+    _, a = _launch(tmp_path, "payload", 1, **payload)
+    for key in reference:
+        assert np.array_equal(a[key], reference[key]), key
+    bare = run_in_process("adaptive", Scenario(seed=1, duration_s=SIM_S)).arrays()
+    assert not np.array_equal(a["ee_pos_err_m"], bare["ee_pos_err_m"])  # and it does weigh
 
 
 # ------------------------------------------------------------------ the chain
