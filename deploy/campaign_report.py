@@ -3,7 +3,8 @@
 Pure functions of the rows (dicts, one per run: settings, outcome, metrics, wall
 time, `deploy.campaign.run_row`). List-valued settings are written as JSON text in
 both tables. Statistics are over the ``ok`` runs of a group (diverged, crashed and
-error runs are counted, and listed among the worst).
+error runs are counted, and listed among the worst; so are ok runs whose end-effector
+strayed beyond `LOST_CM`, since ``ok`` only says that the physics held).
 """
 
 from __future__ import annotations
@@ -27,6 +28,9 @@ MAIN_METRICS = (
 FIRST = ("index", "key")
 OUTCOME = ("outcome", "outcome_t_s", "outcome_reason")
 LAST = ("wall_s", "host", "code_commit", "code_root")
+#: An ok run (the physics held) whose end-effector strayed this far flew off the task
+#: (`deploy.reproduce.DIVERGED_EE_ERROR_M`): counted apart in the summary.
+LOST_CM = 50.0
 #: Order of the worst runs: lost runs first, then the largest peak.
 SEVERITY = {"crashed": 0, "diverged": 1, "ok": 2}
 
@@ -105,12 +109,14 @@ def summary_markdown(campaign, rows: list[dict], *, worst: int = 10) -> str:
         + (f"; pooled over {', '.join(k for k in ('seed', *campaign.sampled) if k in campaign.factors or k in campaign.sampled)}" if rows else "")
         + ". Median / p95 / max over the ok runs of each group. Written by `amsitl campaign`.",
         "",
-        "| group | runs | " + " | ".join(kinds) + " | "
+        "| group | runs | " + " | ".join(kinds) + f" | ok, ee max > {LOST_CM:g} cm | "
         + " | ".join(h for _, h, _ in MAIN_METRICS) + " |",
-        "|---|" + "---:|" * (1 + len(kinds) + len(MAIN_METRICS)),
+        "|---|" + "---:|" * (2 + len(kinds) + len(MAIN_METRICS)),
     ]  # fmt: skip
     for label, members in groups.items():
         counts = [str(sum(r["outcome"] == k for r in members)) for k in kinds]
+        far = _finite(members, "ee_pos_err_max_m") > 0.01 * LOST_CM
+        counts.append(str(int(np.count_nonzero(far))))
         stats = []
         for col, _, scale in MAIN_METRICS:
             v = scale * _finite(members, col)

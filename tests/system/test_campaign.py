@@ -135,7 +135,7 @@ def test_an_absurd_disturbance_is_a_diverged_row_and_the_campaign_finishes(
     (stored,) = (out / "rows").glob("*.json")
     assert json.loads(stored.read_text())["outcome"] == "diverged"
     md = (out / "summary.md").read_text()
-    assert "| law=adaptive | 1 | 0 | 1 | 0 | 0 |" in md  # runs, ok, diverged, crashed, error
+    assert "| law=adaptive | 1 | 0 | 1 | 0 | 0 | 0 |" in md  # runs, ok, diverged, crashed, error
     # --record-worst: the diverged run again, with the Rerun recording on
     recording = out / "worst" / f"{row['key']}.rrd"
     assert recording.stat().st_size > 10_000

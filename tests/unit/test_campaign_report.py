@@ -47,12 +47,14 @@ def test_summary_groups_counts_and_statistics():
     rows += [_row(3, "pid", 0.0), _row(4, "pid", 0.0, "diverged", None, 1.5)]
     rows += [_row(5, "pid", 0.0, "error", None)]
     md = summary_markdown(CAMPAIGN, rows)
+    far = summary_markdown(CAMPAIGN, [_row(0, "pid", 0.0, peak=0.3)])  # ee max 60 cm
+    assert "| law=pid, payload_kg=0.0 | 1 | 1 | 0 | 0 | 0 | 1 |" in far
     p95 = np.percentile(np.array(peaks) * 100, 95)
     line = next(x for x in md.splitlines() if x.startswith("| law=adaptive, payload_kg=0.0 |"))
-    assert line.startswith("| law=adaptive, payload_kg=0.0 | 3 | 3 | 0 | 0 | 0 | ")
+    assert line.startswith("| law=adaptive, payload_kg=0.0 | 3 | 3 | 0 | 0 | 0 | 0 | ")
     assert f"2 / {p95:.3g} / 4 |" in line  # median / p95 / max of the peak [cm]
     pid = next(x for x in md.splitlines() if x.startswith("| law=pid"))
-    assert pid.startswith("| law=pid, payload_kg=0.0 | 3 | 1 | 1 | 0 | 1 | 1 / 1 / 1 |")
+    assert pid.startswith("| law=pid, payload_kg=0.0 | 3 | 1 | 1 | 0 | 1 | 0 | 1 / 1 / 1 |")
     assert "6 of 6 runs done" in md and "k5 (" in md  # the error listed with its reason
 
 
