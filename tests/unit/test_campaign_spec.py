@@ -167,3 +167,11 @@ def test_the_command_refuses_a_bad_spec_and_starts_nothing(tmp_path, capsys):
     assert main(["campaign", str(spec), "--out", str(out)]) == 2
     assert "amsitl campaign: error: factors.law: empty list: no run" in capsys.readouterr().err
     assert not out.exists()
+
+
+@pytest.mark.parametrize(("name", "count"), [("robustness.toml", 20 * 3 * 4), ("bench40.toml", 40)])
+def test_the_committed_specs_validate(name, count):
+    from pathlib import Path
+
+    c = load_spec(Path(__file__).resolve().parents[2] / "docs" / "campaigns" / name)
+    assert len(c.runs) == count and c.factors == ("seed", "law", "payload_kg")
