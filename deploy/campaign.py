@@ -35,6 +35,7 @@ from deploy.campaign_spec import Campaign, Run, load_spec
 EXIT_OK = 0
 EXIT_SPEC = 2
 EXIT_INTERRUPTED = 130
+PACKAGES = ("bridge", "controller", "deploy", "mission", "plant")
 
 
 # ------------------------------------------------------------------ one run (in a worker)
@@ -198,7 +199,10 @@ def start_ray(workers: int | None, address: str | None) -> float:
         configure_logging=True,
     )
     if address:
-        ray.init(address=address, **common)
+        # The driver's own packages go to every worker (Ray uploads them): the cluster
+        # needs only the dependencies, and every run flies the driver's code.
+        modules = [str(ROOT / p) for p in PACKAGES]
+        ray.init(address=address, runtime_env={"py_modules": modules}, **common)
     else:
         # Local workers import this checkout, whatever the driver's working directory.
         ray.init(
