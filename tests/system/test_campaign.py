@@ -140,3 +140,26 @@ def test_an_absurd_disturbance_is_a_diverged_row_and_the_campaign_finishes(
     recording = out / "worst" / f"{row['key']}.rrd"
     assert recording.stat().st_size > 10_000
     assert "differs from its row" not in capsys.readouterr().err
+
+
+def _die(*_args):
+    import os
+
+    os._exit(3)  # the worker process dies mid-run (a segfault, the OOM killer)
+
+
+def test_a_worker_that_dies_is_an_error_row(ray_session, tmp_path):
+    from deploy.campaign import Driver
+    from deploy.campaign_runs import Inputs
+    from deploy.campaign_spec import load_spec
+
+    spec = tmp_path / "one.toml"
+    spec.write_text('[campaign]\nduration_s = 0.1\n[factors]\nlaw = ["adaptive"]\n')
+    campaign = load_spec(spec)
+    driver = Driver(campaign, Inputs(tmp_path), workers=1, local=True)
+    driver._run = ray_session.remote(num_cpus=1, max_retries=0)(_die)
+    rows: list[dict] = []
+    driver.run(list(campaign.runs), rows.append)
+    (row,) = rows
+    assert row["outcome"] == "error" and row["key"] == campaign.runs[0].key
+    assert "Worker" in row["outcome_reason"] or "died" in row["outcome_reason"]
