@@ -18,7 +18,7 @@ import math
 import subprocess
 import tomllib
 from collections.abc import Callable
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +27,7 @@ from controller.config import ControllerConfig, GainsError
 from deploy.scenario import LAWS, Scenario
 from plant import disturbances as dist
 from plant.description import DEFAULT_PATH as ROBOT_PATH
+from plant.mjcf import DEFAULT_INTEGRATOR, INTEGRATORS
 from plant.physics import MeasurementNoise
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -34,7 +35,6 @@ HELIX_PARAMETERS = (
     "radius_m", "rise_per_turn_m", "turns", "duration_s", "hover_s", "t_start_s",
     "start_angle_rad", "yaw_change_rad", "roll_change_rad",
 )  # fmt: skip
-INTEGRATORS = ("Euler", "RK4", "implicit", "implicitfast")  # MuJoCo's
 
 
 class SpecError(ValueError):
@@ -86,11 +86,8 @@ SETTINGS: dict[str, Setting] = {
     "pose_noise_scale": Setting("float", 1.0, _at_least(0.0)),  # scales the Sec. 6 stds
     "friction_gain": Setting("float", 1.0, _at_least(0.0)),  # scales F of eq. (74)
     "waypoints": Setting("str", None, nullable=True),  # a pose-waypoint CSV file
+    "integrator": Setting("str", DEFAULT_INTEGRATOR, _one_of(INTEGRATORS)),  # MuJoCo's
 }
-if "integrator" in {f.name for f in fields(Scenario)}:
-    SETTINGS["integrator"] = Setting(
-        "str", Scenario.__dataclass_fields__["integrator"].default, _one_of(INTEGRATORS)
-    )
 
 
 @functools.cache
@@ -190,7 +187,6 @@ class Inputs:
         config = self.config(s)
         nominal = MeasurementNoise()
         k = s["pose_noise_scale"]
-        extra = {"integrator": s["integrator"]} if "integrator" in SETTINGS else {}
         scenario = Scenario(
             seed=s["seed"],
             duration_s=s["duration_s"],
@@ -213,7 +209,7 @@ class Inputs:
             payload_kg=s["payload_kg"],
             payload_offset_m=tuple(s["payload_offset_m"]),
             trajectory=self.trajectory(s),
-            **extra,
+            integrator=s["integrator"],
         )
         ratio = scenario.physics_rate_hz / scenario.control_rate_hz
         if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:

@@ -26,7 +26,7 @@ from mission.trajectory import EndEffectorTrajectory
 from plant.description import RobotDescription
 from plant.disturbances import DisturbanceConfig
 from plant.failures import physics_fault
-from plant.mjcf import Payload
+from plant.mjcf import DEFAULT_INTEGRATOR, Payload, check_integrator
 from plant.physics import MeasurementNoise, Plant, PoseFeedNoise
 
 LAWS = ("adaptive", "model_based", "pid")
@@ -50,12 +50,18 @@ class Scenario:
     # The pose feed off over [start, end) [s]: position and attitude NaN, as the plant's
     # pose feed (unit 6) OFF sends them; the joints stay measured. None: never.
     pose_outage_s: tuple[float, float] | None = None
+    # MuJoCo's integrator (plant.mjcf.INTEGRATORS): the default integrates eq. (74)
+    # implicitly; "RK4" for reference runs (docs/assumptions.md, "Integrator").
+    integrator: str = DEFAULT_INTEGRATOR
     # An unmodelled point mass on the last link, in the plant only (`plant.mjcf.Payload`):
     # mass [kg], offset from the end-effector origin along the end-effector axes [m].
     payload_kg: float = 0.0
     payload_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     # The end-effector reference (`mission.trajectory`); None: the paper's helix.
     trajectory: EndEffectorTrajectory | None = None
+
+    def __post_init__(self) -> None:
+        check_integrator(self.integrator)
 
 
 @dataclass(frozen=True)
@@ -271,6 +277,7 @@ def run_in_process(
         desc,
         disturbances=scenario.disturbances,
         timestep_s=1.0 / scenario.physics_rate_hz,
+        integrator=scenario.integrator,
         payload=payload,
     )
     steps_per_control = round(scenario.physics_rate_hz / scenario.control_rate_hz)

@@ -55,10 +55,11 @@ def test_factors_map_to_the_scenario(tmp_path):
             tmp_path,
             "[campaign]\npayload_offset_m = [0.0, 0.0, 0.05]\ndisturbance_start_s = 5.0\n"
             "[factors]\npayload_kg = [0.25]\ndisturbance_gain = [2.0]\n"
-            "pose_noise_scale = [0.5]\nfriction_gain = [3.0]\n",
+            "pose_noise_scale = [0.5]\nfriction_gain = [3.0]\nintegrator = [\"RK4\"]\n",
         )
     )
     _, s, _ = _build(tmp_path, c, 0)
+    assert s.integrator == "RK4"
     assert s.payload_kg == 0.25 and s.payload_offset_m == (0.0, 0.0, 0.05)
     assert s.disturbances == DisturbanceConfig(
         force_gain=20.0, torque_gain=2.0, t_w_s=5.0, joint_friction_gain=0.06
@@ -140,6 +141,7 @@ BAD = [
     ("[factors]\nseed = { range = [5, 5] }\n", r"factors\.seed: range \[5, 5\] makes no run"),
     ('[factors]\nlaw = ["lqr"]\n', r"factors\.law: must be one of adaptive, model_based, pid"),
     ("[factors]\npayload_kg = [-0.1]\n", r"factors\.payload_kg: must be >= 0"),
+    ('[factors]\nintegrator = ["RK5"]\n', r"factors\.integrator: must be one of implicit"),
     ("[campaign]\nduration = 2.0\n", r"campaign\.duration: unknown key \(did you mean 'duration_s'"),
     ("[factor]\nseed = [1]\n", r"factor: unknown table"),
     ("[factors]\n\"gains.adaptive.betta\" = [1.0]\n", r"factors\.gains\.adaptive\.betta: no such value"),
