@@ -55,7 +55,7 @@ def test_factors_map_to_the_scenario(tmp_path):
             tmp_path,
             "[campaign]\npayload_offset_m = [0.0, 0.0, 0.05]\ndisturbance_start_s = 5.0\n"
             "[factors]\npayload_kg = [0.25]\ndisturbance_gain = [2.0]\n"
-            "pose_noise_scale = [0.5]\nfriction_gain = [3.0]\nintegrator = [\"RK4\"]\n",
+            'pose_noise_scale = [0.5]\nfriction_gain = [3.0]\nintegrator = ["RK4"]\n',
         )
     )
     _, s, _ = _build(tmp_path, c, 0)
