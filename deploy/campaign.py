@@ -159,9 +159,8 @@ class Progress:
         self.done += 1
         self.session += 1
         kind = row["outcome"]
-        self.counts["failed" if kind in ("crashed", "error") else kind] = (
-            self.counts.get("failed" if kind in ("crashed", "error") else kind, 0) + 1
-        )
+        kind = "failed" if kind in ("crashed", "error") else kind
+        self.counts[kind] = self.counts.get(kind, 0) + 1
         self._show()
 
     def _show(self) -> None:
@@ -287,8 +286,8 @@ def run_campaign(
     rows = store.load()
     todo = [r for r in campaign.runs if rows.get(r.key, {}).get("outcome", "error") == "error"]
     commit = code_commit()
-    stale = {r.get("code_commit") for k, r in rows.items() if k in {x.key for x in campaign.runs}}
-    stale.discard(commit)
+    kept = {r.key for r in campaign.runs} - {r.key for r in todo}
+    stale = {rows[k].get("code_commit") for k in kept} - {commit}
     if stale:
         print(
             f"note: rows kept from other code commits: {', '.join(sorted(map(str, stale)))}",
