@@ -36,6 +36,7 @@ EXIT_OK = 0
 EXIT_SPEC = 2
 EXIT_INTERRUPTED = 130
 PACKAGES = ("bridge", "controller", "deploy", "mission", "plant")
+START_ATTEMPTS = 3
 
 
 # ------------------------------------------------------------------ one run (in a worker)
@@ -187,7 +188,11 @@ class Progress:
 
 
 def start_ray(workers: int | None, address: str | None) -> float:
-    """Start (or join, with ``address``) Ray quietly; returns the seconds it took."""
+    """Start (or join, with ``address``) Ray quietly; returns the seconds it took.
+
+    A local start is tried `START_ATTEMPTS` times: Ray gives its raylet a fixed 30 s to
+    register, which a loaded machine can miss. Raises `RayStartError` after that.
+    """
     import ray
 
     t0 = time.perf_counter()
@@ -202,14 +207,25 @@ def start_ray(workers: int | None, address: str | None) -> float:
         # needs only the dependencies, and every run flies the driver's code.
         modules = [str(ROOT / p) for p in PACKAGES]
         ray.init(address=address, runtime_env={"py_modules": modules}, **common)
-    else:
-        # Local workers import this checkout, whatever the driver's working directory.
-        ray.init(
-            num_cpus=workers or os.cpu_count() or 1,
-            runtime_env={"env_vars": {"PYTHONPATH": str(ROOT)}},
-            **common,
-        )
-    return time.perf_counter() - t0
+        return time.perf_counter() - t0
+    for attempt in range(1, START_ATTEMPTS + 1):
+        try:
+            # Local workers import this checkout, whatever the driver's working directory.
+            ray.init(
+                num_cpus=workers or os.cpu_count() or 1,
+                runtime_env={"env_vars": {"PYTHONPATH": str(ROOT)}},
+                **common,
+            )
+            return time.perf_counter() - t0
+        except Exception as exc:  # Ray raises a bare Exception on a start-up timeout
+            ray.shutdown()
+            if attempt == START_ATTEMPTS:
+                raise RayStartError(f"Ray did not start ({attempt} attempts): {exc}") from exc
+    raise AssertionError("unreachable")
+
+
+class RayStartError(RuntimeError):
+    """The local Ray instance did not start."""
 
 
 class Driver:

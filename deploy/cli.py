@@ -57,7 +57,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 
 
 def _cmd_campaign(args: argparse.Namespace) -> int:
-    from deploy.campaign import EXIT_SPEC, run_campaign
+    from deploy.campaign import EXIT_SPEC, RayStartError, run_campaign
     from deploy.campaign_spec import SpecError
 
     try:
@@ -71,6 +71,9 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
     except SpecError as exc:
         print(f"amsitl campaign: error: {exc}", file=sys.stderr)
         return EXIT_SPEC
+    except RayStartError as exc:
+        print(f"amsitl campaign: error: {exc}", file=sys.stderr)
+        return 1
 
 
 def _add_campaign_parser(sub) -> None:
