@@ -22,10 +22,11 @@ from controller.coordinates import rotation_from_ypr, ypr_from_rotation
 from controller.loop import ControlLoop
 from controller.model import RobotModel
 from controller.tracking_errors import lowlevel_error_norms
+from mission.trajectory import EndEffectorTrajectory
 from plant.description import RobotDescription
 from plant.disturbances import DisturbanceConfig
 from plant.failures import physics_fault
-from plant.mjcf import DEFAULT_INTEGRATOR, check_integrator
+from plant.mjcf import DEFAULT_INTEGRATOR, Payload, check_integrator
 from plant.physics import MeasurementNoise, Plant, PoseFeedNoise
 
 LAWS = ("adaptive", "model_based", "pid")
@@ -52,6 +53,12 @@ class Scenario:
     # MuJoCo's integrator (plant.mjcf.INTEGRATORS): the default integrates eq. (74)
     # implicitly; "RK4" for reference runs (docs/assumptions.md, "Integrator").
     integrator: str = DEFAULT_INTEGRATOR
+    # An unmodelled point mass on the last link, in the plant only (`plant.mjcf.Payload`):
+    # mass [kg], offset from the end-effector origin along the end-effector axes [m].
+    payload_kg: float = 0.0
+    payload_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    # The end-effector reference (`mission.trajectory`); None: the paper's helix.
+    trajectory: EndEffectorTrajectory | None = None
 
     def __post_init__(self) -> None:
         check_integrator(self.integrator)
@@ -262,15 +269,23 @@ def run_in_process(
             f"{config.control_rate_hz} Hz"
         )
     robot = RobotModel(desc)
+    payload = (
+        Payload(scenario.payload_kg, scenario.payload_offset_m) if scenario.payload_kg else None
+    )
     plant = Plant(
         desc,
         disturbances=scenario.disturbances,
         timestep_s=1.0 / scenario.physics_rate_hz,
         integrator=scenario.integrator,
+        payload=payload,
     )
     steps_per_control = round(scenario.physics_rate_hz / scenario.control_rate_hz)
     loop = ControlLoop(
-        law_name, robot=robot, config=config, float32_motor_commands=scenario.wire_float32
+        law_name,
+        robot=robot,
+        config=config,
+        trajectory=scenario.trajectory,
+        float32_motor_commands=scenario.wire_float32,
     )
     duration = (
         loop.trajectory.total_duration_s if scenario.duration_s is None else scenario.duration_s

@@ -136,6 +136,8 @@ class SitlConfig:
     failure_injection : start the controller with ``SYS_FAILURE_EN`` 1.
     integrator : the plant's MuJoCo integrator (`plant.mjcf.INTEGRATORS`).
     python : interpreter for the children.
+    payload_kg, payload_offset_m : an unmodelled point mass on the last link, in the plant
+        only (``amsitl plant --payload-kg --payload-offset``).
     """
 
     law: str = "adaptive"
@@ -162,6 +164,8 @@ class SitlConfig:
     failure_injection: bool = False
     integrator: str = "implicit"  # plant.mjcf.DEFAULT_INTEGRATOR (a test pins the two equal)
     python: str = sys.executable
+    payload_kg: float = 0.0
+    payload_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     recording_id: str = field(default_factory=lambda: str(uuid.uuid4()))
     _mission_s: float = field(init=False, default=float("nan"), repr=False)
 
@@ -194,6 +198,13 @@ class SitlConfig:
             raise SitlConfigError(f"speed factor must be > 0, got {self.speed_factor}")
         if self.instance < 0:
             raise SitlConfigError(f"instance must be >= 0, got {self.instance}")
+        from plant.description import DescriptionError
+        from plant.mjcf import Payload
+
+        try:
+            Payload(self.payload_kg, self.payload_offset_m)
+        except DescriptionError as exc:
+            raise SitlConfigError(str(exc)) from None
         if not self.start_timeout_s > 0.0:
             raise SitlConfigError(f"start timeout must be > 0 s, got {self.start_timeout_s}")
         if self.rerun:
@@ -290,6 +301,9 @@ class SitlConfig:
         if self.plant_zenoh_credentials:
             cmd += ["--zenoh-credentials", self.plant_zenoh_credentials]
         cmd += ["--integrator", self.integrator]
+        if self.payload_kg:
+            cmd += ["--payload-kg", repr(self.payload_kg)]
+            cmd += ["--payload-offset", *map(repr, self.payload_offset_m)]
         return cmd + self._rerun_args()
 
     def controller_command(self) -> list[str]:

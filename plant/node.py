@@ -106,7 +106,7 @@ from plant.failures import (
     physics_fault,
 )
 from plant.hil_port import HELLO_TIMEOUT_S, HilPort
-from plant.mjcf import DEFAULT_INTEGRATOR, IntegratorError, check_integrator
+from plant.mjcf import DEFAULT_INTEGRATOR, IntegratorError, Payload, check_integrator
 from plant.motor import HOLD_BANDWIDTH_RAD_S, HoldGains, RotorMotors, hold_torque_nm
 from plant.physics import MeasurementNoise, Plant, PoseFeedNoise
 from plant.sensors import (
@@ -178,6 +178,7 @@ class PlantNodeConfig:
     crash : what counts as a crash (`plant.failures.CrashConfig`).
     on_crash : continue (report only) or exit with `EXIT_CRASHED`.
     integrator : MuJoCo integrator (`plant.mjcf.INTEGRATORS`).
+    payload : an unmodelled point mass on the last link (`plant.mjcf.Payload`); None: none.
     """
 
     instance: int = 0
@@ -207,6 +208,7 @@ class PlantNodeConfig:
     crash: CrashConfig = field(default_factory=CrashConfig)
     on_crash: OnCrash = OnCrash.CONTINUE
     integrator: str = DEFAULT_INTEGRATOR
+    payload: Payload | None = None
 
     def __post_init__(self) -> None:
         try:
@@ -549,6 +551,7 @@ class PlantNode:
             disturbances=config.disturbances,
             timestep_s=config.physics_step_us * 1e-6,
             integrator=config.integrator,
+            payload=config.payload,
         )
         self.failures = FailureState(seed=config.seed, enabled=config.failure_injection)
         self.frames = FrameBuilder(self.plant, config, self.failures)
