@@ -30,6 +30,7 @@ from bridge.zenoh_link import REJECT_REASONS, default_endpoint, open_session
 from controller.model import RobotModel
 from deploy.sitl import merge_records
 from plant.description import RobotDescription
+from tests.support.polling import poll
 from tests.system import test_plant_node as base
 from tests.system.test_plant_node import REPO, FakeAutopilot, _free_instance
 
@@ -42,12 +43,7 @@ T_TORQUES_END_US = 300_000  # the legitimate controller's torques stop here
 
 
 def _poll(predicate: Callable[[], bool], timeout_s: float = 5.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() >= deadline:
-            return False
-        time.sleep(0.002)
-    return True
+    return poll(predicate, timeout_s)
 
 
 def _record(path: Path) -> tuple[np.ndarray, np.ndarray, dict]:

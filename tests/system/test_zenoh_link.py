@@ -46,6 +46,7 @@ from bridge.zenoh_link import (
     open_session,
     wait_for_peers,
 )
+from tests.support.polling import poll
 
 TIMEOUT_S = 5.0
 INSTANCE = 3
@@ -53,12 +54,7 @@ Q_RAD = np.array([0.1, 0.2, 0.3, 0.4, 0.5, 0.6])
 
 
 def _poll(predicate: Callable[[], bool], timeout_s: float = TIMEOUT_S) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() >= deadline:
-            return False
-        time.sleep(0.002)
-    return True
+    return poll(predicate, timeout_s)
 
 
 def _js(seq: int, t_us: int | None = None) -> JointState:

@@ -64,6 +64,7 @@ from bridge.zenoh_link import (
     read_credentials,
     wait_for_peers,
 )
+from tests.support.polling import poll
 
 SHIPPED = Path(__file__).resolve().parents[2] / "deploy" / "zenoh"
 INSTANCE = 3
@@ -81,12 +82,7 @@ pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="needs t
 
 
 def _poll(predicate: Callable[[], bool], timeout_s: float = TIMEOUT_S) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() >= deadline:
-            return False
-        time.sleep(0.002)
-    return True
+    return poll(predicate, timeout_s)
 
 
 def _make_secrets(out: Path) -> None:
