@@ -23,7 +23,7 @@ from controller.coordinates import (
 )
 from plant.description import RobotDescription
 from plant.disturbances import DisturbanceConfig
-from plant.mjcf import DEFAULT_INTEGRATOR, generate_mjcf
+from plant.mjcf import DEFAULT_INTEGRATOR, Payload, generate_mjcf
 
 
 @dataclass(frozen=True)
@@ -78,6 +78,7 @@ class Plant:
     disturbances : eq. (73)-(74) settings (paper defaults).
     timestep_s : physics step (1 ms).
     integrator : MuJoCo integrator (`plant.mjcf.INTEGRATORS`; default ``implicit``).
+    payload : an unmodelled point mass on the last link (`plant.mjcf.Payload`); None: none.
     """
 
     def __init__(
@@ -87,10 +88,11 @@ class Plant:
         disturbances: DisturbanceConfig | None = None,
         timestep_s: float = 0.001,
         integrator: str = DEFAULT_INTEGRATOR,
+        payload: Payload | None = None,
     ) -> None:
         self.desc = desc
         self.model = mujoco.MjModel.from_xml_string(
-            generate_mjcf(desc, timestep_s=timestep_s, integrator=integrator)
+            generate_mjcf(desc, timestep_s=timestep_s, integrator=integrator, payload=payload)
         )
         # Sensors are read only by the HIL shell (it asks for them explicitly).
         self.data = mujoco.MjData(self.model)
