@@ -111,6 +111,17 @@ class PidGains:
     K_qD: np.ndarray
     K_qI: np.ndarray
     clik: ClikGains
+    # First-order low-pass on the attitude rates the loop of eq. (39) uses [s]; 0: none
+    # (Table IV). Not in the paper: docs/assumptions.md, "PID baseline".
+    rate_filter_tau_s: float = 0.0
+    # Where the PID's joint rates come from: "estimator" (the [measurement] estimator's, as
+    # the other laws) or "first_order" (the paper's filter on the measured joint angles,
+    # model-free: the observer's nominal arm model turns an unmodelled payload into a
+    # joint-rate bias; docs/assumptions.md, "PID baseline").
+    joint_rates: str = "estimator"
+    # Conditional integration: an integrator of eq. (37)-(40) holds while its channel is
+    # saturated and its error would push further into the saturation. False: Table IV's PID.
+    anti_windup: bool = False
 
 
 @dataclass(frozen=True)
@@ -202,7 +213,18 @@ class ControllerConfig:
                 },
                 **{k: _diag(pid, k, 6) for k in ("K_qP", "K_qD", "K_qI")},
                 clik=_clik(pid["clik"]),
+                rate_filter_tau_s=(
+                    _scalar(pid, "rate_filter_tau_s", allow_zero=True)
+                    if "rate_filter_tau_s" in pid
+                    else 0.0
+                ),
+                anti_windup=bool(pid.get("anti_windup", False)),
+                joint_rates=str(pid.get("joint_rates", "estimator")),
             )
+            if pid_gains.joint_rates not in ("estimator", "first_order"):
+                raise GainsError(
+                    f"pid.joint_rates must be estimator or first_order, got {pid_gains.joint_rates!r}"
+                )
             estimator = str(meas["estimator"])
             if estimator not in ("first_order", "observer"):
                 raise GainsError(f"estimator must be first_order or observer, got {estimator!r}")

@@ -552,6 +552,57 @@ class TaylorDifferentiator:
         return np.where(ok, xa, self._predict @ self._est)
 
 
+class LowPass:
+    """First-order low-pass ``1 / (tau s + 1)`` of a vector signal, exact for a held input.
+
+    ``y_k = a y_{k-1} + (1 - a) x_k`` with ``a = exp(-dt / tau)``: the zero-order-hold
+    image of the pole ``-1/tau`` (no warping, never oscillatory). White noise of std
+    ``sigma`` on ``x`` leaves ``sigma sqrt((1 - a) / (1 + a))`` (:meth:`noise_gain`).
+    A non-finite sample is not used (the output holds).
+
+    Parameters
+    ----------
+    n : int, the signal dimension.
+    tau_s : float, the time constant [s], > 0.
+    """
+
+    def __init__(self, *, n: int, tau_s: float) -> None:
+        if int(n) != n or n < 1:
+            raise FilterConfigError(f"n must be a positive integer, got {n}")
+        if not (math.isfinite(tau_s) and tau_s > 0.0):
+            raise FilterConfigError(f"tau_s must be finite and > 0, got {tau_s}")
+        self._tau_s = float(tau_s)
+        self._y = np.zeros(int(n))
+        self._y_out = _readonly_view(self._y)
+        self._cached_dt_s = math.nan
+        self._a = 0.0
+
+    @property
+    def tau_s(self) -> float:
+        """Time constant [s]."""
+        return self._tau_s
+
+    def noise_gain(self, dt_s: float) -> float:
+        """std(y) / std(x) for white x at a constant sample time: sqrt((1 - a) / (1 + a))."""
+        a = math.exp(-dt_s / self._tau_s)
+        return math.sqrt((1.0 - a) / (1.0 + a))
+
+    def reset(self, x0: Sequence[float] | Array) -> None:
+        """Start settled at ``x0`` (n,)."""
+        self._y[:] = _as_finite_vector(x0, self._y.shape[0], "x0")
+
+    def update(self, x: Array, dt_s: float) -> Array:
+        """Filter one sample ``x`` (n,) held over ``dt_s`` [s]; returns a read-only view of y."""
+        if not (dt_s > 0.0 and math.isfinite(dt_s) and math.isfinite(x.dot(x))):
+            return self._y_out
+        if dt_s != self._cached_dt_s:
+            self._a = math.exp(-dt_s / self._tau_s)
+            self._cached_dt_s = dt_s
+        self._y *= self._a
+        self._y += (1.0 - self._a) * x
+        return self._y_out
+
+
 class CommandFilter:
     """Second-order critically damped command filter x'' = w^2 (u - x) - 2 w x'.
 

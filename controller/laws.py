@@ -32,7 +32,12 @@ from controller.allocation import Allocation
 from controller.clik import Clik, arm_inverse, wrap_angle
 from controller.config import ControllerConfig
 from controller.coordinates import ZETA_IDX, body_rate_matrix_inverse, rotation_from_ypr
-from controller.filters import CommandFilter, FirstOrderDifferentiator, TaylorDifferentiator
+from controller.filters import (
+    CommandFilter,
+    FirstOrderDifferentiator,
+    LowPass,
+    TaylorDifferentiator,
+)
 from controller.model import RobotModel
 
 
@@ -92,6 +97,11 @@ def body_torque_from_u_mu(ypr: np.ndarray, u_mu: np.ndarray) -> np.ndarray:
     return body_rate_matrix_inverse(ypr).T.dot(u_mu)
 
 
+_ONES3 = np.ones(3)
+_ONES3.flags.writeable = False
+_ZEROS3 = np.zeros(3)
+_ZEROS3.flags.writeable = False
+
 #: The CLIK's roll/pitch acceleration input (`Clik.acceleration`'s sigma_ddot): zero, shared.
 _NO_SIGMA_DDOT = np.zeros(2)
 _NO_SIGMA_DDOT.flags.writeable = False
@@ -122,6 +132,9 @@ class _HierarchicalLaw:
         self._ref = None
         self._started = False
         self._allocation_mode = config.model_based.allocation
+        # [f_z, mu_x, mu_y, mu_z] asked minus realised by the last step's rotor forces (4,)
+        # [N, N m]: zero unless the allocation saturated (the PID's anti-windup reads it).
+        self.wrench_shortfall = np.zeros(4)
 
     # ------------------------------------------------------------------ inputs
     def set_state(self, xi: np.ndarray, xi_dot: np.ndarray) -> None:
@@ -136,6 +149,7 @@ class _HierarchicalLaw:
         """Start at rest in xi0: references at the measured pose, integrators settled at hover."""
         self.clik.reset(xi0[ZETA_IDX])
         self._reset_bottom(xi0)
+        self.wrench_shortfall = np.zeros(4)
         self._started = True
 
     def _reset_bottom(self, xi0: np.ndarray) -> None:  # pragma: no cover - abstract
@@ -224,6 +238,11 @@ class _HierarchicalLaw:
         else:
             f_clipped = f.clip(0.0, self.allocation.max_force_n)
             out.saturated = bool((f_clipped != f).any())
+        if out.saturated:
+            realised = self.allocation.wrench_from_forces(f_clipped)
+            self.wrench_shortfall = np.array([f_z, *mu_B.tolist()]) - realised
+        elif self.wrench_shortfall.any():
+            self.wrench_shortfall = np.zeros(4)
         out.rotor_forces_n = f_clipped
         out.joint_torques_nm = tau
         out.thrust_n = f_z
@@ -364,7 +383,15 @@ class PidLaw(_HierarchicalLaw):
     gravity moment, the joint integrals its gravity torques), as if the vehicle
     had been hovering before t = 0 — the model-based laws get the same from g(xi).
     The Euler-angle acceleration of the D term of eq. (39) is the first-order
-    filtered derivative of the measured Euler rates.
+    filtered derivative of the Euler rates.
+
+    Two departures from Table IV, each switchable in ``gains.toml`` (docs/assumptions.md,
+    "PID baseline"): ``rate_filter_tau_s`` low-passes the attitude rates that eq. (39)
+    feeds back (the estimator's rate noise through K_phi,P,PID otherwise asks for more
+    yaw torque than the rotors' drag can give), and ``anti_windup`` is conditional
+    integration: an integrator holds while its channel is saturated and its error has
+    the sign that would ask more of it (the allocation's shortfall for thrust and body
+    torques, the servo limit for the joints).
     """
 
     def __init__(self, *, robot: RobotModel, config: ControllerConfig) -> None:
@@ -373,10 +400,14 @@ class PidLaw(_HierarchicalLaw):
         )
         self.gains = config.pid
         self.rate_derivative = FirstOrderDifferentiator(n=3, tau_s=config.velocity_filter_tau_s)
+        tau = self.gains.rate_filter_tau_s
+        self.rate_filter = LowPass(n=3, tau_s=tau) if tau > 0.0 else None
+        self._tau_max = np.asarray(robot.desc.max_torque_nm, dtype=float)
         self._int_p = np.zeros(3)
         self._int_phi = np.zeros(3)
         self._int_rate = np.zeros(3)
         self._int_q = np.zeros(6)
+        self._tau_last = np.zeros(6)
 
     def _reset_bottom(self, xi0: np.ndarray) -> None:
         g = self.gains
@@ -385,34 +416,64 @@ class PidLaw(_HierarchicalLaw):
         self._int_phi = np.zeros(3)
         self._int_rate = gravity[3:6] / g.K_phiI_PID
         self._int_q = gravity[6:12] / g.K_qI
+        self._tau_last = gravity[6:12].copy()
         self.rate_derivative.reset(np.zeros(3))
+        if self.rate_filter is not None:
+            self.rate_filter.reset(np.zeros(3))
+
+    def _held(self, error: np.ndarray, shortfall: np.ndarray) -> np.ndarray:
+        """1 where an integrator may integrate ``error``, 0 where its channel fell ``shortfall``
+        short of the command and the error asks for more of the same sign (conditional
+        integration); all ones with anti-windup off or nothing short."""
+        if not self.gains.anti_windup:
+            return _ONES3
+        return 1.0 - ((np.abs(shortfall) > 1e-9) & (error * shortfall > 0.0))
 
     def _bottom(self, terms, zeta_r, zeta_r_dot, zeta_r_ddot, dt_s):
         g = self.gains
         xi, xi_dot = self._xi, self._xi_dot
+        # Shortfalls of the last step's command (zero unless the allocation saturated): the
+        # thrust along the body z axis in the world frame, and the Euler-coordinate torque
+        # u_mu = E^T mu_b (eq. 34 inverted), both where eq. (37) and (39) act.
+        short = self.wrench_shortfall
+        if g.anti_windup and short.any():
+            f_short = short[0] * rotation_from_ypr(xi[3:6])[:, 2]
+            u_short = np.linalg.solve(body_rate_matrix_inverse(xi[3:6]).T, short[1:4])
+        else:
+            f_short = u_short = _ZEROS3
         e_p = zeta_r[0:3] - xi[0:3]
-        self._int_p += dt_s * e_p
+        self._int_p += dt_s * e_p * self._held(e_p, f_short)
         u_f = (
             g.K_pP * e_p + g.K_pD * (zeta_r_dot[0:3] - xi_dot[0:3]) + g.K_pI * self._int_p
         )  # eq. (37)
         status, f_z, theta_r, phi_r = self._attitude_reference(u_f, float(zeta_r[3]))
+        if g.anti_windup and status != Status.OK:  # thrust floored or tilt clamped
+            self._int_p -= dt_s * e_p * self._held(e_p, f_short)  # eq. (37) not realised: undo
         phi_r_vec = np.array([zeta_r[3], theta_r, phi_r])
         e_phi = phi_r_vec - xi[3:6]
         e_phi[0] = wrap_angle(e_phi[0])
-        self._int_phi += dt_s * e_phi
+        self._int_phi += dt_s * e_phi * self._held(e_phi, u_short)
         rate_r = g.K_phiP_PI * e_phi + g.K_phiI_PI * self._int_phi  # eq. (38)
-        e_rate = rate_r - xi_dot[3:6]
-        self._int_rate += dt_s * e_rate
-        phi_ddot = self.rate_derivative.update(xi_dot[3:6], dt_s)
+        rates = xi_dot[3:6]
+        if self.rate_filter is not None:
+            rates = self.rate_filter.update(rates, dt_s)
+        e_rate = rate_r - rates
+        self._int_rate += dt_s * e_rate * self._held(e_rate, u_short)
+        phi_ddot = self.rate_derivative.update(rates, dt_s)
         u_mu = (
             g.K_phiP_PID * e_rate - g.K_phiD_PID * phi_ddot + g.K_phiI_PID * self._int_rate
         )  # eq. (39)
         mu_B = body_torque_from_u_mu(xi[3:6], u_mu)
         e_q = zeta_r[4:10] - xi[6:12]
-        self._int_q += dt_s * e_q
+        if g.anti_windup:  # the servos clip at +-tau_max: hold what pushes beyond
+            beyond = (np.abs(self._tau_last) >= self._tau_max) & (e_q * self._tau_last > 0.0)
+            self._int_q += dt_s * e_q * (1.0 - beyond)
+        else:
+            self._int_q += dt_s * e_q
         tau = (
             g.K_qP * e_q + g.K_qD * (zeta_r_dot[4:10] - xi_dot[6:12]) + g.K_qI * self._int_q
         )  # eq. (40)
+        self._tau_last = tau
         out = self.output
         out.xi_r = np.concatenate((zeta_r[0:4], [theta_r, phi_r], zeta_r[4:10]))
         out.xi_r_dot = np.concatenate((zeta_r_dot[0:4], [0.0, 0.0], zeta_r_dot[4:10]))

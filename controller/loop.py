@@ -35,6 +35,7 @@ import numpy as np
 
 from controller.allocation import Allocation
 from controller.config import ControllerConfig
+from controller.filters import FirstOrderDifferentiator
 from controller.laws import Status, make_law
 from controller.model import RobotModel
 from controller.observer import generalized_input, make_estimator
@@ -125,6 +126,13 @@ class ControlLoop:
         self.period_us = round(1e6 * config.dt_s)
         self.law = make_law(law_name, robot=robot, config=config)
         self.estimator = make_estimator(config, robot)
+        # The PID's model-free joint rates (pid.joint_rates = "first_order"): the paper's
+        # first-order filter on the measured joint angles (their noise is small).
+        self.joint_rate_filter = (
+            FirstOrderDifferentiator(n=6, tau_s=config.velocity_filter_tau_s)
+            if law_name == "pid" and config.pid.joint_rates == "first_order"
+            else None
+        )
         self.allocation = self.law.allocation  # one: a rotor taken out is out of both
         self.trajectory = trajectory or make_trajectory(robot, robot.desc.initial_xi())
         self.float32_motor_commands = float32_motor_commands
@@ -145,6 +153,8 @@ class ControlLoop:
         """Start at rest at xi0 (12,) with u0 (12,) applied before (default g(xi0))."""
         xi0 = np.asarray(xi0, dtype=float)
         self.estimator.reset(xi0, self.robot.gravity(xi0) if u0 is None else u0)
+        if self.joint_rate_filter is not None:
+            self.joint_rate_filter.reset(xi0[6:12])
         self.law.reset(xi0)
         self.started = True
         self.invalid_samples = 0  # a fresh start is no return from an outage
@@ -181,6 +191,9 @@ class ControlLoop:
             self.reanchors += 1
         self.invalid_samples = 0 if valid else self.invalid_samples + 1
         xi_hat, xi_dot = self.estimator.update(xi_meas)
+        if self.joint_rate_filter is not None:
+            xi_dot = np.array(xi_dot)
+            xi_dot[6:12] = self.joint_rate_filter.update(xi_meas[6:12], self.dt_s)
         if true_rates is not None:
             xi_hat, xi_dot = xi_meas, true_rates
         ref = self.trajectory.at(t_s)

@@ -12,6 +12,7 @@ from controller.filters import (
     CommandFilter,
     FilterConfigError,
     FirstOrderDifferentiator,
+    LowPass,
     TaylorDifferentiator,
     taylor_fit_coefficients,
 )
@@ -435,3 +436,38 @@ def test_command_filter_config_errors() -> None:
         CommandFilter(n=1, dt_s=0.0, omega_rad_s=30.0)
     with pytest.raises(FilterConfigError):
         CommandFilter(n=1, dt_s=DT_S, omega_rad_s=-1.0)
+
+
+# ------------------------------------------------------------------ low-pass
+
+
+def test_low_pass_step_response_is_the_exact_exponential() -> None:
+    # A unit step held from rest: y_k = 1 - exp(-k dt / tau) at every sample, any dt.
+    f = LowPass(n=2, tau_s=0.02)
+    f.reset(np.zeros(2))
+    for k in range(1, 41):
+        y = f.update(np.array([1.0, -2.0]), DT_S)
+        expected = 1.0 - math.exp(-k * DT_S / 0.02)
+        np.testing.assert_allclose(y, [expected, -2.0 * expected], rtol=1e-13)
+
+
+def test_low_pass_noise_gain_matches_a_simulation() -> None:
+    # White noise: std(y) / std(x) = sqrt((1 - a) / (1 + a)), here 0.3466 for tau 20 ms.
+    f = LowPass(n=1, tau_s=0.02)
+    f.reset(np.zeros(1))
+    x = np.random.default_rng(3).normal(size=200_000)
+    y = np.array([f.update(x[i : i + 1], DT_S)[0] for i in range(x.size)])
+    a = math.exp(-DT_S / 0.02)
+    assert f.noise_gain(DT_S) == pytest.approx(math.sqrt((1 - a) / (1 + a)), rel=1e-15)
+    assert np.std(y[100:]) == pytest.approx(f.noise_gain(DT_S), rel=0.01)
+
+
+def test_low_pass_holds_on_bad_samples_and_rejects_bad_config() -> None:
+    f = LowPass(n=2, tau_s=0.05)
+    f.reset(np.array([1.0, 2.0]))
+    np.testing.assert_array_equal(f.update(np.array([math.nan, 0.0]), DT_S), [1.0, 2.0])
+    np.testing.assert_array_equal(f.update(np.array([0.0, 0.0]), 0.0), [1.0, 2.0])
+    with pytest.raises(FilterConfigError):
+        LowPass(n=2, tau_s=0.0)
+    with pytest.raises(FilterConfigError):
+        LowPass(n=0, tau_s=0.1)

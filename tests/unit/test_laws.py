@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import tomllib
 
 import mujoco
 import numpy as np
 import pytest
 
 from controller import coordinates as co
-from controller.config import ControllerConfig, GainsError
+from controller.config import DEFAULT_PATH, ControllerConfig, GainsError
 from controller.laws import (
     Status,
     body_torque_from_u_mu,
@@ -188,3 +189,78 @@ def test_singular_jacobian_is_a_status_not_an_exception(robot, desc, config, mon
     monkeypatch.setattr("controller.clik.right_pseudo_inverse", singular)
     assert law.update(0.005) == Status.NUMERICAL_FAILURE
     np.testing.assert_array_equal(law.output.rotor_forces_n, before)
+
+
+# ------------------------------------------------------------------ PID baseline
+
+
+def _pid_config(config, **pid):
+    return dataclasses.replace(config, pid=dataclasses.replace(config.pid, **pid))
+
+
+def test_pid_anti_windup_holds_only_the_saturated_channel_pushing_further(robot, desc, config):
+    # Conditional integration: with a yaw torque shortfall of +0.3 N m (asked, not given)
+    # a positive yaw-rate error is not integrated, the roll/pitch rate errors are; a
+    # negative yaw-rate error (asking less) is.
+    cfg = _pid_config(config, anti_windup=True, rate_filter_tau_s=0.0)
+    for yaw_rate, integrates in ((-0.2, False), (0.2, True)):
+        law, xi0 = _running_law(robot, desc, cfg, "pid")
+        law.wrench_shortfall = np.array([0.0, 0.0, 0.0, 0.3])  # [f_z, mu_x, mu_y, mu_z]
+        before = law._int_rate.copy()
+        rates = np.zeros(12)
+        rates[3] = yaw_rate  # measured yaw rate: e_rate[psi] ~ -yaw_rate
+        law.set_state(xi0, rates)
+        law.update(0.005)
+        d = law._int_rate - before
+        assert bool(abs(d[0]) > 1e-6) is integrates, yaw_rate
+        assert np.all(np.abs(d[1:]) < 1e-3)  # roll/pitch channels not short: integrated as usual
+    # Without anti-windup the same step integrates all channels.
+    cfg = _pid_config(config, anti_windup=False, rate_filter_tau_s=0.0)
+    law, xi0 = _running_law(robot, desc, cfg, "pid")
+    law.wrench_shortfall = np.array([0.0, 0.0, 0.0, 0.3])
+    before = law._int_rate.copy()
+    rates = np.zeros(12)
+    rates[3] = -0.2
+    law.set_state(xi0, rates)
+    law.update(0.005)
+    assert law._int_rate[0] - before[0] == pytest.approx(0.005 * 0.2 * 1.0, rel=0.05)
+
+
+def test_pid_joint_integrator_holds_at_the_servo_limit(robot, desc, config):
+    cfg = _pid_config(config, anti_windup=True)
+    law, xi0 = _running_law(robot, desc, cfg, "pid")
+    law._tau_last = np.array([3.0, -3.0, 0.0, 0.0, 0.0, 0.0])  # joints 1-2 at +-tau_max
+    xi = xi0.copy()
+    xi[6:8] -= 0.1  # e_q = +0.1 on joints 1, 2: pushes joint 1 further, joint 2 back
+    law.set_reference(make_trajectory(robot, xi0).at(0.0))
+    before = law._int_q.copy()
+    law.set_state(xi, np.zeros(12))
+    law.update(0.005)
+    d = law._int_q - before
+    assert d[0] == 0.0  # held
+    assert d[1] > 0.0  # integrates (the error asks less of the saturated servo)
+
+
+def test_pid_rate_filter_is_the_low_pass_of_the_attitude_rates(robot, desc, config):
+    # A held roll rate of 1 rad/s: after one step the filtered rate is 1 - exp(-dt/tau),
+    # so the roll-rate integrator moves by dt (rate_r - (1 - a)) with a 20 ms filter.
+    tau = 0.02
+    law, xi0 = _running_law(robot, desc, _pid_config(config, rate_filter_tau_s=tau), "pid")
+    raw, _ = _running_law(robot, desc, _pid_config(config, rate_filter_tau_s=0.0), "pid")
+    rates = np.zeros(12)
+    rates[5] = 1.0  # d phi / dt
+    for lw in (law, raw):
+        lw._int_rate_before = lw._int_rate.copy()
+        lw.set_state(xi0, rates)
+        lw.update(0.005)
+    a = math.exp(-0.005 / tau)
+    d_filtered = law._int_rate[2] - law._int_rate_before[2]
+    d_raw = raw._int_rate[2] - raw._int_rate_before[2]
+    assert d_filtered - d_raw == pytest.approx(0.005 * (1.0 - (1.0 - a)), rel=1e-6)
+
+
+def test_pid_joint_rates_setting_is_validated(config):
+    raw = tomllib.load(open(DEFAULT_PATH, "rb"))
+    raw["pid"]["joint_rates"] = "kalman"
+    with pytest.raises(GainsError, match="joint_rates"):
+        ControllerConfig.from_dict(raw)
