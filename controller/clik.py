@@ -47,6 +47,10 @@ class ClikGains:
     # With tilt compensation on: the arm also absorbs the vehicle's position and yaw
     # tracking error (dq = P J_[p,psi] e_v), as a fast micro-manipulator on the vehicle.
     vehicle_error_compensation: bool = False
+    # Null-space posture gain k_P,N [1/s^2] (not in the paper): eq. (19)'s null-space input
+    # gains k_P,N (q_0 - q_r) on the joints, towards the configuration the CLIK was reset
+    # at (``Clik.reset``); 0: the paper's damping only.
+    posture_gain: float = 0.0
 
 
 def orientation_error(R_e: np.ndarray, R_d: np.ndarray) -> np.ndarray:
@@ -122,10 +126,12 @@ class Clik:
         self.zeta_r_dot = np.zeros(10)
         self.zeta_r_ddot = np.zeros(10)
         self.e = np.zeros(6)
+        self.zeta_posture = np.zeros(10)  # the joints' rest configuration of the posture term
 
     def reset(self, zeta0: np.ndarray) -> None:
-        """Start the reference at the measured zeta0 (10,) at rest."""
+        """Start the reference at the measured zeta0 (10,) at rest; its joints are the posture."""
         self.zeta_r = np.array(zeta0, dtype=float)
+        self.zeta_posture = self.zeta_r.copy()
         self.zeta_r_dot = np.zeros(10)
         self.zeta_r_ddot = np.zeros(10)
 
@@ -175,6 +181,12 @@ class Clik:
         x = g.k_N * zeta_dot + null_space_projector_dot_times(
             J=J_z, J_dot=Jd_z, J_pinv=J_pinv, x=zeta_dot, damping=g.damping
         )
+        if g.posture_gain > 0.0:
+            # Eq. (19)'s null-space input becomes -N (k_N dzeta + dN dzeta - k_P,N (q_0 - q_r)):
+            # the lower-priority posture task of the task-priority scheme Sec. 3.1 points to
+            # (refs. [28, 34]), joints only, on the CLIK's own reference q_r (no measurement
+            # noise). Projected by N, J_zeta does not see it: eq. (16)'s task is unchanged.
+            x[4:10] -= g.posture_gain * (self.zeta_posture[4:10] - self.zeta_r[4:10])
         return J_pinv.dot(task - drift) - (x - J_pinv.dot(J_z.dot(x)))
 
     def update(self, *, terms, xi_dot, sigma_ddot, ref, dt_s: float):

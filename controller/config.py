@@ -54,6 +54,9 @@ def _clik(raw: dict) -> ClikGains:
             else 0.0
         ),
         vehicle_error_compensation=bool(raw.get("vehicle_error_compensation", False)),
+        posture_gain=(
+            _scalar(raw, "posture_gain", allow_zero=True) if "posture_gain" in raw else 0.0
+        ),
     )
 
 

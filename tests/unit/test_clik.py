@@ -231,3 +231,75 @@ def test_tilt_compensation_cancels_the_end_effector_motion_of_a_tilt(robot):
     np.testing.assert_allclose(J[:, 6:12] @ P @ J[:, 0:4] @ e_v, J[:, 0:4] @ e_v, atol=1e-9)
     # Damping trades exactness for bounded joint motion: |A| shrinks as the damping grows.
     assert np.linalg.norm(tilt_compensation(J, 0.3)) < np.linalg.norm(A)
+
+
+def _posture_clik(posture_gain: float) -> Clik:
+    return Clik(
+        ClikGains(
+            K_p=np.array([9, 9, 9, 8, 8, 8.0]),
+            K_v=np.array([1.5, 1.5, 1.5, 2, 2, 2.0]),
+            k_N=0.6,
+            attitude_feedthrough=False,
+            rates_from_reference=True,
+            posture_gain=posture_gain,
+        )
+    )
+
+
+def test_posture_term_is_the_projected_spring_towards_the_reset_configuration(robot, desc):
+    # At rest on the task (e = 0), the posture term alone is N(J_zeta) [0; k_P,N (q_0 - q_r)],
+    # which J_zeta does not see.
+    xi = desc.initial_xi().copy()
+    z = co.ZETA_IDX
+    ref = _hover_reference(robot, xi, np.zeros(3))
+    on, off = _posture_clik(0.25), _posture_clik(0.0)
+    for c in (on, off):
+        c.reset(xi[z])
+        c.zeta_r[4:10] += np.array([0.05, -0.04, 0.03, 0.02, -0.03, 0.01])  # away from q_0
+    xi[z] = on.zeta_r
+    t = robot.terms(xi, np.zeros(12))
+    args = dict(terms=t, xi_dot=np.zeros(12), sigma_ddot=np.zeros(2), ref=ref)
+    d = on.acceleration(**args) - off.acceleration(**args)
+    J = t.J_zeta
+    N = null_space_projector(J, right_pseudo_inverse(J))
+    spring = np.zeros(10)
+    spring[4:10] = 0.25 * (on.zeta_posture[4:10] - on.zeta_r[4:10])
+    np.testing.assert_allclose(d, N @ spring, atol=1e-12)
+    np.testing.assert_allclose(J @ d, 0.0, atol=1e-12)
+    assert np.linalg.norm(d) > 1e-3  # a non-trivial null-space component
+
+
+def test_posture_term_removes_a_null_space_drift_and_keeps_the_task(robot, desc):
+    # The plant follows the reference; the references start displaced along the null space
+    # (the end-effector on target). With k_P,N = 0.25 the drift decays; without, it stays.
+    xi0 = desc.initial_xi().copy()
+    z = co.ZETA_IDX
+    ref = _hover_reference(robot, xi0, np.zeros(3))
+    J = robot.terms(xi0, np.zeros(12)).J_zeta
+    N = null_space_projector(J, right_pseudo_inverse(J))
+    step = np.zeros(10)
+    step[4:10] = [0.1, -0.1, 0.1, 0.1, -0.1, 0.1]
+    drift = N @ step
+    finals = {}
+    for gain in (0.25, 0.0):
+        clik = _posture_clik(gain)
+        xi = xi0.copy()
+        clik.reset(xi[z])
+        clik.zeta_r = clik.zeta_r + drift
+        dt, T = 5e-3, 12.0
+        for _ in range(round(T / dt)):
+            xi_dot = np.zeros(12)
+            xi[z], xi_dot[z] = clik.zeta_r, clik.zeta_r_dot
+            clik.update(
+                terms=robot.terms(xi, xi_dot),
+                xi_dot=xi_dot,
+                sigma_ddot=np.zeros(2),
+                ref=ref,
+                dt_s=dt,
+            )
+        p_e, _ = robot.end_effector_pose(xi)
+        assert np.linalg.norm(ref.p_W_m - p_e) < 1e-3  # the task holds either way
+        finals[gain] = np.linalg.norm(clik.zeta_r[4:10] - xi0[6:12])
+    start = np.linalg.norm(drift[4:10])
+    assert finals[0.0] > 0.5 * start  # damping alone keeps the drift
+    assert finals[0.25] < 0.2 * finals[0.0]

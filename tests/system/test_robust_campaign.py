@@ -1,0 +1,44 @@
+"""The short robustness campaign (issue 14): no divergence, adaptive at most model-based.
+
+`docs/campaigns/robust_suite.toml` (2 seeds x 2 laws x payload 0 / 0.25 kg, 10 s), each
+run exactly the row `amsitl campaign` would write (`deploy.campaign.run_row`), flown on
+two local processes rather than Ray (a Ray start costs more than the runs). The long
+tables (seeds 0-9, 60 s) are figures in docs/assumptions.md, from the committed specs.
+"""
+
+from __future__ import annotations
+
+import statistics
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+from deploy.campaign import run_row
+from deploy.campaign_runs import Inputs
+from deploy.campaign_spec import load_spec
+
+SPEC = Path(__file__).resolve().parents[2] / "docs" / "campaigns" / "robust_suite.toml"
+
+
+def _fly(run):
+    law, scenario, config = Inputs(SPEC.parent).build(run.settings)
+    return run_row(run, law, scenario, config)
+
+
+def test_short_campaign_no_divergence_and_adaptive_at_most_model_based():
+    campaign = load_spec(SPEC)
+    assert len(campaign.runs) == 8
+    with ProcessPoolExecutor(max_workers=2) as pool:
+        rows = list(pool.map(_fly, campaign.runs))
+    for r in rows:
+        assert r["outcome"] == "ok", r
+        assert r["ee_pos_err_max_m"] < 0.5, r  # flew the task, not only held the physics
+    for payload in (0.0, 0.25):
+        rms = {
+            law: statistics.median(
+                r["ee_pos_err_rms_m"]
+                for r in rows
+                if r["law"] == law and r["payload_kg"] == payload
+            )
+            for law in ("adaptive", "model_based")
+        }
+        assert rms["adaptive"] <= rms["model_based"], (payload, rms)
