@@ -12,6 +12,8 @@ import statistics
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
+import pytest
+
 from deploy.campaign import run_row
 from deploy.campaign_runs import Inputs
 from deploy.campaign_spec import load_spec
@@ -42,3 +44,10 @@ def test_short_campaign_no_divergence_and_adaptive_at_most_model_based():
             for law in ("adaptive", "model_based")
         }
         assert rms["adaptive"] <= rms["model_based"], (payload, rms)
+
+
+@pytest.mark.parametrize(
+    ("name", "count"), [("pid_baseline.toml", 20), ("posture.toml", 40), ("robust_suite.toml", 8)]
+)
+def test_the_issue_14_specs_validate(name, count):
+    assert len(load_spec(SPEC.parent / name).runs) == count
