@@ -1,6 +1,7 @@
 """The short robustness campaign (issue 14): no divergence, adaptive at most model-based.
 
-`docs/campaigns/robust_suite.toml` (2 seeds x 2 laws x payload 0 / 0.25 kg, 10 s), each
+`docs/campaigns/robust_suite.toml` (2 seeds x 2 laws x payload 0 / 0.25 kg, 22 s: the
+helix and the onset of eq. 73's disturbance at 20 s), each
 run exactly the row `amsitl campaign` would write (`deploy.campaign.run_row`), flown on
 two local processes rather than Ray (a Ray start costs more than the runs). The long
 tables (seeds 0-9, 60 s) are figures in docs/assumptions.md, from the committed specs.
@@ -34,16 +35,17 @@ def test_short_campaign_no_divergence_and_adaptive_at_most_model_based():
     for r in rows:
         assert r["outcome"] == "ok", r
         assert r["ee_pos_err_max_m"] < 0.5, r  # flew the task, not only held the physics
+    # Measured (seeds 0-1): peak after 20 s 0.94-0.99 / 1.26-1.30 cm nominal, 1.31-1.49 /
+    # 1.74-1.79 cm with 0.25 kg; RMS 2.8 / 3.3 mm and 12.2 / 13.9 mm.
     for payload in (0.0, 0.25):
-        rms = {
-            law: statistics.median(
-                r["ee_pos_err_rms_m"]
-                for r in rows
-                if r["law"] == law and r["payload_kg"] == payload
-            )
-            for law in ("adaptive", "model_based")
-        }
-        assert rms["adaptive"] <= rms["model_based"], (payload, rms)
+        for metric in ("ee_pos_err_peak_after_20s_m", "ee_pos_err_rms_m"):
+            median = {
+                law: statistics.median(
+                    r[metric] for r in rows if r["law"] == law and r["payload_kg"] == payload
+                )
+                for law in ("adaptive", "model_based")
+            }
+            assert median["adaptive"] <= median["model_based"], (payload, metric, median)
 
 
 @pytest.mark.parametrize(
