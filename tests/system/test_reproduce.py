@@ -71,7 +71,7 @@ def test_tracking_figures_of_the_three_laws(reproduction):
         law: doc[law]["ee_pos_err_peak_after_20s_m"] for law in ("adaptive", "model_based", "pid")
     }
     assert peak["adaptive"] <= 0.015  # measured 1.48 cm
-    assert peak["adaptive"] < peak["model_based"] < peak["pid"]  # 1.48 < 2.10 < 7.97 cm
+    assert peak["adaptive"] < peak["model_based"] < peak["pid"]  # 1.48 < 2.10 < 8.80 cm
     assert peak["pid"] >= 2.0 * peak["adaptive"]  # the paper: ~4 cm vs ~1 cm
     rms = {law: doc[law]["lowlevel_rms"] for law in ("adaptive", "model_based", "pid")}
     assert rms["adaptive"]["vehicle_position_m"] < rms["model_based"]["vehicle_position_m"]
