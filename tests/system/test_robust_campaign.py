@@ -49,7 +49,13 @@ def test_short_campaign_no_divergence_and_adaptive_at_most_model_based():
 
 
 @pytest.mark.parametrize(
-    ("name", "count"), [("pid_baseline.toml", 20), ("posture.toml", 40), ("robust_suite.toml", 8)]
+    ("name", "count"),
+    [
+        ("pid_baseline.toml", 20),
+        ("posture.toml", 40),
+        ("posture60.toml", 20),
+        ("robust_suite.toml", 8),
+    ],
 )
 def test_the_issue_14_specs_validate(name, count):
     assert len(load_spec(SPEC.parent / name).runs) == count
