@@ -54,6 +54,7 @@ def test_short_campaign_no_divergence_and_adaptive_at_most_model_based():
         ("pid_baseline.toml", 20),
         ("posture.toml", 40),
         ("posture60.toml", 20),
+        ("posture60_nominal.toml", 20),
         ("robust_suite.toml", 8),
     ],
 )
