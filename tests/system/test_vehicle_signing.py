@@ -424,7 +424,11 @@ def test_sitl_flies_the_mission_with_the_api_link_required_through_the_proxy(
     # and results.json holds the endpoint's counters: every frame MAVSDK sent was
     # signed by the proxy and verified (no unsigned, bad or replayed one on the link)
     c = results["health"]["controller"]
-    assert c["vehicle_API_rx"] > 50, c
+    # at least the mission's own exchanges reached the vehicle signed: the upload
+    # (MISSION_COUNT + 5 items), the download (REQUEST_LIST + 5 requests + ACK) and the
+    # two commands (arm, start) = 15; the rest (heartbeats, telemetry requests) scales
+    # with the wall time of the run, which a faster machine shortens (46 seen on one)
+    assert c["vehicle_API_rx"] >= 15, c
     assert c["vehicle_API_signing_unsigned"] == c["vehicle_API_signing_bad"] == 0, c
     assert c["vehicle_API_signing_replay"] == 0 and c["vehicle_API_bad_crc"] == 0, c
     assert c["vehicle_commands"] >= 2 and c["vehicle_commands_malformed"] == 0, c
