@@ -33,7 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controller.coordinates import quat_wxyz_from_rotation, rotation_from_quat_wxyz
+from bridge.geometry import quat_wxyz_from_rotation, rotation_from_quat_wxyz
 
 Array = np.ndarray
 

@@ -85,7 +85,7 @@ class RunRecorder:
     sink : a `SinkSpec` or a ``--rerun`` string (``save=PATH.rrd``, ``spawn``,
         ``connect[=URL]``, ``web[=PORT[:GRPC_PORT]]``), see `bridge.rerun_sink`.
     recording_id : shared by all processes of the run (`new_recording_id`).
-    desc : `plant.description.RobotDescription` (duck-typed). With it the robot's
+    desc : `bridge.robot_description.RobotDescription` (duck-typed). With it the robot's
         geometry is logged once and the arm's links are posed from xi; without
         it only frames, arrows and series are logged (e.g. the controller process
         when the plant draws the robot).
@@ -362,7 +362,7 @@ def bench_recorder(*, steps: int = 4000, decimation_3d: int = 4, flush_every: in
     would pass. ``max_flush_ms`` is the longest single flush (the stall a
     loop sees every ``flush_every`` steps).
     """
-    from plant.description import RobotDescription
+    from bridge.robot_description import RobotDescription
 
     desc = RobotDescription.load()
     rng = np.random.default_rng(0)

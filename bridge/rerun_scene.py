@@ -128,7 +128,7 @@ class ArmKinematics:
     """Forward kinematics of vehicle + arm from a description's placements, vectorised.
 
     X_WJ1 = X_WB X_B0 Rz(q1), X_WJ(i+1) = X_WJi X_i Rz(q_i+1), X_WE = X_WJ6 X_6E,
-    with X_B0, X_i, X_6E from `plant.description.RobotDescription`
+    with X_B0, X_i, X_6E from `bridge.robot_description.RobotDescription`
     (``joint_placements()``, ``end_effector_placement()``, ``dh_link_transform``).
     Link i is drawn as a capsule from the origin of J_i to the next DH origin,
     the segment MuJoCo's collision capsule spans (`plant.mjcf._link_geom`).
@@ -189,7 +189,7 @@ def log_robot(rec: rr.RecordingStream, desc: Any) -> None:
     Parameters
     ----------
     rec : the recording.
-    desc : `plant.description.RobotDescription` (duck-typed).
+    desc : `bridge.robot_description.RobotDescription` (duck-typed).
     """
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     rec.log(VEHICLE, rr.TransformAxes3D(0.25), static=True)

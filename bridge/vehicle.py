@@ -806,7 +806,7 @@ def make_vehicle_endpoint(
     ----------
     config : identity, links, timing.
     controller_config : `controller.config.ControllerConfig` whose gains become parameters.
-    desc : `plant.description.RobotDescription` for the CLIK reachability check
+    desc : `bridge.robot_description.RobotDescription` for the CLIK reachability check
         (the endpoint builds its own `controller.model.RobotModel` from it: Pinocchio's
         data is not shared with the controller's thread); without it only the limits
         and the workspace are checked.

@@ -48,7 +48,7 @@ class Allocation:
 
     Parameters
     ----------
-    desc : `plant.description.RobotDescription` (rotor layout and coefficients).
+    desc : `bridge.robot_description.RobotDescription` (rotor layout and coefficients).
     """
 
     def __init__(self, desc) -> None:

@@ -27,11 +27,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from bridge.geometry import ZETA_IDX, body_rate_matrix_inverse, rotation_from_ypr
 from controller.adaptive import AdaptiveTerm, RbfRegressor, grid_centres, lyapunov_q
 from controller.allocation import Allocation
 from controller.clik import Clik, arm_inverse, wrap_angle
 from controller.config import ControllerConfig
-from controller.coordinates import ZETA_IDX, body_rate_matrix_inverse, rotation_from_ypr
 from controller.filters import (
     CommandFilter,
     FirstOrderDifferentiator,

@@ -1,11 +1,11 @@
 """Kinematics and dynamics of the aerial manipulator in the paper's coordinates.
 
 Pinocchio is the engine (a free-flyer root plus six revolute joints, built from
-`plant.description.RobotDescription`, the same values the MuJoCo model is
+`bridge.robot_description.RobotDescription`, the same values the MuJoCo model is
 generated from). Everything returned is in the paper's coordinates
 xi = [p_b, phi_b, q] (eq. 11) with rates d(xi)/dt = [dp_b, dphi_b, dq] — Euler
 angle rates, not body angular velocity. The velocity map of
-`controller.coordinates.pinocchio_velocity_map` converts:
+`bridge.geometry.pinocchio_velocity_map` converts:
 
     v_pin = J_map(xi) dxi,   M(xi) = J_map^T M_pin J_map,
     C(xi, dxi) dxi = J_map^T (M_pin dJ_map dxi + nle_pin - g_pin),   g(xi) = J_map^T g_pin.
@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-from controller.coordinates import SIGMA_IDX, ZETA_IDX, PinocchioFreeFlyerMap
+from bridge.geometry import SIGMA_IDX, ZETA_IDX, PinocchioFreeFlyerMap
 
 LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 
@@ -85,7 +85,7 @@ class RobotModel:
 
     Parameters
     ----------
-    desc : `plant.description.RobotDescription` (duck-typed: only its geometry
+    desc : `bridge.robot_description.RobotDescription` (duck-typed: only its geometry
         and inertia methods are used, no simulator is imported).
     """
 

@@ -75,11 +75,15 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from bridge.arm_messages import SEQ_MODULO, JointState, TorqueCmd
+from bridge.geometry import (
+    body_rate_from_euler_rates,
+    orientation_error,
+    rotation_from_ypr,
+    ypr_from_rotation,
+)
 from bridge.hil import HilDecoder, HilEncoder, Rejection, decode_odometry
 from bridge.hil import encode_hil_actuator_controls as _encode_actuators
-from controller.clik import orientation_error
 from controller.config import DEFAULT_PATH, ControllerConfig
-from controller.coordinates import body_rate_from_euler_rates, rotation_from_ypr, ypr_from_rotation
 from controller.loop import MAX_PREDICTED_STEPS, ControlLoop, LoopOutput, sim_time_s
 from controller.model import RobotModel
 from mission.flight import LAND_EE_HEIGHT_M, FlightPlan, figures_text
@@ -384,7 +388,7 @@ class ControllerNode:
     Parameters
     ----------
     config : the settings.
-    desc : robot description (default: ``plant/robot.toml``; the controller's model of it).
+    desc : robot description (default: ``bridge/robot.toml``; the controller's model of it).
     trajectory : end-effector reference flown with ``autostart``; None = the paper's
         helix (`controller.loop`).
     log : where messages go (stderr).
@@ -398,7 +402,7 @@ class ControllerNode:
         trajectory=None,
         log: TextIO | None = None,
     ) -> None:
-        from plant.description import RobotDescription
+        from bridge.robot_description import RobotDescription
 
         self.config = config
         self.log = log or sys.stderr

@@ -26,7 +26,7 @@ import math
 
 import numpy as np
 
-from controller.coordinates import body_rate_matrix, rotation_from_ypr
+from bridge.geometry import body_rate_matrix, rotation_from_ypr
 from controller.filters import FirstOrderDifferentiator
 from controller.model import RobotModel
 

@@ -35,8 +35,8 @@ def print_table(rows: list[tuple[str, np.ndarray]]) -> None:
 
 def bench_model(*, calls: int = 5000) -> list[tuple[str, np.ndarray]]:
     """Time M, C dxi, g, the end-effector kinematics and the controller's whole set."""
+    from bridge.robot_description import RobotDescription
     from controller.model import RobotModel
-    from plant.description import RobotDescription
 
     robot = RobotModel(RobotDescription.load())
     rng = np.random.default_rng(0)
@@ -67,12 +67,12 @@ def bench_controller(*, steps: int = 2000) -> list[tuple[str, np.ndarray]]:
     flight one of two hundred; a state held at the hover while the helix moves on
     would make it two of three), the PID in six of ten (flight: seven).
     """
+    from bridge.robot_description import RobotDescription
     from controller.config import ControllerConfig
     from controller.laws import make_law
     from controller.loop import make_trajectory
     from controller.model import RobotModel
     from deploy.scenario import LAWS
-    from plant.description import RobotDescription
 
     robot = RobotModel(RobotDescription.load())
     config = ControllerConfig.load()
@@ -104,8 +104,8 @@ def bench_controller(*, steps: int = 2000) -> list[tuple[str, np.ndarray]]:
 
 def bench_scenario(*, duration_s: float = 60.0) -> dict[str, float]:
     """Real-time factor of the in-process case study per law, with MuJoCo alone as the floor."""
+    from bridge.robot_description import RobotDescription
     from deploy.scenario import LAWS, Scenario, run_in_process
-    from plant.description import RobotDescription
     from plant.physics import Plant
 
     plant = Plant(RobotDescription.load())
@@ -156,8 +156,8 @@ def bench_integrators(
     """
     from concurrent.futures import ProcessPoolExecutor
 
+    from bridge.robot_description import RobotDescription
     from deploy.scenario import LAWS
-    from plant.description import RobotDescription
     from plant.physics import Plant
 
     work = [(law, s, i, duration_s) for law in LAWS for s in seeds for i in integrators]

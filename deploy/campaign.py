@@ -97,8 +97,8 @@ def record_run(run: Run, law: str, scenario, config, name: str) -> tuple[bytes, 
     from types import SimpleNamespace
 
     from bridge.rerun_log import RunRecorder, new_recording_id
+    from bridge.robot_description import RobotDescription
     from deploy.scenario import metrics, run_in_process
-    from plant.description import RobotDescription
 
     log = run_in_process(law, scenario, config=config)
     arrays = log.arrays()

@@ -22,11 +22,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from bridge.robot_description import DEFAULT_PATH as ROBOT_PATH
 from controller.config import DEFAULT_PATH as GAINS_PATH
 from controller.config import ControllerConfig, GainsError
 from deploy.scenario import LAWS, Scenario
 from plant import disturbances as dist
-from plant.description import DEFAULT_PATH as ROBOT_PATH
 from plant.mjcf import DEFAULT_INTEGRATOR, INTEGRATORS
 from plant.physics import MeasurementNoise
 

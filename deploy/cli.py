@@ -96,7 +96,7 @@ def _cmd_plant(args: argparse.Namespace) -> int:
     import math
 
     from bridge.lockstep import LockstepConfig, LockstepConfigError
-    from plant.description import DescriptionError
+    from bridge.robot_description import DescriptionError
     from plant.failures import CrashConfig, CrashConfigError
     from plant.mjcf import Payload
     from plant.node import PlantConfigError, PlantNodeConfig, run_plant
@@ -533,7 +533,7 @@ def _mission_items(args: argparse.Namespace):
 
     if args.what != "helix":
         return encode(read_waypoint_file(args.what))
-    from controller.coordinates import rotation_from_ypr
+    from bridge.geometry import rotation_from_ypr
 
     p0, R0 = case_study_start_pose()
     if args.start is not None:

@@ -10,10 +10,10 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from controller import coordinates as co
+from bridge import geometry as co
+from bridge.robot_description import RobotDescription
 from controller.allocation import Allocation
 from controller.model import RobotModel
-from plant.description import RobotDescription
 from plant.mjcf import load_model
 
 

@@ -189,7 +189,7 @@ def write_recordings(logs: dict, out_dir: Path, *, seed: int) -> list[Path]:
     from types import SimpleNamespace
 
     from bridge.rerun_log import RunRecorder, new_recording_id
-    from plant.description import RobotDescription
+    from bridge.robot_description import RobotDescription
 
     desc = RobotDescription.load()
     paths = []
@@ -221,8 +221,8 @@ def reproduce(
     ``integrator``: MuJoCo's (`plant.mjcf.INTEGRATORS`); an unknown one raises
     `plant.mjcf.IntegratorError` before anything is written.
     """
+    from bridge.robot_description import RobotDescription
     from deploy.figures import write_figures
-    from plant.description import RobotDescription
 
     scenario = Scenario(seed=seed, duration_s=duration_s, integrator=integrator)
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -16,14 +16,13 @@ from dataclasses import dataclass, field, fields
 import numpy as np
 
 import controller.loop
-from controller.clik import orientation_error
+from bridge.geometry import orientation_error, rotation_from_ypr, ypr_from_rotation
+from bridge.robot_description import RobotDescription
 from controller.config import ControllerConfig
-from controller.coordinates import rotation_from_ypr, ypr_from_rotation
 from controller.loop import ControlLoop
 from controller.model import RobotModel
 from controller.tracking_errors import lowlevel_error_norms
 from mission.trajectory import EndEffectorTrajectory
-from plant.description import RobotDescription
 from plant.disturbances import DisturbanceConfig
 from plant.failures import physics_fault
 from plant.mjcf import DEFAULT_INTEGRATOR, Payload, check_integrator

@@ -198,7 +198,7 @@ class SitlConfig:
             raise SitlConfigError(f"speed factor must be > 0, got {self.speed_factor}")
         if self.instance < 0:
             raise SitlConfigError(f"instance must be >= 0, got {self.instance}")
-        from plant.description import DescriptionError
+        from bridge.robot_description import DescriptionError
         from plant.mjcf import Payload
 
         try:
@@ -762,10 +762,10 @@ class Launcher:
 
     def _results(self, outcome: SitlOutcome) -> None:
         """Write results.json from the records; after a failure, over what was flown."""
+        from bridge.robot_description import RobotDescription
         from controller.model import RobotModel
         from deploy.scenario import metrics
         from mission.flight import parse_figures
-        from plant.description import RobotDescription
 
         cfg = self.config
         complete = outcome.code == EXIT_OK

@@ -120,9 +120,9 @@ def read_waypoint_file(path: str | Path) -> PoseWaypointTrajectory:
 
 
 def case_study_start_pose(desc=None) -> tuple[np.ndarray, np.ndarray]:
-    """End-effector pose (p, R) at the case study's initial hover (``plant/robot.toml``)."""
+    """End-effector pose (p, R) at the case study's initial hover (``bridge/robot.toml``)."""
+    from bridge.robot_description import RobotDescription
     from controller.model import RobotModel
-    from plant.description import RobotDescription
 
     desc = desc or RobotDescription.load()
     return RobotModel(desc).end_effector_pose(desc.initial_xi())

@@ -68,7 +68,7 @@ from typing import Any
 
 import numpy as np
 
-from controller.coordinates import rotation_from_ypr, ypr_from_rotation
+from bridge.geometry import rotation_from_ypr, ypr_from_rotation
 from mission.trajectory import (
     HelixTrajectory,
     PoseWaypoint,

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controller.coordinates import ypr_from_rotation
+from bridge.geometry import ypr_from_rotation
 from mission.encoding import EndEffectorMission
 from mission.trajectory import EndEffectorReference, PoseWaypointTrajectory
 

@@ -4,7 +4,7 @@ A trajectory maps a time ``t_s`` [s] to the desired end-effector pose, twist and
 acceleration that the inverse-kinematics layer consumes (Sec. 3: p_e,d, R_e,d,
 dp_e,d, omega_e,d, ddp_e,d, domega_e,d). Everything here is pure numpy: no clock,
 no file, no simulator. Orientation paths are written in the ZYX yaw-pitch-roll
-angles of ``controller.coordinates`` (eq. 1), and their rates are mapped to
+angles of ``bridge.geometry`` (eq. 1), and their rates are mapped to
 world-axes angular velocity and acceleration with T(phi) of eq. (9):
 
     omega_W = T(ypr) dypr,        alpha_W = T(ypr) ddypr + dT(ypr, dypr) dypr.
@@ -25,7 +25,7 @@ from typing import Protocol
 
 import numpy as np
 
-from controller.coordinates import rotation_and_euler_rate_matrices, ypr_from_rotation
+from bridge.geometry import rotation_and_euler_rate_matrices, ypr_from_rotation
 
 Array = np.ndarray
 Vec3 = tuple[float, float, float] | list[float]

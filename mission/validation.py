@@ -30,8 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controller.clik import pose_error, right_pseudo_inverse
-from controller.coordinates import ZETA_IDX
+from bridge.geometry import ZETA_IDX, pose_error, right_pseudo_inverse
 from mission.encoding import EndEffectorMission, Kind, MissionItem, decode
 from mission.trajectory import HelixTrajectory, PoseWaypointTrajectory
 

@@ -19,8 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controller.coordinates import mujoco_qpos_from_xi, quat_wxyz_from_rotation
-from plant.description import GRAVITY_M_S2, N_JOINTS, DescriptionError, RobotDescription
+from bridge.geometry import mujoco_qpos_from_xi, quat_wxyz_from_rotation
+from bridge.robot_description import GRAVITY_M_S2, N_JOINTS, DescriptionError, RobotDescription
 
 #: MuJoCo integrators the plant accepts; the first is the default (docs/assumptions.md,
 #: "Integrator": implicit damping for eq. (74), and the Coriolis terms' derivative that
@@ -264,7 +264,7 @@ def generate_mjcf(
 
 
 def load_model(desc: RobotDescription | None = None, **kwargs):
-    """Compile the MJCF of ``desc`` (default: ``plant/robot.toml``) into a ``mujoco.MjModel``."""
+    """Compile the MJCF of ``desc`` (default: ``bridge/robot.toml``) into a ``mujoco.MjModel``."""
     import mujoco
 
     desc = desc or RobotDescription.load()

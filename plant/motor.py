@@ -37,7 +37,7 @@ class RotorMotors:
 
     Parameters
     ----------
-    desc : `plant.description.RobotDescription` (f_max of the rotors).
+    desc : `bridge.robot_description.RobotDescription` (f_max of the rotors).
     """
 
     def __init__(self, desc) -> None:

@@ -69,6 +69,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from bridge.arm_messages import SEQ_MODULO, JointState, TorqueCmd
+from bridge.geometry import rotation_from_ypr
 from bridge.hil import (
     SIM_COMPONENT_ID,
     SIM_SYSTEM_ID,
@@ -94,8 +95,7 @@ from bridge.lockstep import (
     Reason,
     StaleAction,
 )
-from controller.coordinates import rotation_from_ypr
-from plant.description import RobotDescription
+from bridge.robot_description import RobotDescription
 from plant.disturbances import DisturbanceConfig
 from plant.failures import (
     MAV_CMD_INJECT_FAILURE,
@@ -532,7 +532,7 @@ class PlantNode:
     Parameters
     ----------
     config : the settings.
-    desc : robot description (default: ``plant/robot.toml``).
+    desc : robot description (default: ``bridge/robot.toml``).
     log : where health lines and errors go (stderr).
     """
 

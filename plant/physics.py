@@ -16,12 +16,12 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from controller.coordinates import (
+from bridge.geometry import (
     rotation_from_quat_wxyz,
     xi_dot_from_mujoco,
     xi_from_mujoco,
 )
-from plant.description import RobotDescription
+from bridge.robot_description import RobotDescription
 from plant.disturbances import DisturbanceConfig
 from plant.mjcf import DEFAULT_INTEGRATOR, Payload, generate_mjcf
 

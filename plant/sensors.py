@@ -49,7 +49,7 @@ from bridge.frames import (
     velocity_ned_from_world,
     world_from_ned,
 )
-from plant.description import GRAVITY_M_S2
+from bridge.robot_description import GRAVITY_M_S2
 
 Array = np.ndarray
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from bridge.robot_description import RobotDescription
 from controller.allocation import Allocation
 from controller.model import RobotModel
-from plant.description import RobotDescription
 
 
 @pytest.fixture(scope="session")

@@ -32,13 +32,13 @@ from bridge.hil import (
     HilEncoder,
     encode_hil_actuator_controls,
 )
+from bridge.robot_description import RobotDescription
 from bridge.zenoh_link import ArmLink, Role, default_endpoint
 from controller.config import ControllerConfig
 from controller.loop import ControlLoop, float32_motor_channel
 from controller.node import EXIT_NO_PLANT, EXIT_PLANT_GONE
 from deploy.scenario import PoseWire
 from deploy.sitl import free_instance
-from plant.description import RobotDescription
 from plant.motor import RotorMotors
 from plant.node import FrameBuilder, PlantNodeConfig, pose_feed_message
 from plant.physics import MeasurementNoise, Plant

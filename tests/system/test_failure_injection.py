@@ -43,6 +43,7 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
+from bridge.robot_description import RobotDescription
 from controller.model import RobotModel
 from controller.vehicle_glue import (
     ACK_TIMEOUT_S,
@@ -51,7 +52,6 @@ from controller.vehicle_glue import (
     plant_command,
 )
 from deploy.sitl import free_instance, merge_records
-from plant.description import RobotDescription
 from tests.support.vehicle_rig import free_udp_ports
 from tests.system.test_sitl import Lines, Procs
 

@@ -107,8 +107,8 @@ def test_an_operator_flies_the_exported_helix_from_mavproxy(procs, tmp_path) -> 
     # and over the mission the plant's truth is `amsitl sitl`'s for the same mission
     assert reference.wait(180.0) == 0, ref_lines.text()
     ref = json.loads((tmp_path / "ref" / "results.json").read_text())["adaptive"]
+    from bridge.robot_description import RobotDescription
     from controller.model import RobotModel
-    from plant.description import RobotDescription
 
     out = tmp_path / "gcs"
     log, _ = merge_records(

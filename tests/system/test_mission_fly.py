@@ -66,7 +66,7 @@ REFERENCE = """
 import json
 import numpy as np
 import deploy.scenario as sc
-from controller.clik import orientation_error
+from bridge.geometry import orientation_error
 from controller.model import RobotModel
 from mission.flight import TrackingAccumulator, figures_text
 
@@ -398,8 +398,8 @@ def test_the_paper_helix_flies_and_agrees_with_the_in_process_run(rig, record_pr
     # and the plant's truth is the in-process run's (the clocks started with the mission):
     # only the float32 / 0.1 mm rounding of the uploaded helix separates them
     assert rig.plant.wait(30.0) == 0 and rig.controller.wait(30.0) == 0
+    from bridge.robot_description import RobotDescription
     from controller.model import RobotModel
-    from plant.description import RobotDescription
 
     log, _ = merge_records(
         rig.record,

@@ -27,7 +27,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from bridge.arm_messages import TorqueCmd
 from bridge.hil import HilEncoder, encode_hil_actuator_controls
-from plant.description import RobotDescription
+from bridge.robot_description import RobotDescription
 from tests.system import test_plant_node as base
 from tests.system.test_plant_node import (
     REPO,

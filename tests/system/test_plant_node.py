@@ -32,8 +32,8 @@ from bridge.hil import (
     decode_hil_state_quaternion,
     encode_hil_actuator_controls,
 )
+from bridge.robot_description import RobotDescription
 from bridge.zenoh_link import ArmLink, Role, default_endpoint
-from plant.description import RobotDescription
 
 REPO = Path(__file__).resolve().parents[2]
 DEADLINE_S = 30.0

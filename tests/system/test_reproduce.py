@@ -128,7 +128,7 @@ def test_checks_pass_on_the_papers_figures_and_fail_on_each_violation():
 def test_live_rerun_logging_changes_nothing_and_logs_every_step(tmp_path):
     from bridge import rerun_scene as scene
     from bridge.rerun_log import RunRecorder
-    from plant.description import RobotDescription
+    from bridge.robot_description import RobotDescription
     from tests.support.rerun_rows import rows_per_entity
 
     scenario = Scenario(seed=1, duration_s=1.0)

@@ -7,8 +7,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from bridge.robot_description import GRAVITY_M_S2
 from controller.allocation import Allocation
-from plant.description import GRAVITY_M_S2
 
 
 def test_gamma_times_inverse_is_identity(allocation):

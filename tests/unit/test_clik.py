@@ -8,15 +8,14 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from controller import coordinates as co
+from bridge import geometry as co
+from bridge.geometry import orientation_error, right_pseudo_inverse
 from controller.clik import (
     Clik,
     ClikGains,
     null_space_projector,
     null_space_projector_dot,
     null_space_projector_dot_times,
-    orientation_error,
-    right_pseudo_inverse,
 )
 from tests.conftest import random_state
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from plant.description import RobotDescription
+from bridge.robot_description import RobotDescription
 from plant.failures import (
     DEFAULT_STATE_BOUNDS,
     HIL_SENSOR_ALL,

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from bridge import frames
-from controller.coordinates import quat_wxyz_from_ypr, rotation_from_ypr
+from bridge.geometry import quat_wxyz_from_ypr, rotation_from_ypr
 
 DEG = math.pi / 180.0
 

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink
 
 from bridge import frames, hil
-from controller.coordinates import rotation_from_ypr
+from bridge.geometry import rotation_from_ypr
 
 G = 9.81
 HOME = frames.PX4_SITL_HOME

@@ -33,7 +33,7 @@ from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink
 
 from bridge.hil import MOTOR_RANGE_TOLERANCE, HilDecoder, HilEncoder
-from plant.description import RobotDescription
+from bridge.robot_description import RobotDescription
 from plant.failures import FailureState, MavResult
 from plant.motor import RotorMotors
 from plant.node import PeerInput

@@ -10,7 +10,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from controller import coordinates as co
+from bridge import geometry as co
 from controller.config import DEFAULT_PATH, ControllerConfig, GainsError
 from controller.laws import (
     Status,

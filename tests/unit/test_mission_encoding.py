@@ -15,7 +15,7 @@ import math
 import numpy as np
 import pytest
 
-from controller.coordinates import rotation_from_ypr, ypr_from_rotation
+from bridge.geometry import rotation_from_ypr, ypr_from_rotation
 from mission.encoding import (
     MAV_FRAME_LOCAL_ENU,
     MAV_FRAME_MISSION,

@@ -11,7 +11,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from controller import coordinates as co
+from bridge import geometry as co
 from tests.conftest import random_state
 
 STATES = [random_state(np.random.default_rng(100 + k)) for k in range(24)]

@@ -6,10 +6,10 @@ import mujoco
 import numpy as np
 import pytest
 
+from bridge.robot_description import GRAVITY_M_S2, DescriptionError
 from controller.model import RobotModel
 from deploy.cli import main
 from deploy.sitl import SitlConfig, SitlConfigError
-from plant.description import GRAVITY_M_S2, DescriptionError
 from plant.mjcf import Payload, generate_mjcf
 from plant.node import PlantNode, PlantNodeConfig
 from plant.physics import Plant

@@ -9,7 +9,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from controller.coordinates import rotation_from_quat_wxyz
+from bridge.geometry import rotation_from_quat_wxyz
 from plant.disturbances import DisturbanceConfig, joint_friction_torque
 from plant.failures import physics_fault
 from plant.mjcf import IntegratorError

@@ -14,6 +14,7 @@ import pytest
 from rerun.chunk import RrdReader
 
 from bridge import rerun_scene as scene
+from bridge.geometry import quat_wxyz_from_rotation, rotation_from_ypr
 from bridge.rerun_log import RunRecorder, new_recording_id
 from bridge.rerun_sink import (
     DEFAULT_CONNECT_URL,
@@ -22,7 +23,6 @@ from bridge.rerun_sink import (
     parse_sink,
     web_viewer_address,
 )
-from controller.coordinates import quat_wxyz_from_rotation, rotation_from_ypr
 from tests.support.rerun_rows import rows_per_entity
 
 N_STEPS = 400

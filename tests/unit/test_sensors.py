@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from bridge import frames
-from controller.coordinates import rotation_from_ypr
+from bridge.geometry import rotation_from_ypr
 from plant import sensors
 from plant.sensors import SensorConfig, SensorConfigError, SensorNoise
 

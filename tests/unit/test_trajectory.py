@@ -13,7 +13,7 @@ import math
 import numpy as np
 import pytest
 
-from controller.coordinates import rotation_from_ypr, skew, ypr_from_rotation
+from bridge.geometry import rotation_from_ypr, skew, ypr_from_rotation
 from mission.trajectory import (
     EndEffectorReference,
     EndEffectorTrajectory,

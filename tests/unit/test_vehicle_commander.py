@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
+from bridge.geometry import rotation_from_ypr
 from bridge.vehicle_commander import ARM_FORCE_MAGIC, Commander
 from bridge.vehicle_modes import FlightMode, base_mode, custom_mode, mode_from_custom
 from bridge.vehicle_state import (
@@ -28,7 +29,6 @@ from bridge.vehicle_state import (
     TakeoffEvent,
     VehicleState,
 )
-from controller.coordinates import rotation_from_ypr
 from mission.encoding import decode, encode
 from mission.trajectory import PoseWaypointTrajectory
 

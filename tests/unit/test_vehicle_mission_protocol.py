@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
+from bridge.geometry import rotation_from_ypr
 from bridge.mission_protocol import MissionProtocol, message_from_item, remembered
 from bridge.vehicle_state import MissionAcceptedEvent, MissionClearedEvent, Note, Outgoing, Peer
-from controller.coordinates import rotation_from_ypr
 from mission.encoding import encode
 from mission.trajectory import HelixTrajectory, PoseWaypointTrajectory
 from mission.validation import MissionLimits, MissionRejectedError, mission_validator

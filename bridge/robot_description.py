@@ -1,6 +1,6 @@
 """The robot description: one source of truth for MuJoCo and Pinocchio.
 
-`RobotDescription.load()` reads ``plant/robot.toml`` (or another file) into typed,
+`RobotDescription.load()` reads ``bridge/robot.toml`` (or another file) into typed,
 validated, immutable values. Everything geometric that both engines need — the
 arm's joint placements from the DH table of the paper (Table I), the link
 inertials in the joint frames (Table II), the rotor layout of the X8 — is
@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from controller.coordinates import rot_x, rot_y, rot_z
+from bridge.geometry import rot_x, rot_y, rot_z
 
 DEFAULT_PATH = Path(__file__).with_name("robot.toml")
 GRAVITY_M_S2 = 9.81
@@ -105,7 +105,7 @@ class RobotDescription:
     # ------------------------------------------------------------------ loading
     @classmethod
     def load(cls, path: str | Path = DEFAULT_PATH) -> RobotDescription:
-        """Read and validate a robot TOML file (see ``plant/robot.toml``)."""
+        """Read and validate a robot TOML file (see ``bridge/robot.toml``)."""
         try:
             with open(path, "rb") as f:
                 raw = tomllib.load(f)

@@ -402,3 +402,30 @@ def pinocchio_velocity_map_dot(xi: Array, xi_dot: Array) -> Array:
     m = PinocchioFreeFlyerMap()
     m.update(xi, xi_dot)
     return m.J_dot
+
+
+# ------------------------------------------------------------------ pose errors
+
+
+def orientation_error(R_e: np.ndarray, R_d: np.ndarray) -> np.ndarray:
+    """e_O of eq. (18): vector part of the unit quaternion of R_d R_e^T, scalar part >= 0.
+
+    The paper writes R_e R_d^T; that orientation error has the opposite sign
+    and with +K_p,O e_O in eq. (16) would push away from the target. R_d R_e^T
+    is the definition of its ref. [33] (Siciliano et al.), used here.
+    """
+    q = quat_wxyz_from_rotation(R_d.dot(R_e.T))  # w >= 0 by construction
+    return q[1:4]
+
+
+def pose_error(p_e: np.ndarray, R_e: np.ndarray, p_d: np.ndarray, R_d: np.ndarray) -> np.ndarray:
+    """e = [p_e,d - p_e, e_O] (6,) of eq. (18) [m, -]."""
+    return np.concatenate((p_d - p_e, orientation_error(R_e, R_d)))
+
+
+def right_pseudo_inverse(J: np.ndarray, damping: float = 0.0) -> np.ndarray:
+    """J^dagger = J^T (J J^T + damping^2 I)^-1 (eq. 16; damping 0 gives the exact right inverse)."""
+    A = J.dot(J.T)
+    if damping > 0.0:
+        A = A + damping * damping * np.eye(A.shape[0])
+    return np.linalg.solve(A, J).T

@@ -1,11 +1,11 @@
-"""Rotations and velocity maps (controller/coordinates.py) against independent constructions."""
+"""Rotations and velocity maps (bridge/geometry.py) against independent constructions."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from controller import coordinates as co
+from bridge import geometry as co
 
 RNG = np.random.default_rng(1)
 YPRS = [
