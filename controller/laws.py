@@ -1,100 +1,49 @@
 """The paper's control laws: CLIK on top, model-based (adaptive) or PID at the bottom.
 
-Pure code (no sockets, clocks or files). Each law follows PX4's
-PositionControl pattern: configure once, then every control step
-``set_state`` -> ``set_reference`` -> ``update(dt_s)`` (returns a `Status`,
-never raises) -> read ``output``.
+Pure code (no sockets, clocks or files). Each law is a `controller.interfaces.Law`
+(PX4's PositionControl pattern): configure once (the constructor, then
+``set_gains`` whenever a gain changes), then every control step ``set_state`` ->
+``set_reference`` -> ``update(dt_s)`` (returns a `Status`, never raises) -> read
+``output``. Both run in the shell of `controller.hierarchical_law` (CLIK, guards,
+allocation).
 
 * `ModelBasedLaw` — eq. (22)-(36) with the adaptive term r = M(xi) delta_hat
   (eq. 43-47, 56), or without it (``adaptive=False``: the paper's
   "model-based without compensation").
 * `PidLaw` — eq. (37)-(40) with the same CLIK (Table IV gains).
 
-Both turn the bottom layer's thrust f_z and body torques mu_b into rotor forces
-by eq. (35) and clip them to [0, f_max] (the plant cannot do otherwise); the
-output says when that happened.
-
-The per-step code writes products as ``A.dot(B)``: for operands this small NumPy's
-``@`` costs about twice as much (the matmul ufunc's dispatch).
+`make_law` builds one by its name (`LAW_NAMES`).
 """
 
 from __future__ import annotations
 
-import dataclasses
-import enum
 import math
-from dataclasses import dataclass, field
 
 import numpy as np
 
 from bridge.geometry import ZETA_IDX, body_rate_matrix_inverse, rotation_from_ypr
-from controller.adaptive import AdaptiveTerm, RbfRegressor, grid_centres, lyapunov_q
-from controller.allocation import Allocation
-from controller.clik import Clik, arm_inverse, wrap_angle
-from controller.config import ControllerConfig
-from controller.filters import (
-    CommandFilter,
-    FirstOrderDifferentiator,
-    LowPass,
-    TaylorDifferentiator,
+from controller.adaptive import (
+    AdaptiveConfigError,
+    AdaptiveTerm,
+    RbfRegressor,
+    grid_centres,
+    lyapunov_q,
 )
+from controller.clik import wrap_angle
+from controller.config import AdaptiveGains, ControllerConfig, ModelBasedGains
+from controller.filters import FirstOrderDifferentiator, LowPass
+from controller.hierarchical_law import HierarchicalLaw, body_torque_from_u_mu
+from controller.interfaces import Law, Status
 from controller.model import RobotModel
+from controller.reference_filters import CommandFilter, TaylorDifferentiator
+
+#: The laws `make_law` builds, by name (the ``--law`` choices).
+LAW_NAMES = ("adaptive", "model_based", "pid")
 
 
-class Status(enum.IntEnum):
-    """Outcome of one control step (0 is success)."""
-
-    OK = 0
-    NONFINITE_INPUT = 1  # state or reference not finite: outputs held from the last good step
-    THRUST_TOO_LOW = 2  # Remark 3.2: ||u_f|| (or u_f,z) below the guard; thrust floored
-    TILT_LIMITED = 3  # Remark 3.2: roll/pitch reference clamped inside (-pi/2, pi/2)
-    NO_STATE = 4  # update() before set_state()/set_reference()
-    NONFINITE_REFERENCE = 5  # the CLIK's references diverged: restarted at the measured pose
-    NUMERICAL_FAILURE = 6  # singular matrix or non-finite output: law restarted, outputs held
-
-
-@dataclass
-class LawOutput:
-    """What a law produces each step (and what is logged)."""
-
-    rotor_forces_n: np.ndarray = field(default_factory=lambda: np.zeros(8))
-    joint_torques_nm: np.ndarray = field(default_factory=lambda: np.zeros(6))
-    thrust_n: float = 0.0
-    mu_B_nm: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    xi_r: np.ndarray = field(default_factory=lambda: np.zeros(12))  # [zeta_r with sigma_r inserted]
-    xi_r_dot: np.ndarray = field(default_factory=lambda: np.zeros(12))
-    alpha: np.ndarray = field(default_factory=lambda: np.zeros(12))  # eq. (22) auxiliary input
-    u_f_W_n: np.ndarray = field(
-        default_factory=lambda: np.zeros(3)
-    )  # commanded force, eq. (26)/(37)
-    ee_error: np.ndarray = field(default_factory=lambda: np.zeros(6))  # e of eq. (18)
-    delta_hat_norm: float = 0.0
-    chi_hat_norm: float = 0.0
-    saturated: bool = False  # some rotor force was clipped to [0, f_max]
-    status: Status = Status.NO_STATE
-
-
-def thrust_and_attitude_reference(u_f: np.ndarray, psi_r: float) -> tuple[float, float, float]:
-    """f_z, theta_r, phi_r from the desired force u_f (3,) and yaw reference, eq. (28)-(30).
-
-    Inverts eq. (27) exactly when u_f,z > 0.
-    """
-    fx, fy, fz = u_f.tolist()  # Python floats: cheaper scalar arithmetic than numpy's
-    norm = math.sqrt(fx * fx + fy * fy + fz * fz)
-    c, s = math.cos(psi_r), math.sin(psi_r)
-    theta = math.atan((fx * c + fy * s) / fz)
-    phi = math.asin(max(-1.0, min(1.0, (fx * s - fy * c) / norm)))
-    return norm, theta, phi
-
-
-def force_from_thrust_and_attitude(f_z: float, psi: float, theta: float, phi: float) -> np.ndarray:
-    """u_f = R_b(phi_b) [0, 0, f_z], eq. (27)."""
-    return rotation_from_ypr(np.array([psi, theta, phi]))[:, 2] * f_z
-
-
-def body_torque_from_u_mu(ypr: np.ndarray, u_mu: np.ndarray) -> np.ndarray:
-    """mu_b^b = R_b^T T^-T u_mu, eq. (34), with R_b^T T^-T = (T^-1 R_b)^T in closed form."""
-    return body_rate_matrix_inverse(ypr).T.dot(u_mu)
+def stacked_gains(g: ModelBasedGains) -> tuple[np.ndarray, np.ndarray]:
+    """(K_P, K_V) (12,) each: blkdiag(K_p, K_phi, K_q) of eq. (23)-(25), as diagonals."""
+    return np.concatenate((g.K_pP, g.K_phiP, g.K_qP)), np.concatenate((g.K_pV, g.K_phiV, g.K_qV))
 
 
 _ONES3 = np.ones(3)
@@ -102,174 +51,8 @@ _ONES3.flags.writeable = False
 _ZEROS3 = np.zeros(3)
 _ZEROS3.flags.writeable = False
 
-#: The CLIK's roll/pitch acceleration input (`Clik.acceleration`'s sigma_ddot): zero, shared.
-_NO_SIGMA_DDOT = np.zeros(2)
-_NO_SIGMA_DDOT.flags.writeable = False
 
-
-def _finite_reference(ref) -> bool:
-    """Every field of an end-effector reference is finite (sums of squares: NaN and inf propagate)."""
-    p, v, w, a, dw = ref.p_W_m, ref.v_W_m_s, ref.omega_W_rad_s, ref.a_W_m_s2, ref.alpha_W_rad_s2
-    R = ref.R_WE
-    return math.isfinite(p.dot(p) + v.dot(v) + w.dot(w) + a.dot(a) + dw.dot(dw) + np.vdot(R, R))
-
-
-class _HierarchicalLaw:
-    """Shared shell of both laws: state, reference, CLIK, guards, allocation, output."""
-
-    def __init__(
-        self, *, robot: RobotModel, config: ControllerConfig, clik_gains, with_coriolis: bool
-    ) -> None:
-        self.robot = robot
-        self.config = config
-        self.allocation = Allocation(robot.desc)
-        self.clik = Clik(clik_gains)
-        self.with_coriolis = with_coriolis
-        self.weight_n = robot.total_mass_kg * 9.81
-        self.output = LawOutput()
-        self._xi: np.ndarray | None = None
-        self._xi_dot: np.ndarray | None = None
-        self._ref = None
-        self._started = False
-        self._allocation_mode = config.model_based.allocation
-        # [f_z, mu_x, mu_y, mu_z] asked minus realised by the last step's rotor forces (4,)
-        # [N, N m]: zero unless the allocation saturated (the PID's anti-windup reads it).
-        self.wrench_shortfall = np.zeros(4)
-
-    # ------------------------------------------------------------------ inputs
-    def set_state(self, xi: np.ndarray, xi_dot: np.ndarray) -> None:
-        """Measured configuration xi (12,) and its filtered rates (12,)."""
-        self._xi, self._xi_dot = xi, xi_dot
-
-    def set_reference(self, ref) -> None:
-        """End-effector reference (a `mission.trajectory.EndEffectorReference`)."""
-        self._ref = ref
-
-    def reset(self, xi0: np.ndarray) -> None:
-        """Start at rest in xi0: references at the measured pose, integrators settled at hover."""
-        self.clik.reset(xi0[ZETA_IDX])
-        self._reset_bottom(xi0)
-        self.wrench_shortfall = np.zeros(4)
-        self._started = True
-
-    def _reset_bottom(self, xi0: np.ndarray) -> None:  # pragma: no cover - abstract
-        raise NotImplementedError
-
-    def _bottom(self, terms, zeta_r, zeta_r_dot, zeta_r_ddot, dt_s):  # pragma: no cover
-        raise NotImplementedError
-
-    # ------------------------------------------------------------------ step
-    def update(self, dt_s: float) -> Status:
-        """One control step; the result is in ``self.output``."""
-        xi, xi_dot, ref = self._xi, self._xi_dot, self._ref
-        if xi is None or ref is None:
-            self.output.status = Status.NO_STATE
-            return Status.NO_STATE
-        if not (math.isfinite(xi.dot(xi) + xi_dot.dot(xi_dot)) and _finite_reference(ref)):
-            self.output.status = Status.NONFINITE_INPUT
-            return Status.NONFINITE_INPUT
-        if not self._started:
-            self.reset(xi)
-        try:
-            return self._step(xi, xi_dot, ref, dt_s)
-        except np.linalg.LinAlgError:  # e.g. J_zeta singular with the exact pseudo-inverse
-            self.reset(xi)
-            self.output.status = Status.NUMERICAL_FAILURE
-            return Status.NUMERICAL_FAILURE
-
-    def _step(self, xi, xi_dot, ref, dt_s: float) -> Status:
-        gains = self.clik.gains
-        clik_rates = xi_dot
-        if gains.rates_from_reference:
-            # J_dot along [dzeta_r, dsigma]: no measured zeta rate in the CLIK's rate terms.
-            clik_rates = xi_dot.copy()
-            clik_rates[ZETA_IDX] = self.clik.zeta_r_dot
-        if self.with_coriolis and clik_rates is not xi_dot:  # C dxi needs the measured rates
-            terms = self.robot.terms(xi, xi_dot)
-            J_dot = self.robot.jacobian_dot(xi, clik_rates)
-            clik_terms = dataclasses.replace(
-                terms, J_dot=J_dot, v_e=terms.J @ clik_rates, J_dot_xi_dot=J_dot @ clik_rates
-            )
-        else:  # one pass: M, g and the kinematics do not depend on the rates
-            terms = clik_terms = self.robot.terms(xi, clik_rates, with_coriolis=self.with_coriolis)
-        zeta_r, zeta_r_dot, zeta_r_ddot = self.clik.update(
-            terms=clik_terms, xi_dot=clik_rates, sigma_ddot=_NO_SIGMA_DDOT, ref=ref, dt_s=dt_s
-        )
-        if not math.isfinite(
-            zeta_r.dot(zeta_r) + zeta_r_dot.dot(zeta_r_dot) + zeta_r_ddot.dot(zeta_r_ddot)
-        ):
-            # Checked before the bottom layer so that no NaN reaches its integrators or chi_hat.
-            self.clik.reset(xi[ZETA_IDX])
-            self.output.status = Status.NONFINITE_REFERENCE
-            return Status.NONFINITE_REFERENCE
-        damping = gains.tilt_compensation_damping
-        if damping > 0.0:
-            # The tilt the vehicle needs (against the disturbance, to accelerate) swings the
-            # end-effector 0.47 m below it; the arm takes it out as a feedforward on the joint
-            # references, and the CLIK's own state stays that of a level vehicle.
-            J = terms.J
-            P = arm_inverse(J, damping)
-            A = -P.dot(J[:, 4:6])  # dq = A dsigma cancels the tilt's end-effector motion
-            zeta_r, zeta_r_dot = zeta_r.copy(), zeta_r_dot.copy()
-            q_r, q_r_dot = zeta_r[4:10], zeta_r_dot[4:10]  # views: the += below write through
-            q_r += A.dot(xi[4:6])
-            q_r_dot += A.dot(xi_dot[4:6])
-            if gains.vehicle_error_compensation:
-                # Where the vehicle lags its reference the end-effector moves by -J_v e_v;
-                # the arm puts it back (the vehicle error itself is left to the inner loop).
-                B = P.dot(J[:, 0:4])
-                e_v = zeta_r[0:4] - xi[0:4]
-                e_v[3] = wrap_angle(e_v[3])
-                q_r += B.dot(e_v)
-                q_r_dot += B.dot(zeta_r_dot[0:4] - xi_dot[0:4])
-        out = self.output
-        out.ee_error = self.clik.e
-        status, f_z, mu_B, tau = self._bottom(terms, zeta_r, zeta_r_dot, zeta_r_ddot, dt_s)
-        if not math.isfinite(f_z + mu_B.dot(mu_B) + tau.dot(tau)):
-            self.reset(xi)
-            out.status = Status.NUMERICAL_FAILURE
-            return Status.NUMERICAL_FAILURE
-        f = self.allocation.forces_from_wrench(f_z, mu_B)
-        if self._allocation_mode == "yaw_last":
-            f_prio = self.allocation.forces_yaw_last(f_z, mu_B)
-            # Array methods, not np.any/np.clip: half the cost (no function dispatch).
-            out.saturated = bool((np.abs(f_prio - f) > 1e-9).any())  # wrench not fully realised
-            f_clipped = f_prio.clip(0.0, self.allocation.max_force_n)
-        else:
-            f_clipped = f.clip(0.0, self.allocation.max_force_n)
-            out.saturated = bool((f_clipped != f).any())
-        if out.saturated:
-            realised = self.allocation.wrench_from_forces(f_clipped)
-            self.wrench_shortfall = np.array([f_z, *mu_B.tolist()]) - realised
-        elif self.wrench_shortfall.any():
-            self.wrench_shortfall = np.zeros(4)
-        out.rotor_forces_n = f_clipped
-        out.joint_torques_nm = tau
-        out.thrust_n = f_z
-        out.mu_B_nm = mu_B
-        out.status = status
-        return status
-
-    # ------------------------------------------------------------------ shared pieces
-    def _attitude_reference(
-        self, u_f: np.ndarray, psi_r: float
-    ) -> tuple[Status, float, float, float]:
-        """Eq. (28)-(30) with the guards of Remark 3.2 (thrust floor, tilt clamp)."""
-        g = self.config.model_based
-        status = Status.OK
-        f_min = g.min_thrust_fraction * self.weight_n
-        if u_f[2] < f_min:  # thrust would vanish or point down: floor it, keep the direction sane
-            u_f = np.array([u_f[0], u_f[1], f_min])
-            status = Status.THRUST_TOO_LOW
-        f_z, theta_r, phi_r = thrust_and_attitude_reference(u_f, psi_r)
-        lim = g.max_tilt_rad
-        if abs(theta_r) > lim or abs(phi_r) > lim:
-            theta_r, phi_r = max(-lim, min(lim, theta_r)), max(-lim, min(lim, phi_r))
-            status = Status.TILT_LIMITED
-        return status, f_z, theta_r, phi_r
-
-
-class ModelBasedLaw(_HierarchicalLaw):
+class ModelBasedLaw(HierarchicalLaw):
     """Model-based inner/outer loop (eq. 22-36), optionally with the adaptive term.
 
     Parameters
@@ -279,6 +62,11 @@ class ModelBasedLaw(_HierarchicalLaw):
     adaptive : add r = M(xi) delta_hat (eq. 43-47, 56). The estimate used at step
         k is the one updated at step k-1 (the update needs this step's roll/pitch
         references, which need r).
+
+    Raises
+    ------
+    controller.adaptive.AdaptiveConfigError
+        If Q of eq. (47) is not positive definite with these K_P, K_V.
     """
 
     def __init__(
@@ -288,8 +76,7 @@ class ModelBasedLaw(_HierarchicalLaw):
         super().__init__(
             robot=robot, config=config, clik_gains=g.clik, with_coriolis=g.compensate_coriolis
         )
-        self.K_P = np.concatenate((g.K_pP, g.K_phiP, g.K_qP))  # blkdiag(K_p,P, K_phi,P, K_q,P)
-        self.K_V = np.concatenate((g.K_pV, g.K_phiV, g.K_qV))
+        self.K_P, self.K_V = stacked_gains(g)
         self._command_filter = g.reference_filter == "command"
         if self._command_filter:
             self.sigma_r_filter = CommandFilter(
@@ -317,6 +104,40 @@ class ModelBasedLaw(_HierarchicalLaw):
         )
         self._delta_hat = np.zeros(12)
         self._z = np.zeros(24)
+
+    def set_gains(self, config: ControllerConfig) -> None:
+        """Use the ``model_based`` and ``adaptive`` gains of ``config`` from the next step.
+
+        Live: K_P, K_V (eq. 23-25, 31-32), the CLIK gains (eq. 19), the guards of
+        Remark 3.2, and the adaptive beta, rho and Q (eq. 47, 56; Q follows K_P, K_V
+        too): the estimate chi_hat is kept, projected into the new ball if rho
+        shrank. A Q that the new gains make indefinite (a K_V lowered below
+        Q_cross / Q_velocity) is not taken: the previous Q stays. The ``pid``
+        section is stored only. Fixed at construction: the reference filter, the
+        Coriolis compensation, the allocation mode and the regressor (its grid).
+        """
+        super().set_gains(config)
+        g = config.model_based
+        self.K_P, self.K_V = stacked_gains(g)
+        self.clik.gains = g.clik
+        self._retune_adaptive(config.adaptive)
+
+    def _retune_adaptive(self, a: AdaptiveGains) -> None:
+        """A new adaptive term with a's beta, rho and the current Q, chi_hat carried over."""
+        old = self.adaptive
+        try:
+            q = lyapunov_q(q22=a.Q_velocity, q12=a.Q_cross, K_P=self.K_P, K_V=self.K_V)
+        except AdaptiveConfigError:  # keep the Q the term was proven with
+            q = np.array(old.q)
+        if (a.beta, a.rho) == (old.beta, old.rho) and np.array_equal(old.q, q):
+            return
+        new = AdaptiveTerm(
+            regressor=old.regressor, beta=a.beta, q=q, rho=a.rho, enabled=old.enabled
+        )
+        chi = np.array(old.chi_hat)
+        norm = float(np.linalg.norm(chi))
+        new.reset(chi if norm <= a.rho else chi * (a.rho / norm))  # onto the ball of eq. (56)
+        self.adaptive = new
 
     def _reset_bottom(self, xi0: np.ndarray) -> None:
         self.sigma_r_filter.reset(xi0[4:6])
@@ -375,7 +196,7 @@ class ModelBasedLaw(_HierarchicalLaw):
         return status, f_z, mu_B, tau
 
 
-class PidLaw(_HierarchicalLaw):
+class PidLaw(HierarchicalLaw):
     """PID baseline, eq. (37)-(40), under the CLIK with Table IV gains.
 
     The integrators start settled at the initial hover (bumpless start: the
@@ -408,6 +229,20 @@ class PidLaw(_HierarchicalLaw):
         self._int_rate = np.zeros(3)
         self._int_q = np.zeros(6)
         self._tau_last = np.zeros(6)
+
+    def set_gains(self, config: ControllerConfig) -> None:
+        """Use the ``pid`` gains of ``config`` from the next step, the integrators kept.
+
+        Live: every gain of eq. (37)-(40) (an integrator keeps its value, so a new
+        K_I scales its integral at once; the bumpless start uses the new K_I at the
+        next `reset`), the CLIK gains (eq. 19), ``anti_windup`` and the guards of
+        Remark 3.2 (``model_based.min_thrust_fraction``, ``max_tilt_rad``: both laws'
+        guards); the rest of ``model_based`` and ``adaptive`` is stored only. Fixed
+        at construction: ``rate_filter_tau_s`` (whether the filter exists, and its tau).
+        """
+        super().set_gains(config)
+        self.gains = config.pid
+        self.clik.gains = config.pid.clik
 
     def _reset_bottom(self, xi0: np.ndarray) -> None:
         g = self.gains
@@ -481,12 +316,12 @@ class PidLaw(_HierarchicalLaw):
         return status, f_z, mu_B, tau
 
 
-def make_law(name: str, *, robot: RobotModel, config: ControllerConfig):
-    """``adaptive`` | ``model_based`` | ``pid`` -> a configured law."""
+def make_law(name: str, *, robot: RobotModel, config: ControllerConfig) -> Law:
+    """A configured law by name, one of `LAW_NAMES` (ValueError otherwise)."""
     if name == "adaptive":
         return ModelBasedLaw(robot=robot, config=config, adaptive=True)
     if name == "model_based":
         return ModelBasedLaw(robot=robot, config=config, adaptive=False)
     if name == "pid":
         return PidLaw(robot=robot, config=config)
-    raise ValueError(f"unknown law {name!r}: choose adaptive, model_based or pid")
+    raise ValueError(f"unknown law {name!r}: choose one of {', '.join(LAW_NAMES)}")

@@ -36,10 +36,10 @@ import numpy as np
 from controller.allocation import Allocation
 from controller.config import ControllerConfig
 from controller.filters import FirstOrderDifferentiator
-from controller.laws import Status, make_law
+from controller.interfaces import EndEffectorReference, ReferenceTrajectory, Status
+from controller.laws import make_law
 from controller.model import RobotModel
 from controller.observer import generalized_input, make_estimator
-from mission.trajectory import EndEffectorReference, HelixTrajectory
 
 Array = np.ndarray
 
@@ -51,12 +51,6 @@ MAX_PREDICTED_STEPS = 20
 def sim_time_s(t_us: int) -> float:
     """Simulated time [s] of a frame time [us]: the one conversion both runners use."""
     return t_us * 1e-6
-
-
-def make_trajectory(robot: RobotModel, xi0: Array) -> HelixTrajectory:
-    """The paper's helix (Sec. 6) starting at the end-effector pose of xi0 (12,)."""
-    p0, R0 = robot.end_effector_pose(xi0)
-    return HelixTrajectory(p0_W_m=p0, R0_WE=R0)
 
 
 def float32_motor_channel(allocation: Allocation, forces_n: Array) -> tuple[Array, Array]:
@@ -103,11 +97,11 @@ class ControlLoop:
 
     Parameters
     ----------
-    law_name : ``adaptive`` | ``model_based`` | ``pid``.
+    law_name : one of `controller.laws.LAW_NAMES`.
     robot : the controller's model.
     config : gains and estimator settings (``config.dt_s`` is the step).
-    trajectory : end-effector reference; None = the paper's helix from the
-        configured initial pose ``robot.desc.initial_xi()``.
+    trajectory : the end-effector reference flown (``at(t_s)``; e.g. the paper's
+        helix, `controller.case_study.case_study_helix`); the caller's choice.
     float32_motor_commands : model the float32 motor-command wire (see module notes).
     """
 
@@ -117,7 +111,7 @@ class ControlLoop:
         *,
         robot: RobotModel,
         config: ControllerConfig,
-        trajectory=None,
+        trajectory: ReferenceTrajectory,
         float32_motor_commands: bool = False,
     ) -> None:
         self.robot = robot
@@ -134,7 +128,7 @@ class ControlLoop:
             else None
         )
         self.allocation = self.law.allocation  # one: a rotor taken out is out of both
-        self.trajectory = trajectory or make_trajectory(robot, robot.desc.initial_xi())
+        self.trajectory = trajectory
         self.float32_motor_commands = float32_motor_commands
         self._tau_max = np.asarray(robot.desc.max_torque_nm, dtype=float)
         self._forces: Array | None = None

@@ -84,9 +84,11 @@ from bridge.geometry import (
 from bridge.hil import HilDecoder, HilEncoder, Rejection, decode_odometry
 from bridge.hil import encode_hil_actuator_controls as _encode_actuators
 from controller.config import DEFAULT_PATH, ControllerConfig
+from controller.laws import LAW_NAMES
 from controller.loop import MAX_PREDICTED_STEPS, ControlLoop, LoopOutput, sim_time_s
 from controller.model import RobotModel
 from mission.flight import LAND_EE_HEIGHT_M, FlightPlan, figures_text
+from mission.trajectory import HelixTrajectory
 
 BASE_PORT = 4560
 EXIT_OK = 0
@@ -97,7 +99,6 @@ EXIT_PLANT_GONE = 5  # the plant closed the link (or went silent) before the run
 AUTOPILOT_COMPONENT_ID = 1
 _WAIT_SLICE_S = 0.05
 _CONNECT_RETRY_S = 0.01
-LAWS = ("adaptive", "model_based", "pid")
 _NAN3 = np.full(3, math.nan)
 _NAN3.flags.writeable = False
 
@@ -183,8 +184,8 @@ class ControllerNodeConfig:
     def __post_init__(self) -> None:
         if self.instance < 0:
             raise ControllerConfigError(f"instance must be >= 0, got {self.instance}")
-        if self.law not in LAWS:
-            raise ControllerConfigError(f"law must be one of {LAWS}, got {self.law!r}")
+        if self.law not in LAW_NAMES:
+            raise ControllerConfigError(f"law must be one of {LAW_NAMES}, got {self.law!r}")
         for name in ("connect_timeout_s", "frame_timeout_s", "joint_state_timeout_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
@@ -337,43 +338,6 @@ class ControllerCounters:
 # ---------------------------------------------------------------- live parameters
 
 
-def refresh_law(law, config: ControllerConfig) -> None:
-    """Make the running ``law`` use the gains of ``config``, keeping its state.
-
-    What takes effect at the next step: the model-based gains K_P, K_V (eq. 23-25,
-    31-32), the CLIK gains of the running law (eq. 19), the adaptive beta, rho and Q
-    (eq. 47, 56: the estimate chi_hat is kept, projected into the new ball if rho
-    shrank) and every PID gain (eq. 37-40: the integrators keep their values, so a
-    new K_I scales the integral at once). Parameters of the other law are stored in
-    the configuration and used only if that law is the one running.
-    """
-    from controller.adaptive import AdaptiveConfigError, AdaptiveTerm, lyapunov_q
-    from controller.laws import ModelBasedLaw, PidLaw
-
-    law.config = config
-    if isinstance(law, ModelBasedLaw):
-        g = config.model_based
-        law.K_P = np.concatenate((g.K_pP, g.K_phiP, g.K_qP))
-        law.K_V = np.concatenate((g.K_pV, g.K_phiV, g.K_qV))
-        law.clik.gains = g.clik
-        a, old = config.adaptive, law.adaptive
-        try:
-            q = lyapunov_q(q22=a.Q_velocity, q12=a.Q_cross, K_P=law.K_P, K_V=law.K_V)
-        except AdaptiveConfigError:  # e.g. a K_V lowered below Q_cross / Q_velocity: keep Q
-            q = np.array(old.q)
-        if (a.beta, a.rho) != (old.beta, old.rho) or not np.array_equal(old.q, q):
-            new = AdaptiveTerm(
-                regressor=old.regressor, beta=a.beta, q=q, rho=a.rho, enabled=old.enabled
-            )
-            chi = np.array(old.chi_hat)
-            norm = float(np.linalg.norm(chi))
-            new.reset(chi if norm <= a.rho else chi * (a.rho / norm))
-            law.adaptive = new
-    elif isinstance(law, PidLaw):
-        law.gains = config.pid
-        law.clik.gains = config.pid.clik
-
-
 def _law_sections(law_name: str) -> tuple[str, ...]:
     """The `controller.config.ControllerConfig` sections the law ``law_name`` reads."""
     return ("pid",) if law_name == "pid" else ("model_based", "adaptive")
@@ -390,7 +354,7 @@ class ControllerNode:
     config : the settings.
     desc : robot description (default: ``bridge/robot.toml``; the controller's model of it).
     trajectory : end-effector reference flown with ``autostart``; None = the paper's
-        helix (`controller.loop`).
+        helix from the initial hover's end-effector pose.
     log : where messages go (stderr).
     """
 
@@ -408,9 +372,13 @@ class ControllerNode:
         self.log = log or sys.stderr
         self.desc = desc or RobotDescription.load()
         self.gains = ControllerConfig.load(config.gains_path)
+        robot = RobotModel(self.desc)
+        if trajectory is None:
+            p0, R0 = robot.end_effector_pose(self.desc.initial_xi())
+            trajectory = HelixTrajectory(p0_W_m=p0, R0_WE=R0)
         self.loop = ControlLoop(
             config.law,
-            robot=RobotModel(self.desc),
+            robot=robot,
             config=self.gains,
             trajectory=trajectory,
             float32_motor_commands=config.float32_motor_commands,
@@ -906,7 +874,7 @@ class ControllerNode:
             return  # the endpoint's own (MIS_*, COM_*)
         self.gains = apply_param(self.gains, event.path, event.value)
         if event.path[0] in _law_sections(self.config.law):
-            refresh_law(self.loop.law, self.gains)
+            self.loop.law.set_gains(self.gains)
             self._say(
                 f"parameter {event.name} = {event.value:g}: live in the {self.config.law} law"
             )
@@ -917,11 +885,7 @@ class ControllerNode:
 
     def _report(self, t: float, out: LoopOutput) -> None:
         """Publish the estimate, advance the mission's figures, log to Rerun."""
-        est = self.loop.estimator
-        if hasattr(est, "xi"):  # the model observer keeps its estimate
-            xi, xi_dot = np.array(est.xi), np.array(est.xi_dot)
-        else:  # the paper's filter: the measurement itself, rates not exposed
-            xi, xi_dot = np.array(self._xi_meas), np.zeros(12)
+        xi, xi_dot = (np.array(a) for a in self.loop.estimator.reported_state())
         p_e, R_e = self._model.end_effector_pose(xi)
         e_p = out.ref.p_W_m - p_e
         e_o = float(np.linalg.norm(orientation_error(R_e, out.ref.R_WE)))

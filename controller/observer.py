@@ -28,9 +28,12 @@ import numpy as np
 
 from bridge.geometry import body_rate_matrix, rotation_from_ypr
 from controller.filters import FirstOrderDifferentiator
+from controller.interfaces import Estimator
 from controller.model import RobotModel
 
 _WRAPPED = (3, 4, 5)  # Euler angles: innovations wrapped into (-pi, pi]
+_NO_RATES = np.zeros(12)
+_NO_RATES.flags.writeable = False
 
 
 def observer_gains(omega_rad_s: float, dt_s: float) -> np.ndarray:
@@ -70,6 +73,8 @@ def generalized_input(xi: np.ndarray, wrench: np.ndarray, tau_nm: np.ndarray) ->
 
 class ModelObserver:
     """Estimate xi (12,) and dxi (12,) from noisy pose samples and the applied inputs.
+
+    A `controller.interfaces.Estimator`.
 
     Parameters
     ----------
@@ -139,11 +144,15 @@ class ModelObserver:
         self.xi, self.xi_dot = xi, xi_dot
         return self.xi, self.xi_dot
 
+    def reported_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """The estimate (xi_hat, dxi_hat) (12,) each, as the last `update` left it."""
+        return self.xi, self.xi_dot
+
 
 class FilteredDifferentiatorEstimator:
     """The paper's estimate (Sec. 6): measured xi as is, dxi from the first-order filter.
 
-    Same interface as `ModelObserver` (the input is ignored).
+    A `controller.interfaces.Estimator` like `ModelObserver` (the input is ignored).
     """
 
     def __init__(self, *, tau_s: float, dt_s: float) -> None:
@@ -151,6 +160,7 @@ class FilteredDifferentiatorEstimator:
         self._filter = FirstOrderDifferentiator(
             n=12, tau_s=tau_s, wrap_mask=[False] * 3 + [True] * 3 + [False] * 6
         )
+        self._xi_meas = np.full(12, math.nan)  # the last sample given to `update`
 
     def reset(self, xi0: np.ndarray, u0: np.ndarray) -> None:
         """Start at rest at xi0 (u0 unused)."""
@@ -165,10 +175,19 @@ class FilteredDifferentiatorEstimator:
 
     def update(self, xi_meas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(xi_meas, filtered dxi) (12,) each."""
+        self._xi_meas = xi_meas
         return xi_meas, self._filter.update(xi_meas, self.dt_s)
 
+    def reported_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """(the last sample, zeros) (12,) each: the filtered rates feed the law only.
 
-def make_estimator(config, robot: RobotModel):
+        Telemetry and logs report the sample as is (NaN where it was missing) and no
+        velocity: the controller process has done so since the observer existed.
+        """
+        return self._xi_meas, _NO_RATES
+
+
+def make_estimator(config, robot: RobotModel) -> Estimator:
     """The state estimator named by ``config.estimator`` (``first_order`` | ``observer``)."""
     if config.estimator == "observer":
         return ModelObserver(

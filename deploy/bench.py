@@ -69,19 +69,18 @@ def bench_controller(*, steps: int = 2000) -> list[tuple[str, np.ndarray]]:
     """
     from bridge.robot_description import RobotDescription
     from controller.config import ControllerConfig
-    from controller.laws import make_law
-    from controller.loop import make_trajectory
+    from controller.laws import LAW_NAMES, make_law
     from controller.model import RobotModel
-    from deploy.scenario import LAWS
+    from deploy.scenario import case_study_helix
 
     robot = RobotModel(RobotDescription.load())
     config = ControllerConfig.load()
     xi0 = robot.desc.initial_xi()
-    traj = make_trajectory(robot, xi0)
+    traj = case_study_helix(robot)
     rng = np.random.default_rng(0)
     dt = config.dt_s
     rows = []
-    for name in LAWS:
+    for name in LAW_NAMES:
         law = make_law(name, robot=robot, config=config)
         law.reset(xi0)
         k = 0
@@ -105,7 +104,8 @@ def bench_controller(*, steps: int = 2000) -> list[tuple[str, np.ndarray]]:
 def bench_scenario(*, duration_s: float = 60.0) -> dict[str, float]:
     """Real-time factor of the in-process case study per law, with MuJoCo alone as the floor."""
     from bridge.robot_description import RobotDescription
-    from deploy.scenario import LAWS, Scenario, run_in_process
+    from controller.laws import LAW_NAMES
+    from deploy.scenario import Scenario, run_in_process
     from plant.physics import Plant
 
     plant = Plant(RobotDescription.load())
@@ -120,7 +120,7 @@ def bench_scenario(*, duration_s: float = 60.0) -> dict[str, float]:
     print(f"{'run':<24}  {'wall_s':>7}  {'sim/wall':>8}")
     print(f"{'MuJoCo plant alone':<24}  {floor:7.2f}  {duration_s / floor:8.1f}")
     rtf = {}
-    for name in LAWS:
+    for name in LAW_NAMES:
         t0 = time.perf_counter()
         run_in_process(name, Scenario(seed=0, duration_s=duration_s))
         wall = time.perf_counter() - t0
@@ -157,10 +157,10 @@ def bench_integrators(
     from concurrent.futures import ProcessPoolExecutor
 
     from bridge.robot_description import RobotDescription
-    from deploy.scenario import LAWS
+    from controller.laws import LAW_NAMES
     from plant.physics import Plant
 
-    work = [(law, s, i, duration_s) for law in LAWS for s in seeds for i in integrators]
+    work = [(law, s, i, duration_s) for law in LAW_NAMES for s in seeds for i in integrators]
     if jobs > 1:
         with ProcessPoolExecutor(max_workers=jobs) as pool:
             results = dict(pool.map(_integrator_run, work))
@@ -172,7 +172,7 @@ def bench_integrators(
     print(f"| law | seed | {head} | max diff vs {ref} [%] |")
     print("|---|---|" + "---|" * (len(keys) * len(integrators) + 1))
     worst = 0.0
-    for law in LAWS:
+    for law in LAW_NAMES:
         for s in seeds:
             ms = {i: results[(law, s, i)] for i in integrators}
             lost = [i for i, m in ms.items() if m["outcome"]["kind"] != "ok"]

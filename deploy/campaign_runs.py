@@ -25,7 +25,8 @@ from typing import Any
 from bridge.robot_description import DEFAULT_PATH as ROBOT_PATH
 from controller.config import DEFAULT_PATH as GAINS_PATH
 from controller.config import ControllerConfig, GainsError
-from deploy.scenario import LAWS, Scenario
+from controller.laws import LAW_NAMES
+from deploy.scenario import Scenario
 from plant import disturbances as dist
 from plant.mjcf import DEFAULT_INTEGRATOR, INTEGRATORS
 from plant.physics import MeasurementNoise
@@ -73,7 +74,7 @@ def _outage(v: list) -> str:
 
 SETTINGS: dict[str, Setting] = {
     "seed": Setting("int", 0, _at_least(0)),
-    "law": Setting("str", "adaptive", _one_of(LAWS)),
+    "law": Setting("str", "adaptive", _one_of(LAW_NAMES)),
     "duration_s": Setting("float", None, _at_least(0.0, strict=True), nullable=True),
     "physics_rate_hz": Setting("float", 1000.0, _at_least(0.0, strict=True)),
     "wire_float32": Setting("bool", True),

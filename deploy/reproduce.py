@@ -16,7 +16,8 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
-from deploy.scenario import LAWS, Scenario, metrics, run_in_process
+from controller.laws import LAW_NAMES
+from deploy.scenario import Scenario, metrics, run_in_process
 from plant.mjcf import DEFAULT_INTEGRATOR
 
 # What the paper reports (Sec. 6, Figs. 4 and 8); None where it gives no number.
@@ -49,7 +50,7 @@ def _run_one(args: tuple[str, Scenario]) -> tuple[str, dict, dict]:
     return law, m, log.arrays()
 
 
-def run_laws(scenario: Scenario, laws=LAWS, *, jobs: int = 1) -> tuple[dict, dict]:
+def run_laws(scenario: Scenario, laws=LAW_NAMES, *, jobs: int = 1) -> tuple[dict, dict]:
     """Run each law on ``scenario``; returns ({law: metrics}, {law: log arrays}).
 
     Runs are independent, so ``jobs`` > 1 runs them in parallel processes with
@@ -258,4 +259,4 @@ def reproduce(
 
 def default_jobs() -> int:
     """Parallel runs: one per core, at most one per law."""
-    return max(1, min(len(LAWS), os.cpu_count() or 1))
+    return max(1, min(len(LAW_NAMES), os.cpu_count() or 1))

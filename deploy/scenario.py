@@ -22,13 +22,17 @@ from controller.config import ControllerConfig
 from controller.loop import ControlLoop
 from controller.model import RobotModel
 from controller.tracking_errors import lowlevel_error_norms
-from mission.trajectory import EndEffectorTrajectory
+from mission.trajectory import EndEffectorTrajectory, HelixTrajectory
 from plant.disturbances import DisturbanceConfig
 from plant.failures import physics_fault
 from plant.mjcf import DEFAULT_INTEGRATOR, Payload, check_integrator
 from plant.physics import MeasurementNoise, Plant, PoseFeedNoise
 
-LAWS = ("adaptive", "model_based", "pid")
+
+def case_study_helix(robot: RobotModel) -> HelixTrajectory:
+    """The paper's helix (Sec. 6) from the end-effector pose at the initial hover."""
+    p0, R0 = robot.end_effector_pose(robot.desc.initial_xi())
+    return HelixTrajectory(p0_W_m=p0, R0_WE=R0)
 
 
 @dataclass(frozen=True)
@@ -283,7 +287,7 @@ def run_in_process(
         law_name,
         robot=robot,
         config=config,
-        trajectory=scenario.trajectory,
+        trajectory=scenario.trajectory or case_study_helix(robot),
         float32_motor_commands=scenario.wire_float32,
     )
     duration = (

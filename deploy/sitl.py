@@ -170,10 +170,10 @@ class SitlConfig:
     _mission_s: float = field(init=False, default=float("nan"), repr=False)
 
     def __post_init__(self) -> None:
-        from deploy.scenario import LAWS
+        from controller.laws import LAW_NAMES
 
-        if self.law not in LAWS:
-            raise SitlConfigError(f"law must be one of {LAWS}, got {self.law!r}")
+        if self.law not in LAW_NAMES:
+            raise SitlConfigError(f"law must be one of {LAW_NAMES}, got {self.law!r}")
         from plant.mjcf import IntegratorError, check_integrator
 
         try:

@@ -37,7 +37,7 @@ from bridge.zenoh_link import ArmLink, Role, default_endpoint
 from controller.config import ControllerConfig
 from controller.loop import ControlLoop, float32_motor_channel
 from controller.node import EXIT_NO_PLANT, EXIT_PLANT_GONE
-from deploy.scenario import PoseWire
+from deploy.scenario import PoseWire, case_study_helix
 from deploy.sitl import free_instance
 from plant.motor import RotorMotors
 from plant.node import FrameBuilder, PlantNodeConfig, pose_feed_message
@@ -78,7 +78,9 @@ def test_the_pose_wire_rounds_only_the_vehicle_pose(desc) -> None:
 
 
 def test_the_loop_starts_on_its_first_finite_sample(robot) -> None:
-    loop = ControlLoop("adaptive", robot=robot, config=ControllerConfig.load())
+    loop = ControlLoop(
+        "adaptive", robot=robot, config=ControllerConfig.load(), trajectory=case_study_helix(robot)
+    )
     assert loop.step(0.0, np.full(12, math.nan)) is None
     assert not loop.started
     xi0 = robot.desc.initial_xi() + 1e-3
@@ -94,7 +96,9 @@ def test_the_loop_reanchors_at_the_pose_after_a_tenth_of_a_second_without_it(
     robot, invalid, reanchored
 ) -> None:
     # Given a loop flying (a hover: the estimate settles near rest)
-    loop = ControlLoop("adaptive", robot=robot, config=ControllerConfig.load())
+    loop = ControlLoop(
+        "adaptive", robot=robot, config=ControllerConfig.load(), trajectory=case_study_helix(robot)
+    )
     xi0 = robot.desc.initial_xi()
     for k in range(10):
         loop.step(0.005 * k, xi0)
@@ -122,7 +126,9 @@ def test_the_loop_reanchors_at_the_pose_after_a_tenth_of_a_second_without_it(
 
 def test_a_restarted_loop_is_not_a_return_from_an_outage(robot) -> None:
     # Given a loop that lost the pose for 0.15 s and is then restarted (re-armed by the node)
-    loop = ControlLoop("adaptive", robot=robot, config=ControllerConfig.load())
+    loop = ControlLoop(
+        "adaptive", robot=robot, config=ControllerConfig.load(), trajectory=case_study_helix(robot)
+    )
     xi0 = robot.desc.initial_xi()
     blind = xi0.copy()
     blind[0:6] = math.nan
@@ -133,50 +139,6 @@ def test_a_restarted_loop_is_not_a_return_from_an_outage(robot) -> None:
     # When the pose comes back: a fresh start at it, no re-anchor counted
     loop.step(0.16, xi0)
     assert loop.started and loop.reanchors == 0 and loop.invalid_samples == 0
-
-
-@pytest.mark.parametrize(
-    ("law", "path", "value"),
-    [
-        ("adaptive", ("model_based", "K_pP", 0), 24.0),
-        ("adaptive", ("model_based", "clik", "K_p", 0), 18.0),
-        ("adaptive", ("adaptive", "beta", ), 2.5),
-        ("pid", ("pid", "K_pP", 0), 30.0),
-    ],
-)  # fmt: skip
-def test_a_live_parameter_changes_the_running_law_and_setting_it_back_restores_it(
-    robot, law, path, value
-) -> None:
-    from bridge.params import apply_param
-    from controller.node import refresh_law
-
-    config = ControllerConfig.load()
-    xi0 = robot.desc.initial_xi()
-    xi1 = xi0 + np.r_[0.02, -0.01, 0.03, 0.0, 0.01, 0.0, 0.02, 0.0, 0.0, 0.0, 0.0, 0.0]
-
-    def forces(change: bool, restore: bool) -> np.ndarray:
-        loop = ControlLoop(law, robot=robot, config=config)
-        loop.step(0.0, xi0)
-        loop.step(0.005, xi1)  # some state in the integrators, filters and the estimate
-        if change:
-            refresh_law(loop.law, apply_param(config, path, value))
-        if restore:
-            refresh_law(loop.law, apply_param(config, path, float(_value_at(config, path))))
-        for k in range(2, 6):
-            out = loop.step(0.005 * k, xi1)
-        return out.rotor_forces_n
-
-    base = forces(False, False)
-    # the new value is used at the next step, and the old one again once restored
-    assert not np.array_equal(forces(True, False), base)
-    np.testing.assert_array_equal(forces(True, True), base)
-
-
-def _value_at(config, path):
-    obj = config
-    for key in path:
-        obj = obj[key] if isinstance(key, int) else getattr(obj, key)
-    return obj
 
 
 def test_the_shared_loop_imports_no_protocol_library() -> None:

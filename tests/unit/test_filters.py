@@ -1,4 +1,4 @@
-"""Unit tests of controller/filters.py against hand-derived values."""
+"""Unit tests of controller/filters.py and controller/reference_filters.py against hand values."""
 
 from __future__ import annotations
 
@@ -9,10 +9,12 @@ import pytest
 
 from controller.filters import (
     PAPER_VELOCITY_TAU_S,
-    CommandFilter,
     FilterConfigError,
     FirstOrderDifferentiator,
     LowPass,
+)
+from controller.reference_filters import (
+    CommandFilter,
     TaylorDifferentiator,
     taylor_fit_coefficients,
 )

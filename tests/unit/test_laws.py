@@ -1,25 +1,35 @@
-"""Bottom layer, eq. (22)-(40), against hand-derived values and the model (eq. 41)."""
+"""Bottom layer, eq. (22)-(40), against hand-derived values and the model (eq. 41).
+
+Also the laws' gain setters (live parameters) and the `Law` / `Estimator` protocols.
+"""
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import subprocess
+import sys
 import tomllib
+from typing import Protocol
 
 import mujoco
 import numpy as np
 import pytest
 
 from bridge import geometry as co
+from bridge.params import apply_param
+from controller.adaptive import lyapunov_q
 from controller.config import DEFAULT_PATH, ControllerConfig, GainsError
-from controller.laws import (
-    Status,
+from controller.hierarchical_law import (
     body_torque_from_u_mu,
     force_from_thrust_and_attitude,
-    make_law,
     thrust_and_attitude_reference,
 )
-from controller.loop import make_trajectory
+from controller.interfaces import Estimator, Law, Status
+from controller.laws import LAW_NAMES, make_law
+from controller.loop import ControlLoop
+from controller.observer import make_estimator
+from mission.trajectory import HelixTrajectory
 from plant.disturbances import DisturbanceConfig
 from plant.physics import Plant
 
@@ -27,6 +37,12 @@ from plant.physics import Plant
 @pytest.fixture(scope="module")
 def config() -> ControllerConfig:
     return ControllerConfig.load()
+
+
+def make_trajectory(robot, xi0) -> HelixTrajectory:
+    """The paper's helix from the end-effector pose of xi0 (what the runners fly)."""
+    p0, R0 = robot.end_effector_pose(xi0)
+    return HelixTrajectory(p0_W_m=p0, R0_WE=R0)
 
 
 @pytest.mark.parametrize("seed", range(10))
@@ -48,7 +64,7 @@ def test_eq34_inverts_eq12():
     np.testing.assert_allclose(body_torque_from_u_mu(ypr, u_mu), mu_B, atol=1e-15)
 
 
-@pytest.mark.parametrize("law_name", ["adaptive", "model_based", "pid"])
+@pytest.mark.parametrize("law_name", LAW_NAMES)
 def test_at_hover_every_law_commands_the_hover_keyframe(robot, mj_model, desc, config, law_name):
     law = make_law(law_name, robot=robot, config=config)
     xi0 = desc.initial_xi()
@@ -264,3 +280,198 @@ def test_pid_joint_rates_setting_is_validated(config):
     raw["pid"]["joint_rates"] = "kalman"
     with pytest.raises(GainsError, match="joint_rates"):
         ControllerConfig.from_dict(raw)
+
+
+# ------------------------------------------------------------------ protocols
+
+
+def _members(protocol: type) -> set[str]:
+    """The methods and attributes a `typing.Protocol` declares (not its machinery)."""
+    names = set(getattr(protocol, "__annotations__", {}))
+    names |= {n for n in vars(protocol) if not n.startswith("_")}
+    return names - set(vars(Protocol))
+
+
+def test_the_laws_and_the_loop_import_no_mission_and_no_io() -> None:
+    # The loop is given its trajectory: neither it nor the laws know the mission layer.
+    code = (
+        "import sys, controller.loop, controller.interfaces\n"
+        "bad = [m for m in sys.modules if m.split('.')[0] in\n"
+        "       ('mission', 'deploy', 'plant', 'pymavlink', 'zenoh', 'rerun', 'mavsdk', 'socket')]\n"
+        "print(', '.join(bad), file=sys.stderr)\n"
+        "sys.exit(1 if bad else 0)"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, timeout=60)
+    assert done.returncode == 0, done.stderr.decode()
+
+
+def test_law_names_are_what_make_law_builds(robot, config):
+    assert LAW_NAMES == ("adaptive", "model_based", "pid")
+    for name in LAW_NAMES:
+        law = make_law(name, robot=robot, config=config)
+        missing = {m for m in _members(Law) if not hasattr(law, m)}
+        assert not missing, (name, missing)
+    with pytest.raises(ValueError, match="adaptive, model_based, pid"):
+        make_law("lqr", robot=robot, config=config)
+
+
+@pytest.mark.parametrize("estimator", ["first_order", "observer"])
+def test_every_estimator_is_an_estimator(robot, config, estimator):
+    est = make_estimator(dataclasses.replace(config, estimator=estimator), robot)
+    assert _members(Estimator) == {"reset", "reanchor", "set_input", "update", "reported_state"}
+    assert all(callable(getattr(est, m)) for m in _members(Estimator))
+
+
+# ------------------------------------------------------------------ gain setters
+
+
+def _value_at(config, path):
+    obj = config
+    for key in path:
+        obj = obj[key] if isinstance(key, int) else getattr(obj, key)
+    return obj
+
+
+@pytest.mark.parametrize(
+    ("law", "path", "value"),
+    [
+        ("adaptive", ("model_based", "K_pP", 0), 24.0),
+        ("adaptive", ("model_based", "clik", "K_p", 0), 18.0),
+        ("adaptive", ("adaptive", "beta", ), 2.5),
+        ("pid", ("pid", "K_pP", 0), 30.0),
+    ],
+)  # fmt: skip
+def test_a_live_parameter_changes_the_running_law_and_setting_it_back_restores_it(
+    robot, law, path, value
+) -> None:
+    config = ControllerConfig.load()
+    xi0 = robot.desc.initial_xi()
+    xi1 = xi0 + np.r_[0.02, -0.01, 0.03, 0.0, 0.01, 0.0, 0.02, 0.0, 0.0, 0.0, 0.0, 0.0]
+
+    def forces(change: bool, restore: bool) -> np.ndarray:
+        loop = ControlLoop(law, robot=robot, config=config, trajectory=make_trajectory(robot, xi0))
+        loop.step(0.0, xi0)
+        loop.step(0.005, xi1)  # some state in the integrators, filters and the estimate
+        if change:
+            loop.law.set_gains(apply_param(config, path, value))
+        if restore:
+            loop.law.set_gains(apply_param(config, path, float(_value_at(config, path))))
+        for k in range(2, 6):
+            out = loop.step(0.005 * k, xi1)
+        return out.rotor_forces_n
+
+    base = forces(False, False)
+    # the new value is used at the next step, and the old one again once restored
+    assert not np.array_equal(forces(True, False), base)
+    np.testing.assert_array_equal(forces(True, True), base)
+
+
+def _stepped(robot, desc, config, name, steps=5):
+    """A law after a few steps off its reference: integrators and estimates not at rest."""
+    law, xi0 = _running_law(robot, desc, config, name)
+    xi = xi0 + np.r_[0.05, -0.03, 0.04, 0.02, 0.0, 0.0, 0.03, -0.02, 0.0, 0.0, 0.0, 0.01]
+    for _ in range(steps):
+        law.set_state(xi, np.zeros(12))
+        assert law.update(0.005) == Status.OK
+    return law, xi
+
+
+def test_model_based_gains_take_effect_at_the_next_step(robot, desc, config):
+    # Given two identical running laws, one given K_pP x 2 and the CLIK's K_p x 2
+    mb = config.model_based
+    new = dataclasses.replace(
+        config,
+        model_based=dataclasses.replace(
+            mb, K_pP=2.0 * mb.K_pP, clik=dataclasses.replace(mb.clik, K_p=2.0 * mb.clik.K_p)
+        ),
+    )
+    a, xi = _stepped(robot, desc, config, "model_based")
+    b, _ = _stepped(robot, desc, config, "model_based")
+    b.set_gains(new)
+    # Then the new gains are the law's, stacked as blkdiag(K_p, K_phi, K_q) (eq. 23-25)
+    assert b.config is new and b.clik.gains is new.model_based.clik
+    np.testing.assert_array_equal(b.K_P[0:3], 2.0 * mb.K_pP)
+    np.testing.assert_array_equal(b.K_P[3:], a.K_P[3:])
+    np.testing.assert_array_equal(b.K_V, a.K_V)
+    # and the next step differs only through them
+    for law in (a, b):
+        law.set_state(xi, np.zeros(12))
+        law.update(0.005)
+    assert not np.array_equal(a.output.rotor_forces_n, b.output.rotor_forces_n)
+
+
+def test_the_adaptive_estimate_is_kept_and_projected_into_a_shrunk_ball(robot, desc, config):
+    law, _ = _stepped(robot, desc, config, "adaptive")
+    n = law.adaptive.chi_hat.shape[0]
+    chi0 = np.linspace(1.0, 2.0, n)
+    chi0 *= 150.0 / np.linalg.norm(chi0)  # ||chi|| = 150 inside Table III's rho = 200
+    law.adaptive.reset(chi0)
+    regressor = law.adaptive.regressor
+    # A new beta: a new term, chi_hat as it was
+    law.set_gains(apply_param(config, ("adaptive", "beta"), 2.5))
+    assert law.adaptive.beta == 2.5 and law.adaptive.regressor is regressor
+    np.testing.assert_array_equal(law.adaptive.chi_hat, chi0)
+    # A rho above ||chi||: kept as is
+    law.set_gains(apply_param(config, ("adaptive", "rho"), 300.0))
+    assert law.adaptive.rho == 300.0
+    np.testing.assert_array_equal(law.adaptive.chi_hat, chi0)
+    # A rho below it: projected radially onto the ball of eq. (56), chi * rho / ||chi||
+    law.set_gains(apply_param(config, ("adaptive", "rho"), 100.0))
+    np.testing.assert_allclose(law.adaptive.chi_hat, chi0 * (100.0 / 150.0), rtol=1e-12)
+    assert np.linalg.norm(law.adaptive.chi_hat) == pytest.approx(100.0, rel=1e-12)
+    assert law.adaptive.enabled  # the adaptive law stays adaptive
+
+
+def test_the_lyapunov_q_follows_the_gains_or_stays_when_they_make_it_indefinite(
+    robot, desc, config
+):
+    law, _ = _stepped(robot, desc, config, "adaptive")
+    a = config.adaptive
+    q_table = np.array(law.adaptive.q)
+    # K_qV x 2: Q's q11 = q12 k_V + q22 k_P changes with it (eq. 47, 52)
+    doubled = apply_param(config, ("model_based", "K_qV", 0), 2.0 * config.model_based.K_qV[0])
+    law.set_gains(doubled)
+    expected = lyapunov_q(q22=a.Q_velocity, q12=a.Q_cross, K_P=law.K_P, K_V=law.K_V)
+    np.testing.assert_array_equal(law.adaptive.q, expected)
+    assert not np.array_equal(expected, q_table)
+    # k_V = 0.5 puts q12 = 100 above q22 k_V = 50: that Q is not positive definite,
+    # so the term keeps the Q it had; the new K_V itself is taken
+    q_before = np.array(law.adaptive.q)
+    law.set_gains(apply_param(config, ("model_based", "K_qV", 0), 0.5))
+    assert law.K_V[6] == 0.5
+    np.testing.assert_array_equal(law.adaptive.q, q_before)
+
+
+def test_pid_gains_keep_the_integrators_and_a_new_k_i_scales_them_at_once(robot, desc, config):
+    # Given two identical running PIDs, one given K_pI x 2
+    a, xi = _stepped(robot, desc, config, "pid")
+    b, _ = _stepped(robot, desc, config, "pid")
+    new = _pid_config(config, K_pI=2.0 * config.pid.K_pI)
+    b.set_gains(new)
+    assert b.gains is new.pid and b.clik.gains is new.pid.clik
+    np.testing.assert_array_equal(b._int_p, a._int_p)  # the integrators are kept
+    for law in (a, b):
+        law.set_state(xi, np.zeros(12))
+        law.update(0.005)
+    # Then eq. (37): u_f differs by (2 K_pI - K_pI) * integral, the integral being the same
+    np.testing.assert_array_equal(b._int_p, a._int_p)
+    np.testing.assert_allclose(
+        b.output.u_f_W_n - a.output.u_f_W_n, config.pid.K_pI * a._int_p, rtol=1e-9, atol=1e-12
+    )
+
+
+@pytest.mark.parametrize(
+    ("name", "path", "value"),
+    [("pid", ("model_based", "K_pP", 0), 24.0), ("adaptive", ("pid", "K_pP", 0), 30.0)],
+)
+def test_the_other_laws_gains_are_stored_only(robot, desc, config, name, path, value):
+    a, xi = _stepped(robot, desc, config, name)
+    b, _ = _stepped(robot, desc, config, name)
+    new = apply_param(config, path, value)
+    b.set_gains(new)
+    assert b.config is new
+    for law in (a, b):
+        law.set_state(xi, np.zeros(12))
+        law.update(0.005)
+    np.testing.assert_array_equal(b.output.rotor_forces_n, a.output.rotor_forces_n)
+    np.testing.assert_array_equal(b.output.joint_torques_nm, a.output.joint_torques_nm)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from controller.config import ControllerConfig
-from controller.laws import body_torque_from_u_mu, force_from_thrust_and_attitude
+from controller.hierarchical_law import body_torque_from_u_mu, force_from_thrust_and_attitude
 from controller.observer import (
     FilteredDifferentiatorEstimator,
     ModelObserver,
