@@ -37,11 +37,11 @@ from controller.interfaces import Law, Status
 from controller.model import RobotModel
 from controller.reference_filters import CommandFilter, TaylorDifferentiator
 
-#: The laws `make_law` builds, by name (the ``--law`` choices).
+#: The laws `make_law` builds, by name (what ``--law`` takes).
 LAW_NAMES = ("adaptive", "model_based", "pid")
 
 
-def stacked_gains(g: ModelBasedGains) -> tuple[np.ndarray, np.ndarray]:
+def _stacked_gains(g: ModelBasedGains) -> tuple[np.ndarray, np.ndarray]:
     """(K_P, K_V) (12,) each: blkdiag(K_p, K_phi, K_q) of eq. (23)-(25), as diagonals."""
     return np.concatenate((g.K_pP, g.K_phiP, g.K_qP)), np.concatenate((g.K_pV, g.K_phiV, g.K_qV))
 
@@ -76,7 +76,7 @@ class ModelBasedLaw(HierarchicalLaw):
         super().__init__(
             robot=robot, config=config, clik_gains=g.clik, with_coriolis=g.compensate_coriolis
         )
-        self.K_P, self.K_V = stacked_gains(g)
+        self.K_P, self.K_V = _stacked_gains(g)
         self._command_filter = g.reference_filter == "command"
         if self._command_filter:
             self.sigma_r_filter = CommandFilter(
@@ -118,7 +118,7 @@ class ModelBasedLaw(HierarchicalLaw):
         """
         super().set_gains(config)
         g = config.model_based
-        self.K_P, self.K_V = stacked_gains(g)
+        self.K_P, self.K_V = _stacked_gains(g)
         self.clik.gains = g.clik
         self._retune_adaptive(config.adaptive)
 

@@ -163,3 +163,26 @@ def test_the_filter_reanchors_at_rest(robot):
     est.reanchor(xi0 + 0.5)
     xi, xi_dot = est.update(xi0 + 0.5)
     assert np.array_equal(xi, xi0 + 0.5) and np.array_equal(xi_dot, np.zeros(12))
+
+
+def test_what_each_estimator_reports(robot):
+    # The observer reports its estimate, as the last update left it
+    xi0 = robot.desc.initial_xi()
+    obs = ModelObserver(robot, dt_s=DT, bandwidth_rad_s=20.0)
+    obs.reset(xi0, robot.gravity(xi0) + np.r_[1.0, np.zeros(11)])  # accelerating along x
+    xi_hat, xi_dot_hat = obs.update(xi0 + 1e-3)
+    xi_rep, xi_dot_rep = obs.reported_state()
+    assert np.array_equal(xi_rep, xi_hat) and np.array_equal(xi_dot_rep, xi_dot_hat)
+    assert xi_dot_rep[0] > 0.0
+    # The paper's filter reports the sample as is (NaN where missing) and no rates,
+    # although its filtered rates (the law's input) are not zero
+    filt = FilteredDifferentiatorEstimator(tau_s=0.03, dt_s=DT)
+    filt.reset(xi0, np.zeros(12))
+    _, rates = filt.update(xi0 + 0.01)
+    assert np.all(rates[[0, 1, 2]] > 0.0)
+    xi_rep, xi_dot_rep = filt.reported_state()
+    assert np.array_equal(xi_rep, xi0 + 0.01) and np.array_equal(xi_dot_rep, np.zeros(12))
+    blind = xi0.copy()
+    blind[0:6] = math.nan
+    filt.update(blind)
+    assert np.array_equal(filt.reported_state()[0], blind, equal_nan=True)
