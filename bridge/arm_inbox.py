@@ -25,9 +25,8 @@ from bridge.arm_messages import (
     MessageKind,
     PayloadError,
     PayloadReason,
-    SequenceTracker,
-    SeqVerdict,
 )
+from bridge.arm_sequence import SequenceTracker, SeqVerdict
 from bridge.zenoh_config import LinkConfigError  # the link's one configuration error
 
 #: Reasons a received payload is refused, as counted in :attr:`LinkStats.rejected`.
@@ -118,7 +117,7 @@ class MessageInbox:
         Messages kept; when full the oldest is dropped (fresh data matters
         more to a control loop than old data) and counted as overflowed.
     resync_after, max_gap : int
-        See :class:`bridge.arm_messages.SequenceTracker`.
+        See :class:`bridge.arm_sequence.SequenceTracker`.
     gate : AnswerGate, optional
         Judge of each message's ``time_usec`` (the plant's torque_cmd inbox).
     require_peer : bool

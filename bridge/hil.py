@@ -19,14 +19,7 @@ HIL_STATE_QUATERNION  ground truth only: q (w, x, y, z) FRD -> NED, rates rad/s
                       NED (common.xml says mG; PX4's ``SimulatorMavlink`` divides
                       by 1000 into ``vehicle_local_position.ax`` [m/s²], so mm/s²
                       of the kinematic NED acceleration is what it reads)
-ODOMETRY              the noisy pose feed: ``frame_id = MAV_FRAME_LOCAL_NED``
-                      (our world is north-aligned, so no FRD heading offset),
-                      ``child_frame_id = MAV_FRAME_BODY_FRD`` (velocity in body
-                      FRD, as with the angular rates), q FRD -> NED, covariance
-                      diagonals from the stated standard deviations (NaN first
-                      element when unknown), ``estimator_type`` VISION by default
-                      (PX4 routes VISION to ``vehicle_visual_odometry``, which
-                      EKF2 fuses; MOCAP goes to ``vehicle_mocap_odometry``)
+ODOMETRY              the noisy pose feed: `bridge.pose_feed`
 HEARTBEAT             MAV_TYPE_GENERIC, MAV_AUTOPILOT_INVALID, MAV_STATE_ACTIVE
 HIL_ACTUATOR_CONTROLS from PX4: ``controls[0:8]`` are the rotor commands in
                       [0, 1], ``mode`` bit 128 = armed, ``flags`` bit 0 = lockstep
@@ -36,22 +29,9 @@ Identity: the simulator speaks as system 1, component 200 (MAV_COMP_ID_IMU),
 the ids PX4's Gazebo Classic ``mavlink_interface`` (and the simulators modelled
 on it) pack its HIL messages with; PX4's simulator module ignores them.
 
-`HilDecoder` is an incremental parser for the TCP byte stream. Unlike
-pymavlink's own parser, which after a bad frame drops everything the bad header
-claimed, it rescans from the byte after a rejected start marker, so a stray
-0xFD/0xFE in garbage never swallows the valid frame behind it. Frames with an
-unknown id cannot be CRC-checked (no CRC_EXTRA); they are skipped whole only if
-a start marker (or the end of the data) follows them and no frame of a known id
-with a valid CRC starts inside them, otherwise their marker is treated as
-garbage (a truncated frame followed by a valid one can otherwise read as an
-unknown id whose length ends exactly at the next marker). Likewise an
-incomplete candidate is given up as soon as a complete valid frame has arrived
-inside the length it claims: a truncated frame must not hold back the valid
-frame behind it (in strict lockstep that would stall the link until the
-timeout). The price: a frame whose payload tunnels a whole MAVLink frame, and
-that arrives in pieces, is lost, its inner frame decoded instead; nothing on
-the HIL link does that. Signed frames are accepted without checking the signature
-(this link is local, unsigned by PX4).
+Frames go through `bridge.mavlink_stream` (`HilEncoder`, `HilDecoder`); the
+pose feed's ODOMETRY is `bridge.pose_feed`; the types the plant produces are
+`bridge.hil_types`.
 """
 
 from __future__ import annotations
@@ -72,22 +52,19 @@ from bridge.frames import (
     geodetic_from_world,
     magnetic_field_flu_from_frd,
     magnetic_field_frd_from_flu,
-    position_ned_from_world,
-    position_world_from_ned,
     quaternion_ned_frd_from_world_body,
     rotation_world_body_from_quaternion_ned_frd,
     specific_force_flu_from_frd,
     specific_force_frd_from_flu,
-    velocity_flu_from_frd,
-    velocity_frd_from_flu,
     velocity_ned_from_world,
     velocity_world_from_ned,
     world_from_geodetic,
 )
+from bridge.hil_types import GpsFix, VehicleTruth
 
 Array = np.ndarray
-Message = mavlink.MAVLink_message
 
+BASE_PORT = 4560  # PX4's simulator TCP port: the plant of instance N listens on 4560 + N
 SIM_SYSTEM_ID = 1
 SIM_COMPONENT_ID = mavlink.MAV_COMP_ID_IMU  # 200
 
@@ -160,64 +137,6 @@ class HilSensorData:
 
 
 @dataclass(frozen=True)
-class GpsFix:
-    """Contents of a HIL_GPS frame: WGS84 degrees, metres MSL, world velocity (3,) [m/s]."""
-
-    time_usec: int
-    lat_deg: float
-    lon_deg: float
-    alt_msl_m: float
-    v_W_m_s: Array
-    course_over_ground_deg: float  # [0, 360) from north clockwise, NaN unknown
-    eph_m: float
-    epv_m: float
-    fix_type: int
-    satellites_visible: int
-    gps_id: int = 0
-
-
-@dataclass(frozen=True)
-class VehicleTruth:
-    """True vehicle state (what HIL_STATE_QUATERNION carries), project frames.
-
-    Attributes
-    ----------
-    p_WB_W_m : (3,) position of the body origin, world.
-    R_WB : (3, 3) body FLU -> world rotation.
-    v_WB_W_m_s : (3,) velocity, world.
-    omega_B_rad_s : (3,) angular velocity, body.
-    a_WB_W_m_s2 : (3,) kinematic acceleration, world (free fall: (0, 0, -g)).
-    """
-
-    p_WB_W_m: Array
-    R_WB: Array
-    v_WB_W_m_s: Array
-    omega_B_rad_s: Array
-    a_WB_W_m_s2: Array
-
-
-@dataclass(frozen=True)
-class PoseFeed:
-    """The (noisy) pose feed sent as ODOMETRY; standard deviations NaN when unknown.
-
-    Attributes
-    ----------
-    p_WB_W_m, R_WB, v_WB_W_m_s, omega_B_rad_s : as in `VehicleTruth`.
-    position_std_m, orientation_std_rad, velocity_std_m_s, angular_rate_std_rad_s :
-        per-axis 1-sigma of the feed, put on the covariance diagonals.
-    """
-
-    p_WB_W_m: Array
-    R_WB: Array
-    v_WB_W_m_s: Array
-    omega_B_rad_s: Array
-    position_std_m: float = math.nan
-    orientation_std_rad: float = math.nan
-    velocity_std_m_s: float = math.nan
-    angular_rate_std_rad_s: float = math.nan
-
-
-@dataclass(frozen=True)
 class ActuatorCommand:
     """A validated HIL_ACTUATOR_CONTROLS: rotor commands (8,) in [0, 1]."""
 
@@ -235,20 +154,6 @@ class Rejection:
 
     msg_type: str
     reason: str
-
-
-@dataclass
-class DecoderStats:
-    """Counters of a `HilDecoder` (monotonic over its lifetime, across `HilDecoder.restart`)."""
-
-    bytes_in: int = 0
-    frames: int = 0  # frames decoded and returned
-    garbage_bytes: int = 0  # bytes that started no valid frame
-    bad_crc: int = 0  # frames of a known id whose checksum failed
-    bad_frames: int = 0  # frames of a known id that pymavlink could not decode
-    unknown_id: int = 0  # well-framed messages of ids not in common.xml, skipped
-    actuator_rejected: int = 0
-    last_rejection: str = ""
 
 
 # --------------------------------------------------------------------- builders
@@ -331,7 +236,9 @@ def encode_hil_gps(
 ) -> mavlink.MAVLink_hil_gps_message:
     """HIL_GPS from a fix in SI units; world velocity (3,) [m/s] goes out as cm/s NED.
 
-    NaN accuracies or course map to 65535 ("unknown"); integer fields saturate.
+    The keywords are `bridge.hil_types.GpsFix`'s fields: ``encode_hil_gps(time_usec=t,
+    **vars(fix))``. NaN accuracies or course map to 65535 ("unknown"); integer fields
+    saturate.
     """
     v_N_cm_s = velocity_ned_from_world(v_W_m_s) * 100.0
     cog = UINT16_UNKNOWN
@@ -354,14 +261,13 @@ def encode_hil_gps(
     )
 
 
-def decode_hil_gps(msg: mavlink.MAVLink_hil_gps_message) -> GpsFix:
-    """Inverse of `encode_hil_gps` (to the field resolutions: 1e-7 deg, mm, cm/s, cdeg)."""
+def decode_hil_gps(msg: mavlink.MAVLink_hil_gps_message) -> tuple[int, GpsFix]:
+    """Inverse of `encode_hil_gps`: (time_usec, fix), to 1e-7 deg, mm, cm/s and cdeg."""
 
     def unknown_or(value: int, scale: float) -> float:
         return math.nan if value == UINT16_UNKNOWN else value * scale
 
-    return GpsFix(
-        time_usec=int(msg.time_usec),
+    return int(msg.time_usec), GpsFix(
         lat_deg=msg.lat * 1e-7,
         lon_deg=msg.lon * 1e-7,
         alt_msl_m=msg.alt * 1e-3,
@@ -416,99 +322,6 @@ def decode_hil_state_quaternion(
     return int(msg.time_usec), truth
 
 
-def _diagonal_covariance(std_a: float, std_b: float) -> list[float]:
-    """Upper triangle (21,) of diag(a, a, a, b, b, b)²; NaN first element if unknown."""
-    cov = [0.0] * 21
-    if not (math.isfinite(std_a) and math.isfinite(std_b)):
-        cov[0] = math.nan  # MAVLink: "If unknown, assign NaN value to first element"
-        return cov
-    for k, index in enumerate((0, 6, 11, 15, 18, 20)):  # diagonal of a row-major triangle
-        cov[index] = (std_a if k < 3 else std_b) ** 2
-    return cov
-
-
-def _diagonal_std(cov: list[float]) -> tuple[float, float]:
-    """(std of the first three, std of the last three) diagonal entries, NaN if unknown."""
-    if not math.isfinite(cov[0]):
-        return math.nan, math.nan
-    return math.sqrt(max(cov[0], 0.0)), math.sqrt(max(cov[15], 0.0))
-
-
-def encode_odometry(
-    *,
-    time_usec: int,
-    pose: PoseFeed,
-    estimator_type: int = mavlink.MAV_ESTIMATOR_TYPE_VISION,
-    reset_counter: int = 0,
-    quality: int = 100,
-) -> mavlink.MAVLink_odometry_message:
-    """ODOMETRY of the pose feed: pose in LOCAL_NED, twist in BODY_FRD (see module notes)."""
-    R_WB = np.asarray(pose.R_WB, dtype=float)
-    p_N = position_ned_from_world(pose.p_WB_W_m)
-    v_F = velocity_frd_from_flu(R_WB.T @ np.asarray(pose.v_WB_W_m_s, dtype=float))
-    w_F = angular_rate_frd_from_flu(pose.omega_B_rad_s)
-    return mavlink.MAVLink_odometry_message(
-        int(time_usec),
-        mavlink.MAV_FRAME_LOCAL_NED,
-        mavlink.MAV_FRAME_BODY_FRD,
-        *(float(v) for v in p_N),
-        [float(v) for v in quaternion_ned_frd_from_world_body(R_WB)],
-        *(float(v) for v in v_F),
-        *(float(v) for v in w_F),
-        _diagonal_covariance(pose.position_std_m, pose.orientation_std_rad),
-        _diagonal_covariance(pose.velocity_std_m_s, pose.angular_rate_std_rad_s),
-        int(reset_counter),
-        int(estimator_type),
-        int(quality),
-    )
-
-
-def decode_odometry(msg: mavlink.MAVLink_odometry_message) -> tuple[int, PoseFeed] | Rejection:
-    """Inverse of `encode_odometry`; twist may be BODY_FRD or LOCAL_NED, pose LOCAL_NED only."""
-    if msg.frame_id != mavlink.MAV_FRAME_LOCAL_NED:
-        return Rejection("ODOMETRY", f"unsupported frame_id {msg.frame_id} (need LOCAL_NED)")
-    R_WB = rotation_world_body_from_quaternion_ned_frd(np.array(msg.q))
-    v = np.array([msg.vx, msg.vy, msg.vz])
-    if msg.child_frame_id == mavlink.MAV_FRAME_BODY_FRD:
-        v_W = R_WB @ velocity_flu_from_frd(v)
-    elif msg.child_frame_id == mavlink.MAV_FRAME_LOCAL_NED:
-        v_W = velocity_world_from_ned(v)
-    else:
-        return Rejection("ODOMETRY", f"unsupported child_frame_id {msg.child_frame_id}")
-    pos_std, att_std = _diagonal_std(list(msg.pose_covariance))
-    vel_std, rate_std = _diagonal_std(list(msg.velocity_covariance))
-    pose = PoseFeed(
-        p_WB_W_m=position_world_from_ned(np.array([msg.x, msg.y, msg.z])),
-        R_WB=R_WB,
-        v_WB_W_m_s=v_W,
-        omega_B_rad_s=angular_rate_flu_from_frd(
-            np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed])
-        ),
-        position_std_m=pos_std,
-        orientation_std_rad=att_std,
-        velocity_std_m_s=vel_std,
-        angular_rate_std_rad_s=rate_std,
-    )
-    return int(msg.time_usec), pose
-
-
-def odometry_pose_round_trip(p_WB_W_m: Array, R_WB: Array) -> tuple[Array, Array]:
-    """Position (3,) [m] and R_WB (3, 3) as `decode_odometry` reads `encode_odometry`'s back.
-
-    What the link does to the pose, without building, packing and parsing the
-    frame: ODOMETRY carries the NED position and the FRD -> NED quaternion as
-    float32, the only rounding on the way, so this is the codec's own conversions
-    around a float32 cast (which rounds to nearest, as ``struct``'s ``<f`` does).
-    The in-process run models the wire with it; tests pin it to the codec's bits.
-    """
-    p_N = position_ned_from_world(p_WB_W_m).astype(np.float32)
-    q = quaternion_ned_frd_from_world_body(R_WB).astype(np.float32)
-    return (
-        position_world_from_ned(p_N.astype(float)),
-        rotation_world_body_from_quaternion_ned_frd(q.astype(float)),
-    )
-
-
 def encode_hil_actuator_controls(
     *, time_usec: int, motors: Array, armed: bool, lockstep: bool = True
 ) -> mavlink.MAVLink_hil_actuator_controls_message:
@@ -550,170 +363,3 @@ def decode_hil_actuator_controls(
         mode=int(msg.mode),
         flags=int(msg.flags),
     )
-
-
-# ------------------------------------------------------------------- byte level
-
-
-class HilEncoder:
-    """Packs messages into MAVLink 2 frames from one system/component, counting ``seq``."""
-
-    def __init__(
-        self, *, system_id: int = SIM_SYSTEM_ID, component_id: int = SIM_COMPONENT_ID
-    ) -> None:
-        self._mav = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
-
-    def pack(self, msg: Message) -> bytes:
-        """One frame (bytes) of ``msg``; the sequence number advances by one."""
-        frame = msg.pack(self._mav)
-        self._mav.seq = (self._mav.seq + 1) % 256
-        return frame
-
-
-_V1 = mavlink.PROTOCOL_MARKER_V1  # 0xFE
-_V2 = mavlink.PROTOCOL_MARKER_V2  # 0xFD
-_MARKERS = (_V1, _V2)
-_NEED_MORE, _SKIP_BYTE, _UNKNOWN, _FRAME = range(4)
-
-
-class HilDecoder:
-    """Incremental MAVLink parser: ``feed(bytes) -> [messages]``, never losing framing.
-
-    Returns every frame of a message id known to ``common.xml`` whose CRC
-    checks (HEARTBEAT, COMMAND_LONG, HIL_ACTUATOR_CONTROLS, ...); everything
-    else is skipped and counted in `stats`. The internal buffer holds at most
-    an incomplete frame, or an unknown-id frame and the incomplete candidate
-    starting inside it (< 2 x 280 bytes).
-    """
-
-    def __init__(self) -> None:
-        self._mav = mavlink.MAVLink(None)
-        self._buf = bytearray()
-        self.stats = DecoderStats()
-
-    def restart(self) -> None:
-        """A new stream (a reconnection): drop any half frame; `stats` keep counting."""
-        self._buf.clear()
-
-    def feed(self, data: bytes) -> list[Message]:
-        """Append stream bytes; return the messages completed by them, in order."""
-        self.stats.bytes_in += len(data)
-        buf = self._buf
-        buf.extend(data)
-        out: list[Message] = []
-        pos = 0
-        while pos < len(buf):
-            if buf[pos] not in _MARKERS:
-                nxt = self._next_marker(buf, pos + 1)
-                self.stats.garbage_bytes += nxt - pos
-                pos = nxt
-                continue
-            status, length, msg = self._frame_at(buf, pos)
-            if status == _NEED_MORE:
-                break
-            if status == _SKIP_BYTE:  # a false start marker: rescan from the next byte
-                self.stats.garbage_bytes += 1
-                pos += 1
-            elif status == _UNKNOWN:
-                self.stats.unknown_id += 1
-                pos += length
-            else:
-                self.stats.frames += 1
-                out.append(msg)
-                pos += length
-        del buf[:pos]
-        return out
-
-    def decode_actuator_controls(
-        self, msg: mavlink.MAVLink_hil_actuator_controls_message
-    ) -> ActuatorCommand | Rejection:
-        """`decode_hil_actuator_controls`, counting rejections in `stats`."""
-        result = decode_hil_actuator_controls(msg)
-        if isinstance(result, Rejection):
-            self.stats.actuator_rejected += 1
-            self.stats.last_rejection = result.reason
-        return result
-
-    @staticmethod
-    def _next_marker(buf: bytearray, start: int) -> int:
-        hits = [i for i in (buf.find(_V1, start), buf.find(_V2, start)) if i >= 0]
-        return min(hits) if hits else len(buf)
-
-    def _complete_frame_after(self, buf: bytearray, pos: int) -> bool:
-        """True if a complete, CRC-valid frame of a known id starts after ``buf[pos]``.
-
-        The candidate at ``pos`` is incomplete; if its claimed length covers a
-        whole valid frame that has already arrived, the candidate is a truncated
-        frame or garbage. Waiting for it would hold that frame back (in strict
-        lockstep: a stall until the timeout), so its marker is skipped instead.
-        """
-        inner = self._next_marker(buf, pos + 1)
-        while inner < len(buf):
-            if self._frame_at(buf, inner, probe=True)[0] == _FRAME:
-                return True
-            inner = self._next_marker(buf, inner + 1)
-        return False
-
-    def _frame_at(
-        self, buf: bytearray, pos: int, *, probe: bool = False
-    ) -> tuple[int, int, Message | None]:
-        """Classify the candidate frame starting at ``buf[pos]`` (a start marker).
-
-        ``probe``: only ask whether a CRC-valid frame of a known id starts here
-        (no counting, no decoding, unknown ids are not frames).
-        """
-        avail = len(buf) - pos
-        if buf[pos] == _V2:
-            if avail >= 3 and buf[pos + 2] & ~mavlink.MAVLINK_IFLAG_SIGNED:
-                return _SKIP_BYTE, 0, None  # incompatibility flags we cannot parse
-            if avail < mavlink.HEADER_LEN_V2:
-                return _NEED_MORE, 0, None
-            header_len = mavlink.HEADER_LEN_V2
-            msg_id = buf[pos + 7] | buf[pos + 8] << 8 | buf[pos + 9] << 16
-            signed = buf[pos + 2] & mavlink.MAVLINK_IFLAG_SIGNED
-            tail = 2 + (mavlink.MAVLINK_SIGNATURE_BLOCK_LEN if signed else 0)
-        else:
-            if avail < mavlink.HEADER_LEN_V1:
-                return _NEED_MORE, 0, None
-            header_len = mavlink.HEADER_LEN_V1
-            msg_id = buf[pos + 5]
-            tail = 2
-        payload_len = buf[pos + 1]
-        length = header_len + payload_len + tail
-        msg_type = mavlink.mavlink_map.get(msg_id)
-        if msg_type is not None and payload_len > msg_type.unpacker.size:
-            return _SKIP_BYTE, 0, None  # longer than the message can be: not a frame
-        if avail < length:
-            if not probe and self._complete_frame_after(buf, pos):
-                return _SKIP_BYTE, 0, None
-            return _NEED_MORE, 0, None
-        if msg_type is None:
-            if probe:
-                return _SKIP_BYTE, 0, None
-            end = pos + length
-            if not (end == len(buf) or buf[end] in _MARKERS):
-                return _SKIP_BYTE, 0, None
-            inner = self._next_marker(buf, pos + 1)
-            while inner < end:  # a valid frame inside wins: this marker was garbage
-                status, _, _ = self._frame_at(buf, inner, probe=True)
-                if status == _FRAME:
-                    return _SKIP_BYTE, 0, None
-                if status == _NEED_MORE:
-                    return _NEED_MORE, 0, None
-                inner = self._next_marker(buf, inner + 1)
-            return _UNKNOWN, length, None
-        crc_at = pos + header_len + payload_len
-        crc = mavlink.x25crc(buf[pos + 1 : crc_at])
-        crc.accumulate(bytes([msg_type.crc_extra]))
-        if crc.crc != buf[crc_at] | buf[crc_at + 1] << 8:
-            if not probe:
-                self.stats.bad_crc += 1
-            return _SKIP_BYTE, 0, None
-        if probe:
-            return _FRAME, length, None
-        try:
-            msg = self._mav.decode(bytearray(buf[pos : pos + length]))
-        except mavlink.MAVError:
-            self.stats.bad_frames += 1
-            return _SKIP_BYTE, 0, None
-        return _FRAME, length, msg

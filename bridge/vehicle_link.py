@@ -10,7 +10,7 @@ from collections.abc import Callable
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from bridge.hil import HilDecoder
+from bridge.mavlink_stream import HilDecoder
 from bridge.signing import LinkEncoder
 
 MAX_DATAGRAMS_PER_STEP = 256

@@ -59,7 +59,7 @@ from bridge.frames import (
     rotation_ned_frd_from_world_body,
     velocity_ned_from_world,
 )
-from bridge.hil import PoseFeed, encode_odometry
+from bridge.pose_feed import PoseFeed, encode_odometry
 from bridge.vehicle_modes import FlightMode, base_mode, custom_mode
 from bridge.vehicle_state import CommanderStatus, VehicleState
 

@@ -75,20 +75,16 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from bridge.arm_messages import SEQ_MODULO, JointState, TorqueCmd
-from bridge.geometry import (
-    body_rate_from_euler_rates,
-    orientation_error,
-    rotation_from_ypr,
-    ypr_from_rotation,
-)
-from bridge.hil import HilDecoder, HilEncoder, Rejection, decode_odometry
+from bridge.geometry import body_rate_from_euler_rates, orientation_error, rotation_from_ypr
+from bridge.hil import BASE_PORT
 from bridge.hil import encode_hil_actuator_controls as _encode_actuators
+from bridge.mavlink_stream import HilDecoder, HilEncoder
+from bridge.pose_feed import xi_from_pose_message
 from controller.config import DEFAULT_PATH, ControllerConfig
 from controller.loop import MAX_PREDICTED_STEPS, ControlLoop, LoopOutput, sim_time_s
 from controller.model import RobotModel
 from mission.flight import LAND_EE_HEIGHT_M, FlightPlan, figures_text
 
-BASE_PORT = 4560
 EXIT_OK = 0
 EXIT_CONFIG = 2
 EXIT_NO_PLANT = 4  # no plant within the connect timeout
@@ -256,25 +252,6 @@ class ControllerNodeConfig:
         if self.zenoh_connect is not None:
             return self.zenoh_connect
         return default_endpoint(self.instance, host=self.host)
-
-
-# ---------------------------------------------------------------- decoding (pure)
-
-
-def xi_from_pose_message(msg: mavlink.MAVLink_odometry_message, q_rad: np.ndarray) -> np.ndarray:
-    """The measured configuration xi (12,) of an ODOMETRY pose and the joint positions (6,).
-
-    NaN where the codec rejects the message (``q_rad`` NaN when missing): the
-    loop skips such a sample. The in-process run calls this too (wire model).
-    """
-    decoded = decode_odometry(msg)
-    xi = np.full(12, math.nan)
-    if not isinstance(decoded, Rejection):
-        pose = decoded[1]
-        xi[0:3] = pose.p_WB_W_m
-        xi[3:6] = ypr_from_rotation(pose.R_WB)
-    xi[6:12] = q_rad
-    return xi
 
 
 @dataclass

@@ -97,9 +97,10 @@ def _cmd_plant(args: argparse.Namespace) -> int:
 
     from bridge.lockstep import LockstepConfig, LockstepConfigError
     from bridge.robot_description import DescriptionError
-    from plant.failures import CrashConfig, CrashConfigError
+    from plant.guards import CrashConfig, CrashConfigError
     from plant.mjcf import Payload
-    from plant.node import PlantConfigError, PlantNodeConfig, run_plant
+    from plant.node import run_plant
+    from plant.node_config import PlantConfigError, PlantNodeConfig
 
     speed = args.speed_factor
     if speed is None and args.lockstep == "px4":
@@ -178,6 +179,8 @@ def _plant_file_tables(plant_file) -> dict:
         out["sensors"] = SensorConfig(noise=plant_file.sensor_noise)
     if plant_file.disturbances is not None:
         out["disturbances"] = plant_file.disturbances
+    if plant_file.motor is not None:
+        out["motor"] = plant_file.motor
     return out
 
 

@@ -24,7 +24,7 @@ from controller.model import RobotModel
 from controller.tracking_errors import lowlevel_error_norms
 from mission.trajectory import EndEffectorTrajectory
 from plant.disturbances import DisturbanceConfig
-from plant.failures import physics_fault
+from plant.guards import physics_fault
 from plant.mjcf import DEFAULT_INTEGRATOR, Payload, check_integrator
 from plant.physics import MeasurementNoise, Plant, PoseFeedNoise
 
@@ -210,7 +210,7 @@ class PoseWire:
 
     def __init__(self, noise: MeasurementNoise | None) -> None:
         # Imported here: a run without the wire does not load pymavlink (bridge.hil does).
-        from bridge.hil import odometry_pose_round_trip
+        from bridge.pose_feed import odometry_pose_round_trip
 
         self.noise = noise
         self._round_trip = odometry_pose_round_trip
@@ -229,9 +229,8 @@ class PoseWire:
     def through_codec(self, t_us: int, xi_meas: np.ndarray) -> np.ndarray:
         """`__call__` the processes' way: the message built, packed, parsed and decoded."""
         # The two process shells' codecs.
-        from bridge.hil import HilDecoder, HilEncoder
-        from controller.node import xi_from_pose_message
-        from plant.node import pose_feed_message
+        from bridge.mavlink_stream import HilDecoder, HilEncoder
+        from bridge.pose_feed import pose_feed_message, xi_from_pose_message
 
         data = HilEncoder().pack(pose_feed_message(t_us, xi_meas, self.noise))
         (msg,) = HilDecoder().feed(data)

@@ -3,30 +3,38 @@
 Top-level keys are the long options of ``amsitl plant`` without the leading
 dashes (``lockstep = "px4"``, ``frame-period-ms = 4``, ``stale-action = "limp"``):
 they replace the options' defaults, and options given on the command line still
-win. Three tables set what has no option:
+win. Four tables set what has no option:
 
 ``[pose_noise]``     `plant.physics.MeasurementNoise` (the ODOMETRY feed, paper Sec. 6)
 ``[sensor_noise]``   `plant.sensors.SensorNoise` (IMU, magnetometer, barometer, GPS)
 ``[disturbances]``   `plant.disturbances.DisturbanceConfig` (eq. 73-74)
+``[motor]``          `plant.motor.MotorCurve`: the rotors' thrust and drag coefficients and
+                     top speed, each defaulting to ``bridge/robot.toml``'s (which the
+                     controller keeps believing: a mismatched motor)
 
 Unknown keys, wrong types and out-of-range values are errors naming the key.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import tomllib
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
+from bridge.robot_description import RobotDescription
 from plant.disturbances import DisturbanceConfig, DisturbanceConfigError
+from plant.motor import MotorCurve
 from plant.physics import MeasurementNoise
 from plant.sensors import SensorConfigError, SensorNoise
 
+#: Table name -> the defaults its keys replace (the motor's: the robot description's rotors).
 TABLES = {
     "pose_noise": MeasurementNoise,
     "sensor_noise": SensorNoise,
     "disturbances": DisturbanceConfig,
+    "motor": lambda: MotorCurve.from_description(RobotDescription.load()),
 }
 
 
@@ -41,21 +49,21 @@ class PlantFile:
     Attributes
     ----------
     option_defaults : {argparse dest: value} for the plant parser's options.
-    pose_noise, sensor_noise, disturbances : the tables' settings, None when absent.
+    pose_noise, sensor_noise, disturbances, motor : the tables' settings, None when absent.
     """
 
     option_defaults: dict[str, Any]
     pose_noise: MeasurementNoise | None = None
     sensor_noise: SensorNoise | None = None
     disturbances: DisturbanceConfig | None = None
+    motor: MotorCurve | None = None
 
 
 def _table(name: str, raw: Any) -> Any:
-    cls = TABLES[name]
     if not isinstance(raw, dict):
         raise PlantFileError(f"[{name}] must be a table")
-    known = [f.name for f in fields(cls)]
-    defaults = cls()
+    defaults = TABLES[name]()
+    known = [f.name for f in fields(defaults)]
     for key, value in raw.items():
         if key not in known:
             raise PlantFileError(f"[{name}] {key}: unknown (known: {', '.join(known)})")
@@ -66,7 +74,7 @@ def _table(name: str, raw: Any) -> Any:
         if not ok:
             raise PlantFileError(f"[{name}] {key}: expected {what}, got {value!r}")
     try:
-        return cls(**raw)
+        return dataclasses.replace(defaults, **raw)
     except (DisturbanceConfigError, SensorConfigError, ValueError, TypeError) as exc:
         raise PlantFileError(f"[{name}]: {exc}") from None
 

@@ -4,7 +4,8 @@ Bodies: ``vehicle`` (free joint ``root``, origin at the vehicle CoM), the welded
 mounting flange ``arm_base`` (DH frame 0) and ``link1`` .. ``link6`` whose body
 frames are the joint frames J_i (hinge about local z). Actuators, in this order:
 ``rotor0`` .. ``rotor7`` (thrust [N] along the rotor site's z plus the drag
-torque ``yaw_sign * c * thrust`` about it, ctrl in [0, f_max]) and ``joint1`` ..
+torque ``yaw_sign * c * thrust`` about it, ctrl in [0, f_max], c and f_max of the
+plant's `plant.motor.MotorCurve`) and ``joint1`` ..
 ``joint6`` (torque motors [N m]). Sites: ``imu`` (vehicle CoM), ``rotor*``,
 ``ee`` (DH frame 6). Robot geoms collide only with the floor (contype 0,
 conaffinity 1 against a floor of contype 1, conaffinity 0), so the arm never
@@ -21,6 +22,7 @@ import numpy as np
 
 from bridge.geometry import mujoco_qpos_from_xi, quat_wxyz_from_rotation
 from bridge.robot_description import GRAVITY_M_S2, N_JOINTS, DescriptionError, RobotDescription
+from plant.motor import MotorCurve
 
 #: MuJoCo integrators the plant accepts; the first is the default (docs/assumptions.md,
 #: "Integrator": implicit damping for eq. (74), and the Coriolis terms' derivative that
@@ -86,10 +88,14 @@ def _link_geom(i: int, p_next: np.ndarray, radius: float) -> str:
 
 
 def _body_xml(
-    desc: RobotDescription, *, with_keyframe_ctrl: np.ndarray | None, payload: Payload | None = None
+    desc: RobotDescription,
+    *,
+    with_keyframe_ctrl: np.ndarray | None,
+    payload: Payload | None = None,
+    motor: MotorCurve,
 ) -> str:
-    c = desc.drag_to_thrust_m
-    f_max = desc.max_rotor_force_n
+    c = motor.drag_to_thrust_m
+    f_max = motor.max_thrust_n
     ixx, iyy, izz = desc.vehicle_inertia_kg_m2
     hx, hy, hz = desc.body_half_extents_m
     r_link = desc.link_radius_m
@@ -231,6 +237,7 @@ def generate_mjcf(
     timestep_s: float = 0.001,
     integrator: str = DEFAULT_INTEGRATOR,
     payload: Payload | None = None,
+    motor: MotorCurve | None = None,
 ) -> str:
     """MJCF text of the robot with the ``hover`` keyframe.
 
@@ -246,21 +253,24 @@ def generate_mjcf(
         explicitly). Measured side by side in docs/assumptions.md.
     payload : an unmodelled point mass on the last link (None or 0 kg: none); the
         ``hover`` keyframe's controls balance it too.
+    motor : the rotors' curve (`plant.motor.MotorCurve`: f_max is the thrust actuators'
+        ctrl range, c their drag gear); None: the description's rotor constants.
     """
     import mujoco
 
     check_integrator(integrator)
+    motor = motor or MotorCurve.from_description(desc)
 
     def fill(xml: str) -> str:
         return xml.replace("{timestep}", repr(float(timestep_s))).replace(
             "{integrator}", integrator
         )
 
-    draft = fill(_body_xml(desc, with_keyframe_ctrl=None, payload=payload))
+    draft = fill(_body_xml(desc, with_keyframe_ctrl=None, payload=payload, motor=motor))
     ctrl = hover_controls(
         mujoco.MjModel.from_xml_string(draft), mujoco_qpos_from_xi(desc.initial_xi())
     )
-    return fill(_body_xml(desc, with_keyframe_ctrl=ctrl, payload=payload))
+    return fill(_body_xml(desc, with_keyframe_ctrl=ctrl, payload=payload, motor=motor))
 
 
 def load_model(desc: RobotDescription | None = None, **kwargs):

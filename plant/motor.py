@@ -3,11 +3,14 @@
 Pure numpy (no sockets or clocks).
 
 * Rotors: PX4's normalised motor commands u in [0, 1] become thrust through
-  the map of `controller.allocation.Allocation.force_from_command`
-  (f = f_max u^2, rotor speed proportional to u as in Gazebo's motor model);
-  a disarmed autopilot gives zero thrust whatever the channels say. The first
-  order motor lag, when configured, is MuJoCo's actuator filter
-  (``plant/mjcf.py``).
+  the plant's own motor curve (`MotorCurve`): rotor speed omega = u omega_max
+  as in Gazebo's motor model, thrust f = gamma_t omega^2 = f_max u^2 and drag
+  torque gamma_d omega^2 = c f. It defaults to the rotor constants of
+  ``bridge/robot.toml``, which the controller's allocation also reads; set on
+  its own (``[motor]`` of `plant.config_file`) it simulates motors that differ
+  from what the controller believes. A disarmed autopilot gives zero thrust
+  whatever the channels say. The first order motor lag, when configured, is
+  MuJoCo's actuator filter (``plant/mjcf.py``).
 * Arm servos: when the torque command is stale (`bridge.lockstep.ArmWatchdog`)
   the servo either goes limp (zero torque) or holds the pose reached at the
   onset with a joint-space PD, tau = K_p (q_hold - q) - K_d dq, from the
@@ -24,12 +27,60 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controller.allocation import Allocation
-
 Array = np.ndarray
 
 #: Default bandwidth of the hold failsafe [rad/s] (4 Hz).
 HOLD_BANDWIDTH_RAD_S = 2.0 * math.pi * 4.0
+
+
+class MotorCurveError(ValueError):
+    """An impossible motor curve."""
+
+
+@dataclass(frozen=True)
+class MotorCurve:
+    """The rotors' curve: command u in [0, 1] -> speed omega = u omega_max -> thrust and drag.
+
+    Attributes
+    ----------
+    thrust_coefficient_n_s2 : gamma_t, thrust f = gamma_t omega^2 [N s^2].
+    drag_coefficient_nm_s2 : gamma_d, drag torque gamma_d omega^2 [N m s^2] about the rotor axis.
+    max_speed_rad_s : omega_max, the speed at u = 1 [rad/s].
+    """
+
+    thrust_coefficient_n_s2: float
+    drag_coefficient_nm_s2: float
+    max_speed_rad_s: float
+
+    def __post_init__(self) -> None:
+        for name in ("thrust_coefficient_n_s2", "drag_coefficient_nm_s2", "max_speed_rad_s"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not (math.isfinite(value) and value > 0.0):
+                raise MotorCurveError(f"{name} must be finite and > 0, got {value!r}")
+
+    @classmethod
+    def from_description(cls, desc) -> MotorCurve:
+        """The rotor constants of a `bridge.robot_description.RobotDescription`."""
+        return cls(
+            thrust_coefficient_n_s2=desc.thrust_coefficient_n_s2,
+            drag_coefficient_nm_s2=desc.drag_coefficient_nm_s2,
+            max_speed_rad_s=desc.max_speed_rad_s,
+        )
+
+    @property
+    def max_thrust_n(self) -> float:
+        """f_max = gamma_t omega_max^2 [N] (the MuJoCo actuator's ctrl range)."""
+        return self.thrust_coefficient_n_s2 * self.max_speed_rad_s**2
+
+    @property
+    def drag_to_thrust_m(self) -> float:
+        """c = gamma_d / gamma_t [m]: drag torque per newton of thrust (the actuator's gear)."""
+        return self.drag_coefficient_nm_s2 / self.thrust_coefficient_n_s2
+
+    def thrust_n(self, u: Array) -> Array:
+        """Thrusts f = gamma_t (u omega_max)^2 = f_max u^2 [N] of commands u (clipped to [0, 1])."""
+        u = np.clip(u, 0.0, 1.0)
+        return self.max_thrust_n * u * u  # f_max u u: the controller's allocation's own bits
 
 
 class RotorMotors:
@@ -37,17 +88,18 @@ class RotorMotors:
 
     Parameters
     ----------
-    desc : `bridge.robot_description.RobotDescription` (f_max of the rotors).
+    desc : `bridge.robot_description.RobotDescription` (its rotor constants: the default curve).
+    curve : the plant's own `MotorCurve`; None: the description's.
     """
 
-    def __init__(self, desc) -> None:
-        self._allocation = Allocation(desc)
+    def __init__(self, desc, curve: MotorCurve | None = None) -> None:
+        self.curve = curve or MotorCurve.from_description(desc)
 
     def forces_n(self, motors: Array | None, *, armed: bool) -> Array:
         """Rotor thrusts (8,) [N]; ``motors`` None (no command yet) gives zero."""
         if motors is None or not armed:
             return np.zeros(8)
-        return self._allocation.force_from_command(np.asarray(motors, dtype=float))
+        return self.curve.thrust_n(np.asarray(motors, dtype=float))
 
 
 @dataclass(frozen=True)

@@ -24,6 +24,7 @@ from bridge.geometry import (
 from bridge.robot_description import RobotDescription
 from plant.disturbances import DisturbanceConfig
 from plant.mjcf import DEFAULT_INTEGRATOR, Payload, generate_mjcf
+from plant.motor import MotorCurve
 
 
 @dataclass(frozen=True)
@@ -79,6 +80,7 @@ class Plant:
     timestep_s : physics step (1 ms).
     integrator : MuJoCo integrator (`plant.mjcf.INTEGRATORS`; default ``implicit``).
     payload : an unmodelled point mass on the last link (`plant.mjcf.Payload`); None: none.
+    motor : the rotors' curve (`plant.motor.MotorCurve`); None: the description's.
     """
 
     def __init__(
@@ -89,10 +91,13 @@ class Plant:
         timestep_s: float = 0.001,
         integrator: str = DEFAULT_INTEGRATOR,
         payload: Payload | None = None,
+        motor: MotorCurve | None = None,
     ) -> None:
         self.desc = desc
         self.model = mujoco.MjModel.from_xml_string(
-            generate_mjcf(desc, timestep_s=timestep_s, integrator=integrator, payload=payload)
+            generate_mjcf(
+                desc, timestep_s=timestep_s, integrator=integrator, payload=payload, motor=motor
+            )
         )
         # Sensors are read only by the HIL shell (it asks for them explicitly).
         self.data = mujoco.MjData(self.model)

@@ -4,10 +4,11 @@ Pure functions (no sockets, clocks or files): the true state goes in, a sample
 comes out, and every random draw comes from the ``numpy.random.Generator``
 passed in (``rng=None`` means noise-free). Vectors stay in the project's frames
 (world W z-up ENU, body B FLU, ``bridge/frames.py``); MAVLink's NED/FRD axes
-and integer units are applied only by the codec (``bridge/hil.py``). The sample
-dataclasses use the codec's keyword names, so ``encode_hil_sensor(time_usec=t,
-**vars(imu), mag_B_gauss=mag, **vars(baro))`` and
-``encode_hil_gps(time_usec=t, **vars(gps))`` need no glue.
+and integer units are applied only by the codec (``bridge/hil.py``). The GPS fix
+and the true kinematics are the codec's own types (`bridge.hil_types.GpsFix`,
+`bridge.hil_types.VehicleTruth`), and the other samples use its keyword names,
+so ``encode_hil_sensor(time_usec=t, **vars(imu), mag_B_gauss=mag, **vars(baro))``
+and ``encode_hil_gps(time_usec=t, **vars(gps))`` need no glue.
 
 Models (all noise white, zero-mean Gaussian, independent per axis):
 
@@ -49,6 +50,7 @@ from bridge.frames import (
     velocity_ned_from_world,
     world_from_ned,
 )
+from bridge.hil_types import GpsFix, VehicleTruth
 from bridge.robot_description import GRAVITY_M_S2
 
 Array = np.ndarray
@@ -184,40 +186,6 @@ class BaroSample:
     temperature_degc: float
 
 
-@dataclass(frozen=True)
-class GpsSample:
-    """A GPS fix in SI units: WGS84 degrees, metres MSL, world velocity (3,) [m/s].
-
-    ``course_over_ground_deg`` is in [0, 360) from north, clockwise, or NaN
-    when unknown (too slow to tell).
-    """
-
-    lat_deg: float
-    lon_deg: float
-    alt_msl_m: float
-    v_W_m_s: Array
-    course_over_ground_deg: float
-    eph_m: float
-    epv_m: float
-    fix_type: int = 3
-    satellites_visible: int = 10
-
-
-@dataclass(frozen=True)
-class VehicleKinematics:
-    """True kinematics of the vehicle body (field names as ``bridge.hil.VehicleTruth``).
-
-    ``a_WB_W_m_s2`` is the kinematic acceleration of the body origin (free fall:
-    g_W), not the specific force.
-    """
-
-    p_WB_W_m: Array
-    R_WB: Array
-    v_WB_W_m_s: Array
-    omega_B_rad_s: Array
-    a_WB_W_m_s2: Array
-
-
 # ---------------------------------------------------------------------- models
 
 
@@ -331,14 +299,14 @@ def sample_gps(
     v_WB_W_m_s: Array,
     config: SensorConfig,
     rng: np.random.Generator | None,
-) -> GpsSample:
+) -> GpsFix:
     """GPS fix from the true world position (3,) [m] and velocity (3,) [m/s]."""
     noise = config.noise
     h, v = noise.gps_horizontal_std_m, noise.gps_vertical_std_m
     dp = _white(rng, 1.0) * np.array([h, h, v])
     vel = np.asarray(v_WB_W_m_s, dtype=float) + _white(rng, noise.gps_velocity_std_m_s)
     lat_deg, lon_deg, alt_msl_m = geodetic_from_world(np.asarray(p_WB_W_m) + dp, config.home)
-    return GpsSample(
+    return GpsFix(
         lat_deg=lat_deg,
         lon_deg=lon_deg,
         alt_msl_m=alt_msl_m,
@@ -353,7 +321,7 @@ def sample_gps(
 # ---------------------------------------------------------------------- MuJoCo
 
 
-def vehicle_kinematics(model, data, *, body: str = "vehicle") -> VehicleKinematics:
+def vehicle_kinematics(model, data, *, body: str = "vehicle") -> VehicleTruth:
     """True kinematics of a MuJoCo body (default: the ``vehicle`` of ``plant/mjcf.py``).
 
     Reads MuJoCo's derived quantities, so it describes the state they were
@@ -375,7 +343,7 @@ def vehicle_kinematics(model, data, *, body: str = "vehicle") -> VehicleKinemati
     mujoco.mj_objectVelocity(model, data, mujoco.mjtObj.mjOBJ_BODY, bid, vel_local, 1)
     mujoco.mj_objectAcceleration(model, data, mujoco.mjtObj.mjOBJ_BODY, bid, acc_world, 0)
     R_WB = data.xmat[bid].reshape(3, 3).copy()
-    return VehicleKinematics(
+    return VehicleTruth(
         p_WB_W_m=data.xpos[bid].copy(),
         R_WB=R_WB,
         v_WB_W_m_s=R_WB @ vel_local[3:6],

@@ -37,7 +37,8 @@ def test_the_plant_process_steps_with_the_integrator_it_is_given() -> None:
 
     import mujoco
 
-    from plant.node import PlantNode, PlantNodeConfig
+    from plant.node import PlantNode
+    from plant.node_config import PlantNodeConfig
 
     for name, enum in (("RK4", "mjINT_RK4"), ("implicit", "mjINT_IMPLICIT")):
         node = PlantNode(PlantNodeConfig(integrator=name), log=io.StringIO())

@@ -26,12 +26,9 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from bridge.hil import (
-    ActuatorCommand,
-    HilDecoder,
-    HilEncoder,
-    encode_hil_actuator_controls,
-)
+from bridge.hil import ActuatorCommand, encode_hil_actuator_controls
+from bridge.mavlink_stream import HilDecoder, HilEncoder
+from bridge.pose_feed import pose_feed_message
 from bridge.robot_description import RobotDescription
 from bridge.zenoh_link import ArmLink, Role, default_endpoint
 from controller.config import ControllerConfig
@@ -39,8 +36,9 @@ from controller.loop import ControlLoop, float32_motor_channel
 from controller.node import EXIT_NO_PLANT, EXIT_PLANT_GONE
 from deploy.scenario import PoseWire
 from deploy.sitl import free_instance
+from plant.frame_builder import FrameBuilder
 from plant.motor import RotorMotors
-from plant.node import FrameBuilder, PlantNodeConfig, pose_feed_message
+from plant.node_config import PlantNodeConfig
 from plant.physics import MeasurementNoise, Plant
 
 REPO = Path(__file__).resolve().parents[2]
@@ -488,7 +486,7 @@ def test_no_plant_is_a_clear_error(run) -> None:
 
 def test_a_stuck_motor_is_held_at_what_the_plant_produced_for_the_last_answer(desc) -> None:
     # Given a flying controller whose last answer the plant turned into thrusts
-    from bridge.hil import HilDecoder
+    from bridge.mavlink_stream import HilDecoder
     from bridge.vehicle import CommandRequest
     from bridge.vehicle_state import ArmEvent, Peer
     from controller.node import ControllerNode, ControllerNodeConfig

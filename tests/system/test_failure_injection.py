@@ -408,7 +408,7 @@ def _req(p1: float = 101.0, p2: float = 1.0, p3: float = 1.0, link: int = 0):
 
 
 def _plant_ack(result: int) -> mavlink.MAVLink_command_ack_message:
-    from bridge.hil import HilDecoder, HilEncoder
+    from bridge.mavlink_stream import HilDecoder, HilEncoder
 
     data = HilEncoder(component_id=200).pack(
         mavlink.MAVLink_command_ack_message(420, result, 0, 0, 1, 1)

@@ -26,7 +26,8 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from bridge.arm_messages import TorqueCmd
-from bridge.hil import HilEncoder, encode_hil_actuator_controls
+from bridge.hil import encode_hil_actuator_controls
+from bridge.mavlink_stream import HilEncoder
 from bridge.robot_description import RobotDescription
 from tests.system import test_plant_node as base
 from tests.system.test_plant_node import (

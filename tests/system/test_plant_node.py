@@ -26,12 +26,8 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from bridge.arm_messages import TorqueCmd
-from bridge.hil import (
-    HilDecoder,
-    HilEncoder,
-    decode_hil_state_quaternion,
-    encode_hil_actuator_controls,
-)
+from bridge.hil import decode_hil_state_quaternion, encode_hil_actuator_controls
+from bridge.mavlink_stream import HilDecoder, HilEncoder
 from bridge.robot_description import RobotDescription
 from bridge.zenoh_link import ArmLink, Role, default_endpoint
 

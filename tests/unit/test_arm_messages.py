@@ -20,8 +20,6 @@ from bridge.arm_messages import (
     JointState,
     PayloadError,
     PayloadReason,
-    SequenceTracker,
-    SeqVerdict,
     TorqueCmd,
     decode_hello,
     decode_joint_state,
@@ -34,6 +32,7 @@ from bridge.arm_messages import (
     next_seq,
     torque_cmd_key,
 )
+from bridge.arm_sequence import SequenceTracker, SeqVerdict
 
 Q_RAD = np.array([0.1, -0.2, 0.3, -0.4, 0.5, -0.6])
 DQ_RAD_S = np.array([1.0, 2.0, 3.0, 4.0, 5.0, 6.0])

@@ -1,4 +1,4 @@
-"""plant/failures.py: MAV_CMD_INJECT_FAILURE parsing, every failure's effect, physics guards."""
+"""plant/failures.py and plant/guards.py: MAV_CMD_INJECT_FAILURE parsing, every failure's effect, physics guards."""
 
 from __future__ import annotations
 
@@ -10,17 +10,13 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
+from bridge.hil import HIL_SENSOR_ALL
+from bridge.hil_types import GpsFix
+from bridge.pose_feed import ODOMETRY_QUALITY_FAILED, ODOMETRY_QUALITY_OK
 from bridge.robot_description import RobotDescription
 from plant.failures import (
-    DEFAULT_STATE_BOUNDS,
-    HIL_SENSOR_ALL,
-    ODOMETRY_QUALITY_FAILED,
-    ODOMETRY_QUALITY_OK,
     SENSOR_BITS,
     SUPPORTED,
-    CrashConfig,
-    CrashConfigError,
-    CrashDetector,
     FailureState,
     FailureType,
     FailureUnit,
@@ -28,12 +24,18 @@ from plant.failures import (
     Injection,
     MavResult,
     Outcome,
-    StateBounds,
     parse_injection,
+)
+from plant.guards import (
+    DEFAULT_STATE_BOUNDS,
+    CrashConfig,
+    CrashConfigError,
+    CrashDetector,
+    StateBounds,
     physics_fault,
 )
 from plant.physics import Plant
-from plant.sensors import BaroSample, GpsSample, ImuSample
+from plant.sensors import BaroSample, ImuSample
 
 U, T = FailureUnit, FailureType
 ACC, DEN, UNS = MavResult.ACCEPTED, MavResult.DENIED, MavResult.UNSUPPORTED
@@ -59,8 +61,8 @@ def _baro(k: float = 0.0) -> BaroSample:
     )
 
 
-def _gps(k: float = 0.0) -> GpsSample:
-    return GpsSample(
+def _gps(k: float = 0.0) -> GpsFix:
+    return GpsFix(
         lat_deg=47.4 + k,
         lon_deg=8.5 + k,
         alt_msl_m=490.0 + k,

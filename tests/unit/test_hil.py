@@ -1,4 +1,5 @@
-"""bridge/hil.py: HIL message builders, units, actuator validation and the stream parser."""
+"""bridge/hil.py, pose_feed.py, mavlink_stream.py: HIL messages, units, actuator validation,
+the pose feed's ODOMETRY and the stream parser."""
 
 from __future__ import annotations
 
@@ -11,7 +12,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink
 
-from bridge import frames, hil
+from bridge import frames, hil, hil_types, pose_feed
+from bridge import mavlink_stream as mav_stream
 from bridge.geometry import rotation_from_ypr
 
 G = 9.81
@@ -21,7 +23,7 @@ F32 = {"rtol": 1e-6, "atol": 1e-6}  # HIL floats travel as float32
 
 def _through_bytes(msg: mavlink.MAVLink_message) -> mavlink.MAVLink_message:
     """Pack with the simulator's identity and parse back: exactly one message."""
-    out = hil.HilDecoder().feed(hil.HilEncoder().pack(msg))
+    out = mav_stream.HilDecoder().feed(mav_stream.HilEncoder().pack(msg))
     assert len(out) == 1
     return out[0]
 
@@ -73,9 +75,9 @@ def test_hil_sensor_round_trip() -> None:
 
 
 def test_frames_carry_the_simulator_identity_and_sequence() -> None:
-    encoder = hil.HilEncoder()
+    encoder = mav_stream.HilEncoder()
     frames_ = [encoder.pack(_sensor()) for _ in range(3)]
-    out = hil.HilDecoder().feed(b"".join(frames_))
+    out = mav_stream.HilDecoder().feed(b"".join(frames_))
     assert all(f[0] == 0xFD for f in frames_)  # MAVLink 2
     assert [(m.get_srcSystem(), m.get_srcComponent()) for m in out] == [(1, 200)] * 3
     assert [m.get_seq() for m in out] == [0, 1, 2]
@@ -131,7 +133,8 @@ def test_hil_gps_unknowns_and_saturation() -> None:
 
 def test_hil_gps_round_trip() -> None:
     m = _through_bytes(_gps())
-    fix = hil.decode_hil_gps(m)
+    t_us, fix = hil.decode_hil_gps(m)
+    assert t_us == 200_000
     np.testing.assert_allclose(
         frames.world_from_geodetic(fix.lat_deg, fix.lon_deg, fix.alt_msl_m),
         [0.0, 10.0, 2.0],
@@ -140,13 +143,13 @@ def test_hil_gps_round_trip() -> None:
     np.testing.assert_allclose(fix.v_W_m_s, [3.0, 0.0, 1.0])
     assert (fix.course_over_ground_deg, fix.eph_m, fix.epv_m) == (90.0, 1.0, 1.5)
     # the decoded fix re-encodes to the very same fields
-    assert hil.encode_hil_gps(**vars(fix)).to_dict() == m.to_dict()
+    assert hil.encode_hil_gps(time_usec=t_us, **vars(fix)).to_dict() == m.to_dict()
 
 
 # ------------------------------------------------------------ HIL_STATE_QUATERNION
 
 
-def _truth(**overrides) -> hil.VehicleTruth:
+def _truth(**overrides) -> hil_types.VehicleTruth:
     kwargs = {
         "p_WB_W_m": np.array([0.0, 0.0, 1.0]),
         "R_WB": np.eye(3),
@@ -155,7 +158,7 @@ def _truth(**overrides) -> hil.VehicleTruth:
         "a_WB_W_m_s2": np.array([0.0, 0.0, -G]),  # free fall
     }
     kwargs.update(overrides)
-    return hil.VehicleTruth(**kwargs)
+    return hil_types.VehicleTruth(**kwargs)
 
 
 def test_hil_state_quaternion_units() -> None:
@@ -190,7 +193,7 @@ def test_hil_state_quaternion_round_trip() -> None:
 
 
 def test_odometry_frames_and_covariance() -> None:
-    pose = hil.PoseFeed(
+    pose = pose_feed.PoseFeed(
         p_WB_W_m=np.array([1.0, 2.0, 3.0]),
         R_WB=np.eye(3),  # nose East
         v_WB_W_m_s=np.array([1.0, 0.0, 0.0]),  # moving East = forward
@@ -200,7 +203,7 @@ def test_odometry_frames_and_covariance() -> None:
         velocity_std_m_s=0.01,
         angular_rate_std_rad_s=0.02,
     )
-    m = _through_bytes(hil.encode_odometry(time_usec=9, pose=pose))
+    m = _through_bytes(pose_feed.encode_odometry(time_usec=9, pose=pose))
     assert (m.frame_id, m.child_frame_id) == (
         mavlink.MAV_FRAME_LOCAL_NED,
         mavlink.MAV_FRAME_BODY_FRD,
@@ -214,7 +217,7 @@ def test_odometry_frames_and_covariance() -> None:
     np.testing.assert_allclose(cov[diag], [1e-6] * 3 + [2.5e-5] * 3, rtol=1e-6)
     assert np.count_nonzero(np.delete(cov, diag)) == 0
 
-    t_us, back = hil.decode_odometry(m)
+    t_us, back = pose_feed.decode_odometry(m)
     assert t_us == 9
     np.testing.assert_allclose(back.p_WB_W_m, pose.p_WB_W_m, **F32)
     np.testing.assert_allclose(back.v_WB_W_m_s, pose.v_WB_W_m_s, **F32)
@@ -224,13 +227,13 @@ def test_odometry_frames_and_covariance() -> None:
 
 
 def test_odometry_unknown_covariance_and_unsupported_frame() -> None:
-    pose = hil.PoseFeed(
+    pose = pose_feed.PoseFeed(
         p_WB_W_m=np.zeros(3), R_WB=np.eye(3), v_WB_W_m_s=np.zeros(3), omega_B_rad_s=np.zeros(3)
     )
-    m = _through_bytes(hil.encode_odometry(time_usec=1, pose=pose))
+    m = _through_bytes(pose_feed.encode_odometry(time_usec=1, pose=pose))
     assert math.isnan(m.pose_covariance[0]) and math.isnan(m.velocity_covariance[0])
     m.frame_id = mavlink.MAV_FRAME_LOCAL_FRD
-    rejected = hil.decode_odometry(m)
+    rejected = pose_feed.decode_odometry(m)
     assert isinstance(rejected, hil.Rejection) and "frame_id" in rejected.reason
 
 
@@ -247,9 +250,11 @@ def test_odometry_pose_round_trip_gives_the_codecs_bits(p, ypr) -> None:
     """The in-process wire model (float32 cast) equals building, packing, parsing, decoding."""
     p_W, R_WB = np.array(p), rotation_from_ypr(np.array(ypr))
     nan3 = np.full(3, math.nan)
-    pose = hil.PoseFeed(p_WB_W_m=p_W, R_WB=R_WB, v_WB_W_m_s=nan3, omega_B_rad_s=nan3)
-    _, back = hil.decode_odometry(_through_bytes(hil.encode_odometry(time_usec=0, pose=pose)))
-    p_fast, R_fast = hil.odometry_pose_round_trip(p_W, R_WB)
+    pose = pose_feed.PoseFeed(p_WB_W_m=p_W, R_WB=R_WB, v_WB_W_m_s=nan3, omega_B_rad_s=nan3)
+    _, back = pose_feed.decode_odometry(
+        _through_bytes(pose_feed.encode_odometry(time_usec=0, pose=pose))
+    )
+    p_fast, R_fast = pose_feed.odometry_pose_round_trip(p_W, R_WB)
     assert p_fast.tobytes() == back.p_WB_W_m.tobytes()  # bits, signed zeros included
     assert R_fast.tobytes() == back.R_WB.tobytes()
 
@@ -289,7 +294,7 @@ def test_actuator_controls_round_trip() -> None:
 def test_invalid_motor_commands_are_rejected(bad, reason) -> None:
     motors = MOTORS.copy()
     motors[2] = bad
-    decoder = hil.HilDecoder()
+    decoder = mav_stream.HilDecoder()
     msg = _through_bytes(hil.encode_hil_actuator_controls(time_usec=1, motors=motors, armed=True))
     result = decoder.decode_actuator_controls(msg)
     assert isinstance(result, hil.Rejection)
@@ -320,7 +325,7 @@ def _unknown_id_frame(msg_id: int = 0xABCDE, payload: bytes = b"\x01\x02\x03\x04
 
 def _px4_connect_frames() -> list[bytes]:
     """What PX4's SimulatorMavlink sends on connect: HEARTBEAT and SET_MESSAGE_INTERVAL."""
-    px4 = hil.HilEncoder(system_id=1, component_id=1)
+    px4 = mav_stream.HilEncoder(system_id=1, component_id=1)
     hb = mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, 12, 0, 0, 0, 3)
     cmd = mavlink.MAVLink_command_long_message(
         0, 0, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, 115, 5000, 0, 0, 0, 0, 0
@@ -329,7 +334,7 @@ def _px4_connect_frames() -> list[bytes]:
 
 
 def test_parser_recovers_framing_from_a_hostile_stream() -> None:
-    enc = hil.HilEncoder(system_id=1, component_id=1)
+    enc = mav_stream.HilEncoder(system_id=1, component_id=1)
     good = [
         enc.pack(hil.encode_hil_actuator_controls(time_usec=t, motors=MOTORS, armed=True))
         for t in range(4)
@@ -349,7 +354,7 @@ def test_parser_recovers_framing_from_a_hostile_stream() -> None:
             good[3],
         ]
     )
-    decoder = hil.HilDecoder()
+    decoder = mav_stream.HilDecoder()
     out = decoder.feed(stream)
     assert [m.get_type() for m in out] == [
         "HIL_ACTUATOR_CONTROLS",
@@ -365,7 +370,7 @@ def test_parser_recovers_framing_from_a_hostile_stream() -> None:
     assert s.bytes_in == len(stream)
 
     # Byte-by-byte delivery (TCP may split anywhere) gives the same messages.
-    one_by_one = hil.HilDecoder()
+    one_by_one = mav_stream.HilDecoder()
     trickled = [m for i in range(len(stream)) for m in one_by_one.feed(stream[i : i + 1])]
     assert [bytes(m.get_msgbuf()) for m in trickled] == [bytes(m.get_msgbuf()) for m in out]
 
@@ -378,13 +383,13 @@ def test_parser_accepts_mavlink1_and_signed_frames() -> None:
     signer.signing.timestamp = 1
     signed = hil.encode_heartbeat().pack(signer)
     assert v1[0] == 0xFE and signed[2] & mavlink.MAVLINK_IFLAG_SIGNED
-    out = hil.HilDecoder().feed(v1 + signed)
+    out = mav_stream.HilDecoder().feed(v1 + signed)
     assert [m.get_type() for m in out] == ["HEARTBEAT", "HEARTBEAT"]
 
 
 def test_parser_holds_at_most_one_partial_frame() -> None:
-    decoder = hil.HilDecoder()
-    frame = hil.HilEncoder().pack(_sensor())
+    decoder = mav_stream.HilDecoder()
+    frame = mav_stream.HilEncoder().pack(_sensor())
     assert decoder.feed(frame[:-1]) == []
     assert len(decoder.feed(frame[-1:] + bytes(range(0x10, 0x60)))) == 1
     assert decoder.feed(b"") == []
@@ -446,7 +451,7 @@ def test_parser_property_valid_frames_survive_any_interleaving(segments, cuts) -
     data = bytes(stream) + padding
 
     # When it arrives in arbitrary chunks
-    decoder, out, pos = hil.HilDecoder(), [], 0
+    decoder, out, pos = mav_stream.HilDecoder(), [], 0
     for n in cuts:
         out += decoder.feed(data[pos : pos + n])
         pos += n
@@ -495,7 +500,7 @@ def _random_messages(rng: np.random.Generator, n: int):
 
 def test_encoder_frames_equal_pymavlinks_own_packing():
     """Over random field values and 2000+ sequence numbers (wrapping at 256)."""
-    ours = hil.HilEncoder()
+    ours = mav_stream.HilEncoder()
     theirs = mavlink.MAVLink(None, srcSystem=hil.SIM_SYSTEM_ID, srcComponent=hil.SIM_COMPONENT_ID)
     for msg in _random_messages(np.random.default_rng(11), 300):
         expected = msg.pack(theirs)
@@ -506,7 +511,7 @@ def test_encoder_frames_equal_pymavlinks_own_packing():
 def test_encoder_packs_messages_with_text_through_pymavlink():
     msg = mavlink.MAVLink_statustext_message(mavlink.MAV_SEVERITY_INFO, b"plant up", 0, 0)
     theirs = mavlink.MAVLink(None, srcSystem=hil.SIM_SYSTEM_ID, srcComponent=hil.SIM_COMPONENT_ID)
-    assert hil.HilEncoder().pack(msg) == msg.pack(theirs)
+    assert mav_stream.HilEncoder().pack(msg) == msg.pack(theirs)
 
 
 def test_actuator_motors_are_numpys_clip_at_the_tolerance_edges():

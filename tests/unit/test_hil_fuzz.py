@@ -1,4 +1,4 @@
-"""Fuzzing the plant's MAVLink receive path: `bridge.hil.HilDecoder` + `plant.node.PeerInput`.
+"""Fuzzing the plant's MAVLink receive path: `bridge.mavlink_stream.HilDecoder` + `plant.peer_input.PeerInput`.
 
 Property-based (hypothesis) inputs: random bytes, truncated and oversized
 frames, bad CRCs, unknown ids, valid frames carrying NaN / infinite /
@@ -32,11 +32,12 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink
 
-from bridge.hil import MOTOR_RANGE_TOLERANCE, HilDecoder, HilEncoder
+from bridge.hil import MOTOR_RANGE_TOLERANCE
+from bridge.mavlink_stream import HilDecoder, HilEncoder
 from bridge.robot_description import RobotDescription
 from plant.failures import FailureState, MavResult
 from plant.motor import RotorMotors
-from plant.node import PeerInput
+from plant.peer_input import PeerInput
 
 SCALE = int(os.environ.get("AMSITL_FUZZ_SCALE", "1"))
 

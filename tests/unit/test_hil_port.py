@@ -8,10 +8,10 @@ from collections.abc import Iterator
 
 import pytest
 
-from bridge.hil import HilDecoder, HilEncoder
+from bridge.mavlink_stream import HilDecoder, HilEncoder
 from plant.failures import FailureState
 from plant.hil_port import HilPort, HilPortError
-from plant.node import PeerInput
+from plant.peer_input import PeerInput
 
 
 @pytest.fixture

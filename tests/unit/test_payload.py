@@ -11,7 +11,8 @@ from controller.model import RobotModel
 from deploy.cli import main
 from deploy.sitl import SitlConfig, SitlConfigError
 from plant.mjcf import Payload, generate_mjcf
-from plant.node import PlantNode, PlantNodeConfig
+from plant.node import PlantNode
+from plant.node_config import PlantNodeConfig
 from plant.physics import Plant
 
 OFFSET_E_M = (0.02, -0.01, 0.05)

@@ -11,7 +11,7 @@ import pytest
 
 from bridge.geometry import rotation_from_quat_wxyz
 from plant.disturbances import DisturbanceConfig, joint_friction_torque
-from plant.failures import physics_fault
+from plant.guards import physics_fault
 from plant.mjcf import IntegratorError
 from plant.physics import Plant
 

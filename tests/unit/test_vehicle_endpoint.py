@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from bridge.hil import HilDecoder, HilEncoder
+from bridge.mavlink_stream import HilDecoder, HilEncoder
 from bridge.params import vehicle_param_store
 from bridge.signing import LinkEncoder, is_signed, timestamp_from_unix
 from bridge.vehicle import (

@@ -37,7 +37,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink
 
-from bridge.hil import HilDecoder, HilEncoder
+from bridge.mavlink_stream import HilDecoder, HilEncoder
 from bridge.params import vehicle_param_store
 from bridge.vehicle import VehicleEndpoint, VehicleEndpointConfig
 from controller.config import ControllerConfig
