@@ -1,6 +1,6 @@
 """Codec of PX4's simulator MAVLink messages (HIL), for the plant and for its peer.
 
-Pure: message objects and bytes in and out, no sockets or clocks. Builders take
+Pure: message objects in and out, no sockets or clocks. Builders take
 plain numpy arrays and small dataclasses in the project's frames (world ENU
 z-up, body FLU) and SI units; every axis change goes through `bridge.frames`
 and the MAVLink units are applied here:

@@ -69,7 +69,7 @@ def health_counters(node: PlantNode) -> dict:
         "dropped_connections": node.hil_port.counters.dropped,
         "refused_connections": node.hil_port.counters.refused,
         "silent_connections_dropped": node.hil_port.counters.silent_dropped,
-        # the HIL parser's counters, over every connection (`bridge.hil.DecoderStats`)
+        # the HIL parser's counters, over every connection (`bridge.mavlink_stream.DecoderStats`)
         "hil_frames": node.input.decoder.stats.frames,
         "hil_garbage_bytes": node.input.decoder.stats.garbage_bytes,
         "hil_bad_crc": node.input.decoder.stats.bad_crc,

@@ -57,6 +57,7 @@ class MotorCurve:
             value = getattr(self, name)
             if isinstance(value, bool) or not (math.isfinite(value) and value > 0.0):
                 raise MotorCurveError(f"{name} must be finite and > 0, got {value!r}")
+            object.__setattr__(self, name, float(value))
 
     @classmethod
     def from_description(cls, desc) -> MotorCurve:

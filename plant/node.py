@@ -33,12 +33,8 @@ and, atomically, every ``RECORD_CHECKPOINT_S`` of wall time while it runs, so a
 SIGKILLed plant leaves the record of all but its last second.
 
 The shell owns sockets, clocks, signals and the health line (`plant.health`);
-the pure parts (frame contents, the receive path, lockstep, watchdog, actuator
-maps, failures) are tested alone.
-
-Exit codes: 0 done (duration, signal), 3 strict lockstep timeout, 4 no
-autopilot / cannot listen, 6 physics diverged, 7 crashed (``on_crash = "exit"``);
-``amsitl plant`` adds 2 for a bad setting.
+the pure parts are tested alone. Exit codes: below (``amsitl plant`` adds 2
+for a bad setting).
 """
 
 from __future__ import annotations
@@ -62,14 +58,14 @@ from plant.frame_builder import FrameBuilder
 from plant.guards import CrashDetector, physics_fault
 from plant.health import health_counters, health_line, open_recorder
 from plant.hil_port import HilPort
-from plant.motor import HoldGains, RotorMotors, hold_torque_nm
+from plant.motor import HoldGains, MotorCurve, RotorMotors, hold_torque_nm
 from plant.node_config import OnCrash, PlantNodeConfig
 from plant.peer_input import PeerInput
 from plant.physics import Plant
 from plant.truth_record import RECORD_CHECKPOINT_S, TruthRecord
 
-EXIT_OK = 0
-EXIT_STRICT_TIMEOUT = 3
+EXIT_OK = 0  # done: duration reached, or a signal
+EXIT_STRICT_TIMEOUT = 3  # strict lockstep timeout with on_timeout = "exit"
 EXIT_NO_PEER = 4  # no autopilot within the connect timeout, or the ports are unavailable
 EXIT_DIVERGED = 6  # MuJoCo's state went NaN/Inf/huge (and MuJoCo reset it): results invalid
 EXIT_CRASHED = 7  # the vehicle crashed and on_crash is "exit"
@@ -99,13 +95,14 @@ class PlantNode:
         self.config = config
         self.log = log or sys.stderr
         desc = desc or RobotDescription.load()
+        curve = config.motor or MotorCurve.from_description(desc)  # the plant's own rotors
         self.plant = Plant(
             desc,
             disturbances=config.disturbances,
             timestep_s=config.physics_step_us * 1e-6,
             integrator=config.integrator,
             payload=config.payload,
-            motor=config.motor,
+            motor=curve,
         )
         self.failures = FailureState(seed=config.seed, enabled=config.failure_injection)
         self.frames = FrameBuilder(self.plant, config, self.failures)
@@ -117,7 +114,7 @@ class PlantNode:
         self.crash = CrashDetector(self.plant.model, config.crash)
         self.lock = Lockstep(config.lockstep)
         self.watchdog = ArmWatchdog(max_age_us=config.stale_after_us)
-        self.motors = RotorMotors(desc, config.motor)
+        self.motors = RotorMotors(desc, curve)
         self.substeps = config.lockstep.frame_period_us // config.physics_step_us
         full_m = np.zeros((self.plant.model.nv, self.plant.model.nv))
         mujoco.mj_fullM(self.plant.model, self.plant.data, full_m)

@@ -61,7 +61,7 @@ class PlantNodeConfig:
         the run (true pose, rotor thrusts, joint torques, disturbance); None = off.
     recording_id : Rerun recording id shared with the other processes of the run.
     failure_injection : accept MAV_CMD_INJECT_FAILURE (False: every one DENIED).
-    crash : what counts as a crash (`plant.failures.CrashConfig`).
+    crash : what counts as a crash (`plant.guards.CrashConfig`).
     on_crash : continue (report only) or exit with `plant.node.EXIT_CRASHED`.
     integrator : MuJoCo integrator (`plant.mjcf.INTEGRATORS`).
     payload : an unmodelled point mass on the last link (`plant.mjcf.Payload`); None: none.

@@ -53,7 +53,7 @@ class Inbound:
 class PeerInput:
     """The plant's MAVLink receive path without the socket: bytes in, validated effects out.
 
-    Framing and CRC (`bridge.hil.HilDecoder`), actuator validation
+    Framing and CRC (`bridge.mavlink_stream.HilDecoder`), actuator validation
     (`bridge.hil.decode_hil_actuator_controls`: finite, in [0, 1]) and failure
     commands (answered with COMMAND_ACK). Nothing invalid leaves it: a
     rejected actuator message only counts, a refused command only changes the

@@ -48,7 +48,7 @@ class PoseFeedNoise:
     Sample k of a run is xi_k + N(0, diag(std)^2), with one draw of 12 normals
     per sample from ``numpy.random.default_rng(seed)`` and nothing else drawn
     from that generator. The plant process draws one sample per frame from
-    frame 0 (`plant.node.FrameBuilder`) and the in-process run one per control
+    frame 0 (`plant.frame_builder.FrameBuilder`) and the in-process run one per control
     step from step 0 (`deploy.scenario.run_in_process`); with a 5 ms frame both
     see the same sequence, which is what makes the two runs identical.
 

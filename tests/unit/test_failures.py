@@ -1,4 +1,4 @@
-"""plant/failures.py and plant/guards.py: MAV_CMD_INJECT_FAILURE parsing, every failure's effect, physics guards."""
+"""plant/failures.py and plant/guards.py: MAV_CMD_INJECT_FAILURE, every failure's effect, guards."""
 
 from __future__ import annotations
 

@@ -259,6 +259,35 @@ def test_odometry_pose_round_trip_gives_the_codecs_bits(p, ypr) -> None:
     assert R_fast.tobytes() == back.R_WB.tobytes()
 
 
+def test_pose_feed_message_and_xi_from_pose_message_invert_each_other() -> None:
+    """The plant's ODOMETRY of xi and the controller's xi of it: float32 pose, exact joints."""
+    from plant.physics import MeasurementNoise
+
+    xi = np.array([0.3, -1.2, 2.0, 0.4, -0.2, 0.1, 0.1, 0.8, -0.3, 0.2, 0.8, -0.5])
+    noise = MeasurementNoise()
+    m = _through_bytes(pose_feed.pose_feed_message(5000, xi, noise))
+    assert (m.time_usec, m.quality) == (5000, pose_feed.ODOMETRY_QUALITY_OK)
+    assert np.isnan([m.vx, m.vy, m.vz, m.rollspeed]).all()  # velocities not measured
+    np.testing.assert_allclose(m.pose_covariance[0], noise.vehicle_position_m**2, rtol=1e-6)
+    np.testing.assert_allclose(m.pose_covariance[15], noise.vehicle_orientation_rad**2, rtol=1e-6)
+    back = pose_feed.xi_from_pose_message(m, xi[6:12])
+    np.testing.assert_allclose(back[0:6], xi[0:6], rtol=0, atol=2e-7)  # float32 on the wire
+    assert back[6:12].tobytes() == xi[6:12].tobytes()  # joints travel on Zenoh, not here
+    # No noise model: zero covariance; a failed feed: NaN pose, covariance unknown.
+    assert _through_bytes(pose_feed.pose_feed_message(0, xi, None)).pose_covariance[0] == 0.0
+    failed = xi.copy()
+    failed[0:6] = math.nan
+    f = _through_bytes(
+        pose_feed.pose_feed_message(0, failed, noise, quality=pose_feed.ODOMETRY_QUALITY_FAILED)
+    )
+    assert f.quality == -1 and math.isnan(f.pose_covariance[0])
+    assert np.isnan(pose_feed.xi_from_pose_message(f, xi[6:12])[0:6]).all()
+    # A message the codec rejects gives NaN, with the joints kept.
+    m.frame_id = mavlink.MAV_FRAME_LOCAL_FRD
+    rejected = pose_feed.xi_from_pose_message(m, xi[6:12])
+    assert np.isnan(rejected[0:6]).all() and rejected[6:12].tobytes() == xi[6:12].tobytes()
+
+
 # ------------------------------------------------------------ HIL_ACTUATOR_CONTROLS
 
 

@@ -50,6 +50,12 @@ def test_file_sets_defaults_and_the_command_line_wins(tmp_path, captured, capsys
         ("[disturbances]\naerodynamic_enabled = 1\n", "expected true or false"),
         ("[sensor_noise]\nbaro_pressure_std_pa = -1\n", "must be finite and >= 0"),
         ("lockstep = \n", "plant.toml"),
+        (
+            "[motor]\nthrust_coefficient_n_s2 = -1e-6\n",
+            r"\[motor\]: thrust_coefficient_n_s2 must be",
+        ),
+        ("[motor]\nmax_rpm = 9000\n", r"\[motor\] max_rpm: unknown"),
+        ('[motor]\nmax_speed_rad_s = "fast"\n', r"\[motor\] max_speed_rad_s: expected a number"),
     ],
 )
 def test_bad_files_are_clear_errors(tmp_path, captured, capsys, text: str, match: str) -> None:
@@ -63,3 +69,23 @@ def test_bad_files_are_clear_errors(tmp_path, captured, capsys, text: str, match
 def test_a_missing_file_is_a_clear_error(tmp_path, captured, capsys) -> None:
     assert cli.main(["plant", "--config", str(tmp_path / "nope.toml")]) == 2
     assert "cannot read" in capsys.readouterr().err
+
+
+def test_motor_table_gives_the_plant_its_own_curve(tmp_path, captured) -> None:
+    """Only the keys given change; the rest are bridge/robot.toml's (what the controller uses)."""
+    from bridge.robot_description import RobotDescription
+
+    desc = RobotDescription.load()
+    path = tmp_path / "plant.toml"
+    path.write_text(f"[motor]\nthrust_coefficient_n_s2 = {0.95 * desc.thrust_coefficient_n_s2!r}\n")
+    assert cli.main(["plant", "--config", str(path)]) == 0
+    motor = captured["config"].motor
+    assert motor.thrust_coefficient_n_s2 == 0.95 * desc.thrust_coefficient_n_s2
+    assert motor.drag_coefficient_nm_s2 == desc.drag_coefficient_nm_s2
+    assert motor.max_speed_rad_s == desc.max_speed_rad_s
+    assert motor.max_thrust_n == pytest.approx(0.95 * desc.max_rotor_force_n, rel=1e-12)
+
+
+def test_without_a_motor_table_the_plant_uses_the_description(tmp_path, captured) -> None:
+    assert cli.main(["plant"]) == 0
+    assert captured["config"].motor is None  # plant.motor.RotorMotors: the description's rotors

@@ -134,7 +134,7 @@ def test_barometer_saturates_outside_its_model_and_never_reads_complex() -> None
 
 
 def test_every_sensor_reads_real_and_finite_on_the_physics_guards_bounds() -> None:
-    """The plant samples sensors only from states `plant.failures.physics_fault` passes:
+    """The plant samples sensors only from states `plant.guards.physics_fault` passes:
     at its bounds (position 1 km any way, speed 200 m/s, rate 200 rad/s) all is finite."""
     from plant.guards import DEFAULT_STATE_BOUNDS as B
 
