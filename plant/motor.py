@@ -11,7 +11,7 @@ Pure numpy (no sockets or clocks).
   from what the controller believes. A disarmed autopilot gives zero thrust
   whatever the channels say. The first order motor lag, when configured, is
   MuJoCo's actuator filter (``plant/mjcf.py``).
-* Arm servos: when the torque command is stale (`bridge.lockstep.ArmWatchdog`)
+* Arm servos (`ArmServos`): when the torque command is stale (`bridge.lockstep.ArmWatchdog`)
   the servo either goes limp (zero torque) or holds the pose reached at the
   onset with a joint-space PD, tau = K_p (q_hold - q) - K_d dq, from the
   servos' own encoders (the true joint state). The gains place each joint,
@@ -128,3 +128,33 @@ class HoldGains:
 def hold_torque_nm(*, q_rad: Array, dq_rad_s: Array, q_hold_rad: Array, gains: HoldGains) -> Array:
     """Failsafe torque (6,) [N m] holding ``q_hold_rad``: K_p (q_hold - q) - K_d dq."""
     return gains.kp * (np.asarray(q_hold_rad) - q_rad) - gains.kd * np.asarray(dq_rad_s)
+
+
+class ArmServos:
+    """The arm servos: the commanded torques, or their failsafe while the command is stale.
+
+    Parameters
+    ----------
+    gains : the hold failsafe's gains.
+    hold : True: hold the pose at the onset of staleness; False: go limp (zero torque).
+    """
+
+    def __init__(self, gains: HoldGains, *, hold: bool) -> None:
+        self.gains = gains
+        self.hold = hold
+        self._q_hold: Array | None = None  # the pose held since the onset, None while fresh
+
+    def torque_nm(
+        self, *, stale: bool, q_rad: Array, dq_rad_s: Array, commanded_nm: Array
+    ) -> Array:
+        """Joint torques (6,) [N m] over the next frame, from the servos' encoders q, dq (6,)."""
+        if not stale:
+            self._q_hold = None
+            return commanded_nm
+        if self._q_hold is None:
+            self._q_hold = q_rad.copy()
+        if not self.hold:
+            return np.zeros(6)
+        return hold_torque_nm(
+            q_rad=q_rad, dq_rad_s=dq_rad_s, q_hold_rad=self._q_hold, gains=self.gains
+        )

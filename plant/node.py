@@ -58,7 +58,7 @@ from plant.frame_builder import FrameBuilder
 from plant.guards import CrashDetector, physics_fault
 from plant.health import health_counters, health_line, open_recorder
 from plant.hil_port import HilPort
-from plant.motor import HoldGains, MotorCurve, RotorMotors, hold_torque_nm
+from plant.motor import ArmServos, HoldGains, MotorCurve, RotorMotors
 from plant.node_config import OnCrash, PlantNodeConfig
 from plant.peer_input import PeerInput
 from plant.physics import Plant
@@ -118,8 +118,11 @@ class PlantNode:
         self.substeps = config.lockstep.frame_period_us // config.physics_step_us
         full_m = np.zeros((self.plant.model.nv, self.plant.model.nv))
         mujoco.mj_fullM(self.plant.model, self.plant.data, full_m)
-        self.hold_gains = HoldGains.from_inertia(
-            np.diag(full_m)[6:], bandwidth_rad_s=config.hold_bandwidth_rad_s
+        self.servos = ArmServos(
+            HoldGains.from_inertia(
+                np.diag(full_m)[6:], bandwidth_rad_s=config.hold_bandwidth_rad_s
+            ),
+            hold=config.stale_action is StaleAction.HOLD,
         )
         self.k = 0
         self.stop_reason = ""
@@ -132,7 +135,6 @@ class PlantNode:
         self._armed = False
         self._tau = np.zeros(6)
         self._tau_t_us = -1
-        self._q_hold: np.ndarray | None = None
         self._last_frame = b""
         self.wall0_s = self.cpu0_s = math.nan
         self._next_health = math.inf
@@ -293,24 +295,15 @@ class PlantNode:
         forces = self.motors.forces_n(None if lost else self._motors, armed=self._armed)
         forces = self.failures.rotor_thrusts_n(forces)  # a stuck rotor ignores arming and links
         episodes = self.watchdog.episodes
-        if self.watchdog.update(t_us):
-            q, dq = data.qpos[7:13], data.qvel[6:12]
-            if self.watchdog.episodes > episodes:
-                self._say(
-                    f"arm torque command stale at t={t_us * 1e-6:.3f} s "
-                    f"(older than {self.config.stale_after_us} us): {self.config.stale_action}"
-                )
-            if self._q_hold is None:
-                self._q_hold = q.copy()
-            if self.config.stale_action is StaleAction.HOLD:
-                tau = hold_torque_nm(
-                    q_rad=q, dq_rad_s=dq, q_hold_rad=self._q_hold, gains=self.hold_gains
-                )
-            else:
-                tau = np.zeros(6)
-        else:
-            self._q_hold = None
-            tau = self._tau
+        stale = self.watchdog.update(t_us)
+        if self.watchdog.episodes > episodes:
+            self._say(
+                f"arm torque command stale at t={t_us * 1e-6:.3f} s "
+                f"(older than {self.config.stale_after_us} us): {self.config.stale_action}"
+            )
+        tau = self.servos.torque_nm(
+            stale=stale, q_rad=data.qpos[7:13], dq_rad_s=data.qvel[6:12], commanded_nm=self._tau
+        )
         plant = self.plant
         plant.set_controls(forces, tau)
         observed = self.record is not None or self.recorder is not None

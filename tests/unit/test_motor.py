@@ -12,7 +12,7 @@ import pytest
 from bridge.robot_description import GRAVITY_M_S2, RobotDescription
 from controller.allocation import Allocation
 from plant.mjcf import generate_mjcf
-from plant.motor import MotorCurve, MotorCurveError, RotorMotors
+from plant.motor import ArmServos, HoldGains, MotorCurve, MotorCurveError, RotorMotors
 from plant.node import PlantNode
 from plant.node_config import PlantNodeConfig
 
@@ -90,3 +90,33 @@ def test_a_weaker_motor_lowers_the_plants_thrust_while_the_controller_is_unchang
     v_weak = _com_velocity_after_one_step(mismatched, u_hover)
     assert abs(v_same[2]) < 1e-9
     assert v_weak[2] == pytest.approx(-0.05 * GRAVITY_M_S2 * 1e-3, rel=1e-3)
+
+
+# ------------------------------------------------------------ arm servo failsafe
+
+
+def test_hold_gains_place_each_joint_critically_damped_at_the_bandwidth() -> None:
+    m = np.array([0.5, 0.2, 0.1, 0.01, 0.005, 1e-4])
+    gains = HoldGains.from_inertia(m, bandwidth_rad_s=10.0)
+    np.testing.assert_allclose(gains.kp, m * 100.0)  # K_p = M_ii omega^2
+    np.testing.assert_allclose(gains.kd, m * 20.0)  # K_d = 2 zeta M_ii omega, zeta = 1
+    with pytest.raises(ValueError, match="positive"):
+        HoldGains.from_inertia(np.zeros(6))
+
+
+def test_servos_pass_fresh_commands_and_hold_the_onset_pose_when_stale() -> None:
+    gains = HoldGains(kp=np.full(6, 2.0), kd=np.full(6, 0.5))
+    servos, limp = ArmServos(gains, hold=True), ArmServos(gains, hold=False)
+    tau_cmd, q0, q1, dq = np.arange(6.0), np.full(6, 0.1), np.full(6, 0.3), np.full(6, -1.0)
+    for s in (servos, limp):
+        assert s.torque_nm(stale=False, q_rad=q0, dq_rad_s=dq, commanded_nm=tau_cmd) is tau_cmd
+    # Stale at q0: the pose at the onset is held, tau = K_p (q_hold - q) - K_d dq (by hand).
+    out = servos.torque_nm(stale=True, q_rad=q0, dq_rad_s=dq, commanded_nm=tau_cmd)
+    np.testing.assert_allclose(out, np.full(6, 0.5))  # 2 (0.1 - 0.1) - 0.5 (-1)
+    out = servos.torque_nm(stale=True, q_rad=q1, dq_rad_s=dq, commanded_nm=tau_cmd)
+    np.testing.assert_allclose(out, np.full(6, 2.0 * (0.1 - 0.3) + 0.5))  # still q0's pose
+    assert not limp.torque_nm(stale=True, q_rad=q0, dq_rad_s=dq, commanded_nm=tau_cmd).any()
+    # A fresh command ends the episode: the next one holds the pose of its own onset.
+    servos.torque_nm(stale=False, q_rad=q1, dq_rad_s=dq, commanded_nm=tau_cmd)
+    out = servos.torque_nm(stale=True, q_rad=q1, dq_rad_s=np.zeros(6), commanded_nm=tau_cmd)
+    np.testing.assert_allclose(out, np.zeros(6))
