@@ -39,7 +39,7 @@ are applied before the frame's control step (`mission.flight.FlightPlan`):
   never reports ON_GROUND: disarm with force after a land);
 * parameters: applied to the running law at once (`refresh_law`);
 * at the end of a mission, one STATUSTEXT with its tracking figures
-  (`mission.flight.figures_text`);
+  (`mission.figures.figures_text`);
 * failure injection (MAV_CMD_INJECT_FAILURE, 420, e.g. MAVSDK's
   ``failure.inject``): forwarded to the plant on the TCP link before this
   frame's answer, the plant's COMMAND_ACK relayed to the requester, FAILED
@@ -86,7 +86,8 @@ from bridge.hil import encode_hil_actuator_controls as _encode_actuators
 from controller.config import DEFAULT_PATH, ControllerConfig
 from controller.loop import MAX_PREDICTED_STEPS, ControlLoop, LoopOutput, sim_time_s
 from controller.model import RobotModel
-from mission.flight import LAND_EE_HEIGHT_M, FlightPlan, figures_text
+from mission.figures import figures_text
+from mission.flight import LAND_EE_HEIGHT_M, FlightPlan
 
 BASE_PORT = 4560
 EXIT_OK = 0

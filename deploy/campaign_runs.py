@@ -165,7 +165,8 @@ class Inputs:
             return None
         ident = json.dumps([helix, path], sort_keys=True)
         if ident not in self._trajectories:
-            from mission.client import MissionFileError, case_study_start_pose, read_waypoint_file
+            from deploy.scenario import case_study_start_pose
+            from mission.client import MissionFileError, read_waypoint_file
             from mission.trajectory import HelixTrajectory, TrajectoryError
 
             try:

@@ -527,7 +527,8 @@ def _mission_items(args: argparse.Namespace):
     """The items of ``mission fly helix`` / ``mission fly FILE``; raises ValueError on bad input."""
     import math
 
-    from mission.client import case_study_start_pose, read_waypoint_file
+    from deploy.scenario import case_study_start_pose
+    from mission.client import read_waypoint_file
     from mission.encoding import encode
     from mission.trajectory import HelixTrajectory
 

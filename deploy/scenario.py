@@ -238,6 +238,16 @@ class PoseWire:
         return xi_from_pose_message(msg, xi_meas[6:12])
 
 
+def case_study_start_pose(desc: RobotDescription | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """End-effector pose (p (3,) [m], R (3, 3)) at the case study's initial hover.
+
+    The configuration is ``desc.initial_xi()`` (``bridge/robot.toml``), the pose its
+    forward kinematics (eq. 2, 4): where the paper's helix and ``mission fly helix`` start.
+    """
+    desc = desc or RobotDescription.load()
+    return RobotModel(desc).end_effector_pose(desc.initial_xi())
+
+
 def control_steps(duration_s: float, period_us: int) -> int:
     """Control steps of a run: frames the plant advances before t >= duration (ceil)."""
     return -(-round(duration_s * 1e6) // period_us)

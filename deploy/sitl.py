@@ -765,7 +765,7 @@ class Launcher:
         from bridge.robot_description import RobotDescription
         from controller.model import RobotModel
         from deploy.scenario import metrics
-        from mission.flight import parse_figures
+        from mission.figures import parse_figures
 
         cfg = self.config
         complete = outcome.code == EXIT_OK

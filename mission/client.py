@@ -9,7 +9,7 @@ PX4 SITL's API link; mavsdk's C++ core runs in this process):
 3. arm, start (``start_mission``: DO_SET_MODE AUTO/MISSION), and show the
    progress (``mission_progress``, items reached) on stderr;
 4. wait, within ``timeout_s`` of wall time, for the end of the mission and the
-   controller's tracking-figures STATUSTEXT (`mission.flight.figures_text`),
+   controller's tracking-figures STATUSTEXT (`mission.figures.figures_text`),
    print them on stdout and exit 0.
 
 Every refusal shows the vehicle's reason (the STATUSTEXTs it sent meanwhile).
@@ -52,7 +52,7 @@ from typing import TextIO
 import numpy as np
 
 from mission.encoding import EndEffectorMission, MissionItem, decode, from_mavsdk, to_mavsdk
-from mission.flight import TrackingFigures, figures_text, parse_figures
+from mission.figures import TrackingFigures, figures_text, parse_figures
 from mission.trajectory import PoseWaypointTrajectory, TrajectoryError
 
 EXIT_OK = 0
@@ -117,15 +117,6 @@ def read_waypoint_file(path: str | Path) -> PoseWaypointTrajectory:
         return PoseWaypointTrajectory(waypoints)
     except TrajectoryError as exc:
         raise MissionFileError(f"{path}: {exc}") from None
-
-
-def case_study_start_pose(desc=None) -> tuple[np.ndarray, np.ndarray]:
-    """End-effector pose (p, R) at the case study's initial hover (``bridge/robot.toml``)."""
-    from bridge.robot_description import RobotDescription
-    from controller.model import RobotModel
-
-    desc = desc or RobotDescription.load()
-    return RobotModel(desc).end_effector_pose(desc.initial_xi())
 
 
 def first_difference(sent: tuple[MissionItem, ...], back: tuple[MissionItem, ...]) -> str | None:

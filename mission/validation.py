@@ -11,11 +11,12 @@ what the vehicle would fly after the float32/0.1 mm rounding of the wire. In ord
    speed at u = 1/2, acceleration at u = (1 -+ 1/sqrt 5) / 2);
 4. workspace: every sampled end-effector position lies in the workspace box;
 5. reachability (:class:`Reachability`): a first-order CLIK on the kinematic model
-   (vehicle roll and pitch held at 0, i.e. hover, the attitude the vehicle has
-   at low accelerations) converges to every pose sampled along the path, at most
-   ``path_step_m`` / ``path_step_rad`` apart, warm-started from the previous
-   solution so the posture evolves as the flying CLIK's would, with the joints
-   inside their limits (less a margin) and the vehicle above a minimum altitude.
+   (a :class:`KinematicModel` the caller injects; vehicle roll and pitch held at 0,
+   i.e. hover, the attitude the vehicle has at low accelerations) converges to
+   every pose sampled along the path, at most ``path_step_m`` / ``path_step_rad``
+   apart, warm-started from the previous solution so the posture evolves as the
+   flying CLIK's would, with the joints inside their limits (less a margin) and
+   the vehicle above a minimum altitude.
 
 A failed check raises :class:`MissionRejectedError` naming the item to blame and, where
 one field decides it (a waypoint time that makes a segment too fast, the helix
@@ -27,6 +28,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
@@ -187,7 +189,7 @@ def path_samples(
         out.append((traj.t_start_s, 1))
         for k in range(1, n + 1):
             # Equal steps of the path parameter s (not of time): invert s(t) by bisection.
-            out.append((_time_at_progress(traj, k / n), 1))
+            out.append((_segment_time_at_progress(traj.t_start_s, traj.motion_end_s, k / n), 1))
         return out
     assert isinstance(traj, PoseWaypointTrajectory)
     wps = traj.waypoints
@@ -202,10 +204,6 @@ def path_samples(
         # Equal steps in s: u(s) for the septic law is not linear, bisection as above.
         out.extend((_segment_time_at_progress(a.t_s, b.t_s, j / n), k + 2) for j in range(1, n + 1))
     return out
-
-
-def _time_at_progress(h: HelixTrajectory, s: float) -> float:
-    return _segment_time_at_progress(h.t_start_s, h.motion_end_s, s)
 
 
 def _segment_time_at_progress(t0: float, t1: float, s: float) -> float:
@@ -244,6 +242,37 @@ def check_workspace(
 # ----------------------------------------------------------------- reachability
 
 
+class KinematicTerms(Protocol):
+    """The model terms :class:`Reachability` reads at one configuration (paper coordinates).
+
+    p_e (3,) end-effector position [m] (eq. 2), R_e (3, 3) its orientation (eq. 4),
+    J (6, 12) the Jacobian J_xi, v_e = J dxi in world axes (eq. 7-8).
+    """
+
+    @property
+    def p_e(self) -> Array: ...
+    @property
+    def R_e(self) -> Array: ...
+    @property
+    def J(self) -> Array: ...
+
+
+class KinematicModel(Protocol):
+    """Forward kinematics and the Jacobian of the robot, injected by the caller.
+
+    ``controller.model.RobotModel`` has this shape; the mission layer knows no
+    controller code, so its composition root passes one in.
+    """
+
+    def end_effector_pose(self, xi: Array) -> tuple[Array, Array]:
+        """End-effector position (3,) [m] and orientation (3, 3) at ``xi`` (12,)."""
+        ...
+
+    def terms(self, xi: Array, xi_dot: Array, *, with_coriolis: bool = ...) -> KinematicTerms:
+        """The terms at (xi (12,), dxi (12,)), of which p_e, R_e and J are read."""
+        ...
+
+
 @dataclass(frozen=True)
 class ReachResult:
     """Outcome of one CLIK solve.
@@ -270,8 +299,8 @@ class Reachability:
 
     Parameters
     ----------
-    robot : object with ``terms(xi, xi_dot, with_coriolis=False)`` returning
-        ``p_e, R_e, J`` (``controller.model.RobotModel``).
+    robot : the kinematic model (:class:`KinematicModel`), called with
+        ``with_coriolis=False``.
     joint_limits_rad : (6, 2) lower/upper joint limits (``RobotDescription.joint_limit_rad``).
     xi_nominal : (12,) nominal configuration: the posture the null-space term pulls
         the joints towards and the first guess (``RobotDescription.initial_xi()``).
@@ -284,7 +313,7 @@ class Reachability:
 
     def __init__(
         self,
-        robot,
+        robot: KinematicModel,
         *,
         joint_limits_rad: Array,
         xi_nominal: Array,

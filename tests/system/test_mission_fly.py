@@ -43,11 +43,10 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from bridge.mission_protocol import message_from_item
 from bridge.vehicle_state import Peer
-from deploy.scenario import metrics
+from deploy.scenario import case_study_start_pose, metrics
 from deploy.sitl import free_instance, merge_records
-from mission.client import case_study_start_pose
 from mission.encoding import encode, from_mavsdk, to_mavsdk
-from mission.flight import parse_figures
+from mission.figures import parse_figures
 from mission.trajectory import HelixTrajectory, PoseWaypointTrajectory
 from tests.support.vehicle_rig import (
     free_udp_ports,
@@ -68,7 +67,8 @@ import numpy as np
 import deploy.scenario as sc
 from bridge.geometry import orientation_error
 from controller.model import RobotModel
-from mission.flight import TrackingAccumulator, figures_text
+from mission.figures import figures_text
+from mission.flight import TrackingAccumulator
 
 class Loop(sc.ControlLoop):
     # The vehicle's figures come from the estimate: the same accumulation, in-process.

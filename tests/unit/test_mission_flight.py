@@ -1,4 +1,4 @@
-"""Unit tests of `mission.flight`: the mission clock, holds and the tracking figures."""
+"""Unit tests of `mission.flight`: the mission clock, holds and the figures' accumulation."""
 
 from __future__ import annotations
 
@@ -8,13 +8,8 @@ import numpy as np
 import pytest
 
 from mission.encoding import decode, encode
-from mission.flight import (
-    FlightPlan,
-    TrackingAccumulator,
-    TrackingFigures,
-    figures_text,
-    parse_figures,
-)
+from mission.figures import TrackingFigures
+from mission.flight import FlightPlan, TrackingAccumulator
 from mission.trajectory import HelixTrajectory
 
 
@@ -22,19 +17,6 @@ from mission.trajectory import HelixTrajectory
 def mission():
     helix = HelixTrajectory(p0_W_m=[1.0, 0.0, 1.5], R0_WE=np.eye(3), duration_s=10.0, hover_s=2.0)
     return decode(encode(helix))
-
-
-def test_figures_text_fits_a_statustext_and_parses_back() -> None:
-    worst = TrackingFigures(9.9999, 9.9999, math.pi, math.pi)  # 10 m and pi rad, rounded
-    assert len(figures_text(worst)) <= 50
-    f = TrackingFigures(0.0293, 0.0099, 0.0499, 0.0169)
-    text = figures_text(f)
-    assert text == "EE pk 2.93cm rms 0.99cm ori pk 0.050 rms 0.017"
-    back = parse_figures(text)
-    assert back is not None
-    assert (back.pos_peak_m, back.pos_rms_m) == pytest.approx((0.0293, 0.0099))
-    assert (back.ori_peak_rad, back.ori_rms_rad) == (0.050, 0.017)
-    assert parse_figures("mission complete") is None
 
 
 def test_the_peak_is_taken_after_20_s_when_the_mission_gets_there() -> None:
