@@ -576,7 +576,7 @@ def _cmd_mission(args: argparse.Namespace) -> int:
 
 def _cmd_mission_export(args: argparse.Namespace) -> int:
     from mission.client import EXIT_USAGE
-    from mission.encoding import decode
+    from mission.decoding import decode
     from mission.export import write_waypoints
 
     try:

@@ -358,7 +358,7 @@ def mission_duration_s(args: tuple[str, ...]) -> float:
         If the arguments or the mission are invalid.
     """
     from deploy.cli import _mission_items, build_parser
-    from mission.encoding import decode
+    from mission.decoding import decode
 
     try:
         ns = build_parser().parse_args(["mission", "fly", *args])

@@ -45,13 +45,15 @@ import math
 import sys
 import threading
 import time
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TextIO
+from typing import Any, TextIO
 
 import numpy as np
 
-from mission.encoding import EndEffectorMission, MissionItem, decode, from_mavsdk, to_mavsdk
+from mission.decoding import decode
+from mission.encoding import EndEffectorMission, MissionItem
 from mission.figures import TrackingFigures, figures_text, parse_figures
 from mission.trajectory import PoseWaypointTrajectory, TrajectoryError
 
@@ -117,6 +119,52 @@ def read_waypoint_file(path: str | Path) -> PoseWaypointTrajectory:
         return PoseWaypointTrajectory(waypoints)
     except TrajectoryError as exc:
         raise MissionFileError(f"{path}: {exc}") from None
+
+
+def to_mavsdk(items: Sequence[MissionItem]) -> list[Any]:
+    """``mavsdk.plugins.mission_raw.MissionItem`` list of ``items`` (for ``upload_mission``)."""
+    from mavsdk.plugins.mission_raw import MissionItem as RawItem
+
+    return [
+        RawItem(
+            seq=it.seq,
+            frame=it.frame,
+            command=it.command,
+            current=it.current,
+            autocontinue=it.autocontinue,
+            param1=it.param1,
+            param2=it.param2,
+            param3=it.param3,
+            param4=it.param4,
+            x=it.x,
+            y=it.y,
+            z=it.z,
+            mission_type=it.mission_type,
+        )
+        for it in items
+    ]
+
+
+def from_mavsdk(raw_items: Iterable[Any]) -> tuple[MissionItem, ...]:
+    """Our items from MAVSDK ``MissionItem`` objects (e.g. from ``download_mission``)."""
+    return tuple(
+        MissionItem(
+            seq=int(r.seq),
+            command=int(r.command),
+            frame=int(r.frame),
+            param1=float(r.param1),
+            param2=float(r.param2),
+            param3=float(r.param3),
+            param4=float(r.param4),
+            x=int(r.x),
+            y=int(r.y),
+            z=float(r.z),
+            current=int(r.current),
+            autocontinue=int(r.autocontinue),
+            mission_type=int(r.mission_type),
+        )
+        for r in raw_items
+    )
 
 
 def first_difference(sent: tuple[MissionItem, ...], back: tuple[MissionItem, ...]) -> str | None:

@@ -1,6 +1,6 @@
 """Checks a decoded end-effector mission must pass before it may fly: pure functions.
 
-Run on the *decoded* mission (:func:`mission.encoding.decode`), i.e. on exactly
+Run on the *decoded* mission (:func:`mission.decoding.decode`), i.e. on exactly
 what the vehicle would fly after the float32/0.1 mm rounding of the wire. In order:
 
 1. finite: every sampled reference (pose, twist, acceleration) is finite;
@@ -33,7 +33,8 @@ from typing import Protocol
 import numpy as np
 
 from bridge.geometry import ZETA_IDX, pose_error, right_pseudo_inverse
-from mission.encoding import EndEffectorMission, Kind, MissionItem, decode
+from mission.decoding import decode
+from mission.encoding import EndEffectorMission, Kind, MissionItem
 from mission.trajectory import HelixTrajectory, PoseWaypointTrajectory
 
 Array = np.ndarray

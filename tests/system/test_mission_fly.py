@@ -45,7 +45,8 @@ from bridge.mission_protocol import message_from_item
 from bridge.vehicle_state import Peer
 from deploy.scenario import case_study_start_pose, metrics
 from deploy.sitl import free_instance, merge_records
-from mission.encoding import encode, from_mavsdk, to_mavsdk
+from mission.client import from_mavsdk, to_mavsdk
+from mission.encoding import encode
 from mission.figures import parse_figures
 from mission.trajectory import HelixTrajectory, PoseWaypointTrajectory
 from tests.support.vehicle_rig import (

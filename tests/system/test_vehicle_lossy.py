@@ -69,7 +69,8 @@ from bridge.link_proxy import LinkProxy
 from bridge.vehicle import VehicleEndpointConfig, make_vehicle_endpoint
 from bridge.vehicle_state import HoldEvent, LandEvent
 from controller.config import ControllerConfig
-from mission.encoding import encode, from_mavsdk, to_mavsdk
+from mission.client import from_mavsdk, to_mavsdk
+from mission.encoding import encode
 from mission.trajectory import HelixTrajectory, PoseWaypointTrajectory
 from tests.support.vehicle_rig import (
     TIMEOUT_S,

@@ -40,7 +40,8 @@ from bridge.vehicle import VehicleEndpoint, VehicleEndpointConfig, make_vehicle_
 from bridge.vehicle_state import HoldEvent, LandEvent, MissionStartEvent, ParamEvent, Peer
 from controller.config import ControllerConfig
 from controller.model import RobotModel
-from mission.encoding import MissionItem, encode, from_mavsdk, to_mavsdk
+from mission.client import from_mavsdk, to_mavsdk
+from mission.encoding import MissionItem, encode
 from mission.trajectory import HelixTrajectory, PoseWaypointTrajectory
 from tests.support.vehicle_rig import (
     TIMEOUT_S,

@@ -46,7 +46,8 @@ from bridge.signing import load_key, timestamp_from_unix
 from bridge.vehicle import VehicleEndpoint, VehicleEndpointConfig, make_vehicle_endpoint
 from bridge.vehicle_state import Peer
 from controller.config import ControllerConfig
-from mission.encoding import encode, from_mavsdk, to_mavsdk
+from mission.client import from_mavsdk, to_mavsdk
+from mission.encoding import encode
 from mission.trajectory import HelixTrajectory, PoseWaypointTrajectory
 from tests.support.vehicle_rig import (
     TIMEOUT_S,

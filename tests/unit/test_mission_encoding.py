@@ -1,4 +1,4 @@
-"""Unit tests of mission/encoding.py: trajectories <-> MAV_CMD user-range mission items.
+"""Unit tests of mission/encoding.py and decoding.py: trajectories <-> MAV_CMD user-range items.
 
 Round trips are checked bit for bit on the items (encode(decode(items)) == items)
 and to the documented wire precision on the trajectories (0.1 mm on x/y, float32
@@ -16,6 +16,8 @@ import numpy as np
 import pytest
 
 from bridge.geometry import rotation_from_ypr, ypr_from_rotation
+from mission.client import from_mavsdk, to_mavsdk
+from mission.decoding import decode, quantise
 from mission.encoding import (
     MAV_FRAME_LOCAL_ENU,
     MAV_FRAME_MISSION,
@@ -23,11 +25,7 @@ from mission.encoding import (
     EncodingError,
     Kind,
     MissionItem,
-    decode,
     encode,
-    from_mavsdk,
-    quantise,
-    to_mavsdk,
 )
 from mission.trajectory import HelixTrajectory, PoseWaypointTrajectory
 
@@ -224,180 +222,3 @@ def test_encode_refuses_values_that_do_not_fit_the_wire_types() -> None:
     huge = PoseWaypointTrajectory([(0.0, [0.0, 0.0, 1e39], [0.0, 0.0, 0.0])])
     with pytest.raises(EncodingError, match="overflows float32"):
         encode(huge)
-
-
-# =================================================================== validation
-# mission/validation.py is tested here too: it checks what decode() returns.
-
-from mission.validation import (  # noqa: E402
-    MissionLimits,
-    MissionRejectedError,
-    Reachability,
-    check_limits,
-    mission_validator,
-    path_samples,
-    start_pose_error,
-    validate,
-)
-
-
-@pytest.fixture(scope="module")
-def start_pose(robot, desc) -> tuple[np.ndarray, np.ndarray]:
-    """End-effector pose of the scenario's initial configuration (hover at 2 m)."""
-    return robot.end_effector_pose(desc.initial_xi())
-
-
-@pytest.fixture(scope="module")
-def reach(robot, desc) -> Reachability:
-    return Reachability(robot, joint_limits_rad=desc.joint_limit_rad, xi_nominal=desc.initial_xi())
-
-
-def scenario_helix(start_pose, **overrides) -> HelixTrajectory:
-    p, R = start_pose
-    return HelixTrajectory(p0_W_m=p, R0_WE=R, **overrides)
-
-
-def pose_line(start_pose, dp, *, dt_s: float = 5.0, ypr1=None) -> PoseWaypointTrajectory:
-    """Two waypoints: the start pose at t = 0, then the start moved by dp at dt_s."""
-    p, R = start_pose
-    ypr = ypr_from_rotation(R)
-    return PoseWaypointTrajectory(
-        [(0.0, p, ypr), (dt_s, p + np.asarray(dp), ypr if ypr1 is None else ypr1)]
-    )
-
-
-def rejection(mission, **kwargs) -> MissionRejectedError:
-    with pytest.raises(MissionRejectedError) as info:
-        validate(mission, **kwargs)
-    return info.value
-
-
-def test_the_papers_helix_passes_every_check(start_pose, reach) -> None:
-    validate(decode(encode(scenario_helix(start_pose))), limits=MissionLimits(), reachability=reach)
-
-
-def test_speed_limit_blames_the_helix_duration_and_says_by_how_much(start_pose) -> None:
-    # 3.25 hypot(2 pi, pi/3) = 20.70 m of path in 10 s: peak speed 35/16 * 20.70 / 10 = 4.53 m/s.
-    err = rejection(
-        decode(encode(scenario_helix(start_pose, duration_s=10.0))), limits=MissionLimits()
-    )
-    assert (err.seq, err.field) == (2, "param2")
-    assert "speed 4.53 m/s" in str(err) and "exceeds 1.5 m/s" in str(err)
-
-
-def test_speed_peak_of_a_waypoint_segment_is_the_analytic_one(start_pose) -> None:
-    # Peak speed 35/16 * d / T of the septic law: 1 m in 1.5 s gives 1.458 m/s (passes),
-    # in 1.45 s 1.509 m/s (fails) against a 1.5 m/s bound.
-    limits = MissionLimits(max_acceleration_m_s2=10.0)
-    check_limits(decode(encode(pose_line(start_pose, [1.0, 0, 0], dt_s=1.5))), limits)
-    err = rejection(decode(encode(pose_line(start_pose, [1.0, 0, 0], dt_s=1.45))), limits=limits)
-    assert (err.seq, err.field) == (2, "param1") and "speed 1.51 m/s" in str(err)
-
-
-def test_acceleration_peak_of_a_waypoint_segment_is_the_analytic_one(start_pose) -> None:
-    # Peak |a| = 420 / (25 sqrt 5) d / T^2 = 7.513 d / T^2: 0.4 m in 1 s gives 3.005 m/s^2.
-    err = rejection(
-        decode(encode(pose_line(start_pose, [0, 0.4, 0], dt_s=1.0))), limits=MissionLimits()
-    )
-    assert (err.seq, err.field) == (2, "param1")
-    assert "acceleration 3.01 m/s^2" in str(err)
-
-
-def test_angular_rate_limit(start_pose) -> None:
-    ypr1 = ypr_from_rotation(start_pose[1]) + np.array([2.0, 0.0, 0.0])
-    err = rejection(
-        decode(encode(pose_line(start_pose, [0, 0, 0], dt_s=2.0, ypr1=ypr1))),
-        limits=MissionLimits(),
-    )
-    assert (err.seq, err.field) == (2, "param1") and "angular rate 2.19 rad/s" in str(err)
-
-
-def test_duration_limit() -> None:
-    traj = PoseWaypointTrajectory([(0.0, [0, 0, 2], [0, 0, 0]), (1000.0, [0, 0, 2], [0, 0, 0])])
-    err = rejection(decode(encode(traj)), limits=MissionLimits(max_duration_s=900.0))
-    assert (err.seq, err.field) == (2, "param1") and "lasts 1000.0 s" in str(err)
-
-
-def test_workspace_names_the_axis(start_pose) -> None:
-    err = rejection(
-        decode(encode(pose_line(start_pose, [0, 0, -1.5], dt_s=8.0))), limits=MissionLimits()
-    )
-    assert (err.seq, err.field) == (2, "z") and "z outside [0.05, 30.0] m" in str(err)
-
-
-def test_unreachable_below_the_minimum_vehicle_altitude(robot, desc, start_pose) -> None:
-    # The arm reaches about 0.58 m below the vehicle: with the vehicle held at >= 1.2 m
-    # an end-effector at 0.3 m is out of reach.
-    high = Reachability(
-        robot,
-        joint_limits_rad=desc.joint_limit_rad,
-        xi_nominal=desc.initial_xi(),
-        min_vehicle_altitude_m=1.2,
-    )
-    p, _ = start_pose
-    err = rejection(
-        decode(encode(pose_line(start_pose, [0, 0, 0.3 - p[2]], dt_s=8.0))),
-        limits=MissionLimits(),
-        reachability=high,
-    )
-    assert err.seq == 2 and err.field is None
-    assert "not reachable" in str(err) and "minimum altitude 1.2 m" in str(err)
-
-
-def test_unreachable_orientation_with_narrow_joint_limits(robot, desc, start_pose) -> None:
-    # Joints held within +-0.9 rad of 0: the end-effector cannot turn to point up.
-    narrow = Reachability(
-        robot,
-        joint_limits_rad=np.tile([-0.9, 0.9], (6, 1)),
-        xi_nominal=desc.initial_xi(),
-    )
-    ypr = ypr_from_rotation(start_pose[1])
-    up = pose_line(start_pose, [0, 0, 0], dt_s=10.0, ypr1=ypr * [1.0, 1.0, 0.0])
-    err = rejection(decode(encode(up)), limits=MissionLimits(), reachability=narrow)
-    assert err.seq == 2 and "joint" in str(err) and "at" in str(err)
-    # The same pose with the robot's real limits is reachable.
-    validate(
-        decode(encode(up)),
-        limits=MissionLimits(),
-        reachability=Reachability(
-            robot, joint_limits_rad=desc.joint_limit_rad, xi_nominal=desc.initial_xi()
-        ),
-    )
-
-
-def test_solve_converges_to_the_pose_of_a_known_configuration(robot, desc, reach) -> None:
-    # Given the pose of a configuration in hover, the CLIK finds a configuration with it.
-    xi = desc.initial_xi()
-    xi[[0, 1, 2, 3]] = [0.3, -0.2, 2.5, 0.4]
-    xi[6:] += [0.2, -0.1, 0.3, 0.2, -0.2, 0.1]
-    p, R = robot.end_effector_pose(xi)
-    res = reach.solve(p, R, desc.initial_xi(), max_iterations=200)
-    assert res.converged and res.position_error_m < 1e-3 and res.orientation_error_rad < 2e-3
-    p2, _ = robot.end_effector_pose(res.xi)
-    assert np.abs(p2 - p).max() < 1e-3 and res.xi[4:6].tolist() == [0.0, 0.0]
-
-
-def test_path_samples_are_dense_enough(start_pose) -> None:
-    mission = decode(encode(scenario_helix(start_pose)))
-    samples = path_samples(mission, step_m=0.1, step_rad=0.1)
-    points = np.array([mission.trajectory.at(t).p_W_m for t, _ in samples])
-    assert np.linalg.norm(np.diff(points, axis=0), axis=1).max() <= 0.1 + 1e-9
-    assert samples[-1][0] == mission.trajectory.motion_end_s
-
-
-def test_validator_decodes_then_validates(start_pose) -> None:
-    validator = mission_validator(limits=MissionLimits())
-    assert validator(encode(scenario_helix(start_pose))).kind is Kind.HELIX
-    with pytest.raises(EncodingError):
-        validator(HELIX_ITEMS[:3])
-    with pytest.raises(MissionRejectedError):
-        validator(encode(scenario_helix(start_pose, duration_s=5.0)))
-
-
-def test_start_pose_error(start_pose) -> None:
-    mission = decode(encode(scenario_helix(start_pose)))
-    p, R = start_pose
-    d, a = start_pose_error(
-        mission, p + np.array([0.0, 0.03, 0.04]), R @ rotation_from_ypr([0.1, 0, 0])
-    )
-    assert d == pytest.approx(0.05, abs=1e-4) and a == pytest.approx(0.1, abs=1e-6)

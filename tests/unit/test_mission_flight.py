@@ -7,7 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from mission.encoding import decode, encode
+from mission.decoding import decode
+from mission.encoding import encode
 from mission.figures import TrackingFigures
 from mission.flight import FlightPlan, TrackingAccumulator
 from mission.trajectory import HelixTrajectory

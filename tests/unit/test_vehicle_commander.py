@@ -29,7 +29,8 @@ from bridge.vehicle_state import (
     TakeoffEvent,
     VehicleState,
 )
-from mission.encoding import decode, encode
+from mission.decoding import decode
+from mission.encoding import encode
 from mission.trajectory import PoseWaypointTrajectory
 
 NAN7 = (math.nan,) * 7
