@@ -15,7 +15,8 @@ $(STAMP): pyproject.toml
 run: $(STAMP)
 	$(VENV)/bin/amsitl sitl --out out/sitl
 
-## The whole test suite: lint, then pytest.
+## The whole test suite: lint, the layering contracts (pyproject.toml), then pytest.
 test: $(STAMP)
 	$(VENV)/bin/ruff check .
+	$(VENV)/bin/lint-imports --no-cache
 	$(VENV)/bin/pytest -q
