@@ -13,6 +13,8 @@ PX4 SITL's API link; mavsdk's C++ core runs in this process):
    print them on stdout and exit 0.
 
 Every refusal shows the vehicle's reason (the STATUSTEXTs it sent meanwhile).
+The items travel as MAVSDK's ``MissionRaw`` item type (:func:`to_mavsdk`,
+:func:`from_mavsdk`): the one mission module that imports mavsdk.
 
 =====  ==============================================================
 exit   meaning
@@ -121,6 +123,9 @@ def read_waypoint_file(path: str | Path) -> PoseWaypointTrajectory:
         raise MissionFileError(f"{path}: {exc}") from None
 
 
+# ------------------------------------------------------------ MAVSDK's item type
+
+
 def to_mavsdk(items: Sequence[MissionItem]) -> list[Any]:
     """``mavsdk.plugins.mission_raw.MissionItem`` list of ``items`` (for ``upload_mission``)."""
     from mavsdk.plugins.mission_raw import MissionItem as RawItem
@@ -165,6 +170,9 @@ def from_mavsdk(raw_items: Iterable[Any]) -> tuple[MissionItem, ...]:
         )
         for r in raw_items
     )
+
+
+# ------------------------------------------------------------------- the run
 
 
 def first_difference(sent: tuple[MissionItem, ...], back: tuple[MissionItem, ...]) -> str | None:
