@@ -530,7 +530,8 @@ def _mission_items(args: argparse.Namespace):
     """The items of ``mission fly helix`` / ``mission fly FILE``; raises ValueError on bad input."""
     import math
 
-    from mission.client import case_study_start_pose, read_waypoint_file
+    from deploy.scenario import case_study_start_pose
+    from mission.client import read_waypoint_file
     from mission.encoding import encode
     from mission.trajectory import HelixTrajectory
 
@@ -578,7 +579,7 @@ def _cmd_mission(args: argparse.Namespace) -> int:
 
 def _cmd_mission_export(args: argparse.Namespace) -> int:
     from mission.client import EXIT_USAGE
-    from mission.encoding import decode
+    from mission.decoding import decode
     from mission.export import write_waypoints
 
     try:

@@ -358,7 +358,7 @@ def mission_duration_s(args: tuple[str, ...]) -> float:
         If the arguments or the mission are invalid.
     """
     from deploy.cli import _mission_items, build_parser
-    from mission.encoding import decode
+    from mission.decoding import decode
 
     try:
         ns = build_parser().parse_args(["mission", "fly", *args])
@@ -765,7 +765,7 @@ class Launcher:
         from bridge.robot_description import RobotDescription
         from controller.model import RobotModel
         from deploy.scenario import metrics
-        from mission.flight import parse_figures
+        from mission.figures import parse_figures
 
         cfg = self.config
         complete = outcome.code == EXIT_OK

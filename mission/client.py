@@ -9,10 +9,12 @@ PX4 SITL's API link; mavsdk's C++ core runs in this process):
 3. arm, start (``start_mission``: DO_SET_MODE AUTO/MISSION), and show the
    progress (``mission_progress``, items reached) on stderr;
 4. wait, within ``timeout_s`` of wall time, for the end of the mission and the
-   controller's tracking-figures STATUSTEXT (`mission.flight.figures_text`),
+   controller's tracking-figures STATUSTEXT (`mission.figures.figures_text`),
    print them on stdout and exit 0.
 
 Every refusal shows the vehicle's reason (the STATUSTEXTs it sent meanwhile).
+The items travel as MAVSDK's ``MissionRaw`` item type (:func:`to_mavsdk`,
+:func:`from_mavsdk`): the one mission module that imports mavsdk.
 
 =====  ==============================================================
 exit   meaning
@@ -45,14 +47,16 @@ import math
 import sys
 import threading
 import time
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TextIO
+from typing import Any, TextIO
 
 import numpy as np
 
-from mission.encoding import EndEffectorMission, MissionItem, decode, from_mavsdk, to_mavsdk
-from mission.flight import TrackingFigures, figures_text, parse_figures
+from mission.decoding import decode
+from mission.encoding import EndEffectorMission, MissionItem
+from mission.figures import TrackingFigures, figures_text, parse_figures
 from mission.trajectory import PoseWaypointTrajectory, TrajectoryError
 
 EXIT_OK = 0
@@ -119,13 +123,56 @@ def read_waypoint_file(path: str | Path) -> PoseWaypointTrajectory:
         raise MissionFileError(f"{path}: {exc}") from None
 
 
-def case_study_start_pose(desc=None) -> tuple[np.ndarray, np.ndarray]:
-    """End-effector pose (p, R) at the case study's initial hover (``bridge/robot.toml``)."""
-    from bridge.robot_description import RobotDescription
-    from controller.model import RobotModel
+# ------------------------------------------------------------ MAVSDK's item type
 
-    desc = desc or RobotDescription.load()
-    return RobotModel(desc).end_effector_pose(desc.initial_xi())
+
+def to_mavsdk(items: Sequence[MissionItem]) -> list[Any]:
+    """``mavsdk.plugins.mission_raw.MissionItem`` list of ``items`` (for ``upload_mission``)."""
+    from mavsdk.plugins.mission_raw import MissionItem as RawItem
+
+    return [
+        RawItem(
+            seq=it.seq,
+            frame=it.frame,
+            command=it.command,
+            current=it.current,
+            autocontinue=it.autocontinue,
+            param1=it.param1,
+            param2=it.param2,
+            param3=it.param3,
+            param4=it.param4,
+            x=it.x,
+            y=it.y,
+            z=it.z,
+            mission_type=it.mission_type,
+        )
+        for it in items
+    ]
+
+
+def from_mavsdk(raw_items: Iterable[Any]) -> tuple[MissionItem, ...]:
+    """Our items from MAVSDK ``MissionItem`` objects (e.g. from ``download_mission``)."""
+    return tuple(
+        MissionItem(
+            seq=int(r.seq),
+            command=int(r.command),
+            frame=int(r.frame),
+            param1=float(r.param1),
+            param2=float(r.param2),
+            param3=float(r.param3),
+            param4=float(r.param4),
+            x=int(r.x),
+            y=int(r.y),
+            z=float(r.z),
+            current=int(r.current),
+            autocontinue=int(r.autocontinue),
+            mission_type=int(r.mission_type),
+        )
+        for r in raw_items
+    )
+
+
+# ------------------------------------------------------------------- the run
 
 
 def first_difference(sent: tuple[MissionItem, ...], back: tuple[MissionItem, ...]) -> str | None:
