@@ -54,6 +54,11 @@ ARM_FORCE_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM p2 that forces (PX4, MAV
 MAX_MESSAGE_ID = 2**24 - 1  # MAVLink 2 message ids are 24 bits
 
 
+def param_int(x: float) -> int:
+    """A command parameter as an integer; NaN (MAVSDK's "unused") and infinities give -1."""
+    return int(x) if math.isfinite(x) else -1
+
+
 def _enum_values(name: str) -> frozenset[float]:
     """The values of a MAVLink enumeration (pymavlink's ``*_ENUM_END`` left out)."""
     entries = mavlink.enums[name].items()

@@ -53,11 +53,12 @@ nothing to clear; each is acknowledged with its mission_type.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from bridge.mission_items import MissionItem, MissionRefusedError, StoredMission, Validator
 from bridge.vehicle_state import (
     MissionAcceptedEvent,
     MissionClearedEvent,
@@ -66,11 +67,8 @@ from bridge.vehicle_state import (
     Peer,
     VehicleEvent,
 )
-from mission.encoding import EncodingError, EndEffectorMission, MissionItem
-from mission.validation import MissionRejectedError
 
 Output = Outgoing | Note | VehicleEvent
-Validator = Callable[[Sequence[MissionItem]], EndEffectorMission]
 
 MISSION = mavlink.MAV_MISSION_TYPE_MISSION
 MISSION_TYPE_ALL = mavlink.MAV_MISSION_TYPE_ALL
@@ -165,8 +163,8 @@ class MissionProtocol:
     Parameters
     ----------
     validate : decodes and checks a complete item list, returning the decoded
-        mission or raising `mission.encoding.EncodingError` /
-        `mission.validation.MissionRejectedError`.
+        mission or raising `bridge.mission_items.MissionRefusedError` (the domain's
+        decoding and checks, e.g. `mission.validation.mission_validator`).
     item_timeout_s : wait for an item before re-requesting it [s].
     retries : re-requests before an upload is abandoned.
     max_items : the largest mission accepted.
@@ -188,7 +186,7 @@ class MissionProtocol:
         self.max_items = max_items
         self.snapshot_s = snapshot_s
         self.items: tuple[MissionItem, ...] = ()
-        self.mission: EndEffectorMission | None = None
+        self.mission: StoredMission | None = None
         self._upload: _Upload | None = None
         self._acks: dict[Peer, _Ack] = {}
         self._snapshots: dict[Peer, _Snapshot] = {}
@@ -332,7 +330,7 @@ class MissionProtocol:
         items = tuple(up.items)
         try:
             mission = self.validate(items)
-        except (EncodingError, MissionRejectedError) as exc:
+        except MissionRefusedError as exc:
             result = FIELD_RESULTS.get(exc.field, mavlink.MAV_MISSION_INVALID)
             self._acks[up.peer] = _Ack(up.count, result, now_s + self.snapshot_s)
             return [
@@ -437,7 +435,7 @@ def remembered(validator: Validator, context: Callable[[], object], size: int = 
         if key not in cache:
             try:
                 cache[key] = (validator(items), None)
-            except (EncodingError, MissionRejectedError) as exc:
+            except MissionRefusedError as exc:
                 cache[key] = (None, exc)
             while len(cache) > size:
                 del cache[next(iter(cache))]  # the oldest

@@ -72,40 +72,31 @@ import select
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from bridge.command_checks import check_command, command_name
-from bridge.frames import PX4_SITL_HOME, GeodeticOrigin
-from bridge.mission_protocol import MissionProtocol, Validator, remembered
-from bridge.params import MAV_PARAM_TYPE_REAL32, ParamStore, mission_limits, vehicle_param_store
+from bridge.command_checks import check_command, command_name, param_int
+from bridge.mission_items import Validator
+from bridge.mission_protocol import MissionProtocol
+from bridge.params import ParamStore, on_param_read, on_param_set, param_value
 from bridge.signing import (
     SigningGate,
     SigningKeyError,
-    SigningMode,
     Verdict,
     load_key,
     save_key,
     timestamp_from_unix,
 )
-from bridge.vehicle_commander import (
-    HOLD_TIME_PARAM,
-    LOSS_TIME_PARAM,
-    Commander,
-    LinkRole,
-    param_int,
-)
-from bridge.vehicle_link import LinkError as LinkError  # re-exported
-from bridge.vehicle_link import UdpLink as UdpLink  # re-exported
-from bridge.vehicle_link import VehicleConfigError as VehicleConfigError  # re-exported
+from bridge.vehicle_autopilot import Autopilot, LinkRole
+from bridge.vehicle_config import VehicleEndpointConfig
+from bridge.vehicle_link import UdpLink, VehicleConfigError
 from bridge.vehicle_state import (
     CommanderStatus,
+    CommandRequest,
     MissionAcceptedEvent,
     MissionClearedEvent,
     Note,
     Outgoing,
-    ParamEvent,
     Peer,
     VehicleEvent,
     VehicleState,
@@ -118,8 +109,6 @@ from bridge.vehicle_telemetry import (
     TelemetryScheduler,
 )
 
-GCS_PORT = 14550
-API_PORT = 14540
 #: Links whose loss time is shorter than this are probed with PING (see the module docstring).
 PROBE_BELOW_S = 3.0
 _MISSION_MESSAGES = frozenset(
@@ -143,120 +132,17 @@ _DROP_COUNTERS = {
 }
 
 
-@dataclass(frozen=True)
-class CommandRequest:
-    """A command in ``forward_commands``: the controller answers it (`VehicleEndpoint.answer`).
-
-    Attributes
-    ----------
-    command : MAV_CMD id.
-    params : params 1-7 (COMMAND_INT's x, y as floats), as received (NaN possible).
-    peer : who sent it (the ACK goes back to it).
-    """
-
-    command: int
-    params: tuple[float, ...]
-    peer: Peer
-
-
-@dataclass(frozen=True, kw_only=True)
-class VehicleEndpointConfig:
-    """Identity, links and protocol timing of the endpoint.
-
-    Attributes
-    ----------
-    system_id, component_id : our MAVLink address (MAVSDK takes component 1 as the
-        autopilot).
-    links : ``udpout:HOST:PORT`` (send to a listener) or ``udpin:HOST:PORT`` (listen).
-    origin : geodetic position of the world origin (telemetry, takeoff altitude).
-    state_timeout_s : a vehicle state older than this is no state [s].
-    mission_item_timeout_s, mission_retries : mission upload re-request timing: PX4's
-        (``mavlink_mission.h``: re-request after 250 ms, give up after 5 s). MAVSDK
-        waits 5 x 0.5 s for the next request, so a lost request or item must be
-        re-requested well within 2.5 s for uploads to survive a lossy link.
-    max_mission_items : largest mission accepted.
-    link_roles : ``"gcs"`` or ``"api"`` per link (which loss time applies); empty:
-        the second link is the API link and every other one a ground station's
-        (`for_instance` order; an extra link defaults to the longer GCS loss time,
-        the safe side if it is a ground station such as MAVProxy).
-    link_names : names for STATUSTEXT ("GCS link lost"); empty: from the roles.
-    signing_key_file : the 32-byte signing key (`bridge.signing.parse_key`), or None.
-    signing : ``"off"``, ``"optional"`` or ``"required"`` per link; empty: all off.
-    signing_warn_interval_s : at most one STATUSTEXT per link about dropped frames
-        in this time [s].
-    ping_interval_s : PING probe period on links with a short loss time [s].
-    """
-
-    system_id: int = 1
-    component_id: int = 1
-    links: tuple[str, ...] = (f"udpout:127.0.0.1:{GCS_PORT}", f"udpout:127.0.0.1:{API_PORT}")
-    origin: GeodeticOrigin = field(default_factory=lambda: PX4_SITL_HOME)
-    state_timeout_s: float = 0.5
-    mission_item_timeout_s: float = 0.25
-    mission_retries: int = 20
-    max_mission_items: int = 2000
-    link_roles: tuple[str, ...] = ()
-    link_names: tuple[str, ...] = ()
-    signing_key_file: str | None = None
-    signing: tuple[str, ...] = ()
-    signing_warn_interval_s: float = 5.0
-    ping_interval_s: float = 0.25
-
-    def __post_init__(self) -> None:
-        n = len(self.links)
-        for name in ("link_roles", "link_names", "signing"):
-            given = getattr(self, name)
-            if given and len(given) != n:
-                raise VehicleConfigError(f"{name} has {len(given)} entries for {n} links")
-        try:
-            self.roles()
-            modes = self.signing_modes()
-        except ValueError as exc:
-            raise VehicleConfigError(str(exc)) from None
-        if self.signing_key_file is None and any(m is not SigningMode.OFF for m in modes):
-            raise VehicleConfigError("signing is on for a link but no signing_key_file is set")
-        if not self.ping_interval_s > 0.0 or not self.signing_warn_interval_s >= 0.0:
-            raise VehicleConfigError("ping_interval_s must be > 0, signing_warn_interval_s >= 0")
-
-    def roles(self) -> tuple[LinkRole, ...]:
-        """The role of each link."""
-        if self.link_roles:
-            return tuple(LinkRole(r) for r in self.link_roles)
-        return tuple(LinkRole.API if i == 1 else LinkRole.GCS for i in range(len(self.links)))
-
-    def names(self) -> tuple[str, ...]:
-        """The name of each link: GCS, API, GCS2, ... unless given."""
-        if self.link_names:
-            return self.link_names
-        seen: dict[LinkRole, int] = {}
-        out = []
-        for role in self.roles():
-            seen[role] = seen.get(role, 0) + 1
-            out.append(role.name + (str(seen[role]) if seen[role] > 1 else ""))
-        return tuple(out)
-
-    def signing_modes(self) -> tuple[SigningMode, ...]:
-        """The signing mode of each link."""
-        if self.signing:
-            return tuple(SigningMode(m) for m in self.signing)
-        return (SigningMode.OFF,) * len(self.links)
-
-    @classmethod
-    def for_instance(cls, instance: int = 0, **overrides) -> VehicleEndpointConfig:
-        """PX4 SITL's ports: GCS 14550, API 14540 + instance, all on 127.0.0.1."""
-        links = (f"udpout:127.0.0.1:{GCS_PORT}", f"udpout:127.0.0.1:{API_PORT + instance}")
-        return cls(links=links, **overrides)
-
-
 class VehicleEndpoint:
     """The vehicle side of MAVLink for the running controller (see the module docstring).
 
     Parameters
     ----------
     config : identity, links and timing.
-    params : the parameter table (`bridge.params.vehicle_param_store`).
+    params : the parameter table (`controller.autopilot.parameters.vehicle_param_store`).
     validator : decodes and validates an uploaded item list (`mission.validation.
         mission_validator`).
+    commander : the autopilot's decisions (`bridge.vehicle_autopilot.Autopilot`;
+        `controller.autopilot.endpoint.vehicle_endpoint` builds the endpoint with one).
     clock : monotonic time [s] for the thread, :meth:`publish` and link loss.
     wall_clock : Unix time [s], for signing timestamps only.
 
@@ -272,6 +158,7 @@ class VehicleEndpoint:
         *,
         params: ParamStore,
         validator: Validator,
+        commander: Autopilot,
         clock: Callable[[], float] = time.monotonic,
         wall_clock: Callable[[], float] = time.time,
     ) -> None:
@@ -288,16 +175,7 @@ class VehicleEndpoint:
                 raise VehicleConfigError(str(exc)) from None
         self.signing = SigningGate(key, config.signing_modes())
         self._roles = config.roles()
-        # A hand-made parameter table without the COM_* values has no failsafe.
-        has_failsafe = all(
-            params.index(n) is not None for n in (*LOSS_TIME_PARAM.values(), HOLD_TIME_PARAM)
-        )
-        self.commander = Commander(
-            setting=params.get,
-            origin_alt_msl_m=config.origin.alt_msl_m,
-            state_timeout_s=config.state_timeout_s,
-            link_roles=self._roles if has_failsafe else (),
-        )
+        self.commander = commander
         self.missions = MissionProtocol(
             validate=validator,
             item_timeout_s=config.mission_item_timeout_s,
@@ -315,7 +193,7 @@ class VehicleEndpoint:
             )
             for i, url in enumerate(config.links)
         ]
-        self._has_failsafe = has_failsafe
+        self._has_failsafe = bool(commander.link_roles)
         self._schedulers = [TelemetryScheduler() for _ in self.links]
         self._events: queue.SimpleQueue[VehicleEvent] = queue.SimpleQueue()
         # STATUSTEXTs and deferred COMMAND_ACKs from the controller's thread.
@@ -332,7 +210,7 @@ class VehicleEndpoint:
         #: Called with every STATUSTEXT `Note` sent, on the endpoint's thread (Rerun's log).
         self.on_note: Callable[[Note], None] | None = None
         #: Commands answered by the controller (`CommandRequest`), not by the endpoint.
-        self.forward_commands: frozenset[int] = frozenset()
+        self.forward_commands: frozenset[int] = frozenset()  # see `forward`
         self.counters: dict[str, int] = {
             "rx": 0,
             "commands": 0,
@@ -395,6 +273,14 @@ class VehicleEndpoint:
     def notify(self, text: str, severity: int = mavlink.MAV_SEVERITY_INFO) -> None:
         """Send a STATUSTEXT from the controller (e.g. a failsafe) on every link."""
         self._notes.put(Note(text, severity))
+
+    def forward(self, *commands: int) -> None:
+        """Hand ``commands`` (MAV_CMD ids) to the controller as `CommandRequest` events.
+
+        Call before :meth:`start`; each one received then gets no COMMAND_ACK from the
+        endpoint until the controller's :meth:`answer`.
+        """
+        self.forward_commands = self.forward_commands | frozenset(commands)
 
     def answer(self, request: CommandRequest, result: int) -> None:
         """COMMAND_ACK ``result`` for a `CommandRequest` (thread-safe, sent at the next pass)."""
@@ -556,7 +442,7 @@ class VehicleEndpoint:
         for link, role in zip(self.links, self._roles, strict=True):
             if role is LinkRole.GCS:
                 continue  # only GCS heartbeats keep a GCS link alive: a PING answer would not
-            if 0.0 < self.params.get(LOSS_TIME_PARAM[role]) < PROBE_BELOW_S:
+            if 0.0 < self.commander.loss_time_s(role) < PROBE_BELOW_S:
                 self._ping_seq = (self._ping_seq + 1) % 2**32
                 t_us = int((now - self._boot_s) * 1e6)
                 link.send([mavlink.MAVLink_ping_message(t_us, self._ping_seq, 0, 0)])
@@ -603,23 +489,14 @@ class VehicleEndpoint:
             self._emit(self.commander.set_current(int(msg.seq)))
             self._progress = (-1, self._progress[1])  # answer with MISSION_CURRENT now
         elif kind == "PARAM_REQUEST_LIST":
-            self.links[link].send([self._param_value(i) for i in range(len(self.params))])
+            self.links[link].send([param_value(self.params, i) for i in range(len(self.params))])
         elif kind == "PARAM_REQUEST_READ":
-            index = int(msg.param_index)
-            if index < 0:
-                index = self.params.index(_param_name(msg.param_id))
-            if index is not None and 0 <= index < len(self.params):
-                self.links[link].send([self._param_value(index)])
-            else:
-                self.links[link].send(
-                    [
-                        _param_error(
-                            msg, peer, int(msg.param_index), mavlink.MAV_PARAM_ERROR_DOES_NOT_EXIST
-                        )
-                    ]
-                )
+            self.links[link].send(on_param_read(self.params, msg, peer))
         elif kind == "PARAM_SET":
-            self._on_param_set(msg, peer)
+            replies, outputs = on_param_set(self.params, msg, peer)
+            self._emit(outputs)
+            if replies:
+                self.links[peer.link].send(replies)
         elif kind == "SETUP_SIGNING":
             self._on_setup_signing(msg, verdict)
         elif kind == "PING":
@@ -707,49 +584,6 @@ class VehicleEndpoint:
         )
         self.links[peer.link].send([ack, *after])
 
-    def _on_param_set(self, msg: mavlink.MAVLink_message, peer: Peer) -> None:
-        name = _param_name(msg.param_id)
-        index = self.params.index(name)
-        if index is None:
-            self._emit([Note(f"unknown parameter {name}")])
-            self.links[peer.link].send(
-                [_param_error(msg, peer, -1, mavlink.MAV_PARAM_ERROR_DOES_NOT_EXIST)]
-            )
-            return
-        if int(msg.param_type) != MAV_PARAM_TYPE_REAL32:
-            self._emit([Note(f"{name} refused: type {msg.param_type}, only REAL32 (9)")])
-            self.links[peer.link].send([self._param_value(index)])
-            return
-        result = self.params.set(name, float(msg.param_value))
-        if not result.accepted:
-            # PARAM_ERROR tells a client that knows it (MAVSDK: VALUE_OUT_OF_RANGE) at once;
-            # the PARAM_VALUE with the unchanged value tells every other one that the
-            # set did not happen (the classic protocol's way).
-            self._emit([Note(result.reason)])
-            self.links[peer.link].send(
-                [
-                    _param_error(msg, peer, index, mavlink.MAV_PARAM_ERROR_VALUE_OUT_OF_RANGE),
-                    self._param_value(index),
-                ]
-            )
-            return
-        self._emit(
-            [
-                Outgoing(self._param_value(index)),  # to every link: all clients see it
-                ParamEvent(name, result.value, self.params.specs[index].path),
-            ]
-        )
-
-    def _param_value(self, index: int) -> mavlink.MAVLink_param_value_message:
-        spec = self.params.specs[index]
-        return mavlink.MAVLink_param_value_message(
-            spec.name.encode(),
-            self.params.value_at(index),
-            MAV_PARAM_TYPE_REAL32,
-            len(self.params),
-            index,
-        )
-
     # ------------------------------------------------------------------ output
 
     def _emit(self, outputs: list) -> None:
@@ -775,61 +609,3 @@ class VehicleEndpoint:
                 self._events.put(out)
                 if self.on_event is not None:
                     self.on_event(out)
-
-
-def _param_error(
-    msg: mavlink.MAVLink_message, peer: Peer, index: int, error: int
-) -> mavlink.MAVLink_param_error_message:
-    """PARAM_ERROR answering a PARAM_SET / PARAM_REQUEST_READ of ``peer``."""
-    return mavlink.MAVLink_param_error_message(
-        peer.system_id, peer.component_id, _param_name(msg.param_id).encode(), index, error
-    )
-
-
-def _param_name(raw: str | bytes) -> str:
-    """param_id as text: pymavlink gives str or bytes, NUL-padded to 16."""
-    if isinstance(raw, bytes):
-        raw = raw.decode("ascii", "replace")
-    return raw.split("\x00", 1)[0]
-
-
-def make_vehicle_endpoint(
-    config: VehicleEndpointConfig,
-    *,
-    controller_config,
-    desc=None,
-    clock: Callable[[], float] = time.monotonic,
-) -> VehicleEndpoint:
-    """An endpoint with the vehicle's parameter table and the full mission validation.
-
-    Parameters
-    ----------
-    config : identity, links, timing.
-    controller_config : `controller.config.ControllerConfig` whose gains become parameters.
-    desc : `bridge.robot_description.RobotDescription` for the CLIK reachability check
-        (the endpoint builds its own `controller.model.RobotModel` from it: Pinocchio's
-        data is not shared with the controller's thread); without it only the limits
-        and the workspace are checked.
-    clock : monotonic time [s].
-    """
-    from mission.validation import Reachability, mission_validator
-
-    params = vehicle_param_store(controller_config)
-    reach = None
-    if desc is not None:
-        from controller.model import RobotModel  # Pinocchio only where reachability is asked
-
-        reach = Reachability(
-            RobotModel(desc), joint_limits_rad=desc.joint_limit_rad, xi_nominal=desc.initial_xi()
-        )
-
-    def limits():
-        if reach is not None:  # MIS_MIN_ALT applies from the next upload on
-            reach.min_vehicle_altitude_m = params.get("MIS_MIN_ALT")
-        return mission_limits(params)
-
-    validator = remembered(
-        mission_validator(limits=limits, reachability=reach),
-        lambda: (mission_limits(params), params.get("MIS_MIN_ALT")),  # what a result depends on
-    )
-    return VehicleEndpoint(config, params=params, validator=validator, clock=clock)

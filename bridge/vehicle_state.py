@@ -20,8 +20,8 @@ from enum import IntEnum
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
+from bridge.mission_items import StoredMission
 from bridge.vehicle_modes import FlightMode
-from mission.encoding import EndEffectorMission
 
 Array = np.ndarray
 
@@ -114,7 +114,7 @@ class CommanderStatus:
 
     armed: bool
     mode: FlightMode
-    mission: EndEffectorMission | None
+    mission: StoredMission | None
     mission_state: MissionState
     home_W_m: Array | None
     failsafe: str = ""
@@ -137,7 +137,7 @@ class ArmEvent:
 class MissionStartEvent:
     """Fly ``mission``: from mission time 0, or from where it was held if ``resume``."""
 
-    mission: EndEffectorMission
+    mission: StoredMission
     resume: bool
 
 
@@ -185,7 +185,7 @@ class ParamEvent:
 class MissionAcceptedEvent:
     """A new mission was uploaded, validated and stored (it replaces the old one)."""
 
-    mission: EndEffectorMission
+    mission: StoredMission
 
 
 @dataclass(frozen=True)
@@ -218,11 +218,32 @@ class Peer:
 
 
 @dataclass(frozen=True)
+class CommandRequest:
+    """A command the endpoint forwards: the controller answers it (`VehicleEndpoint.answer`).
+
+    Attributes
+    ----------
+    command : MAV_CMD id.
+    params : params 1-7 (COMMAND_INT's x, y as floats), as received (NaN possible).
+    peer : who sent it (the ACK goes back to it).
+    """
+
+    command: int
+    params: tuple[float, ...]
+    peer: Peer
+
+
+@dataclass(frozen=True)
 class Outgoing:
     """A message to send: to one peer's link, or to every link when ``to`` is None."""
 
     msg: mavlink.MAVLink_message
     to: Peer | None = None
+
+
+def item_reached(seq: int) -> Outgoing:
+    """MISSION_ITEM_REACHED of item ``seq``, to every link."""
+    return Outgoing(mavlink.MAVLink_mission_item_reached_message(seq))
 
 
 @dataclass(frozen=True)

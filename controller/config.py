@@ -1,8 +1,16 @@
-"""Typed controller configuration loaded from ``controller/gains.toml`` (Tables III-IV)."""
+"""Typed controller configuration loaded from ``controller/gains.toml`` (Tables III-IV).
+
+Every gain a vehicle parameter exposes says so in its field's metadata (`Param`:
+the PX4-style name, the unit, the bounds, a description); a nested section says
+its name prefix (`ParamGroup`). `controller.autopilot.parameters` generates the
+parameter table from these, so a gain is declared once, here.
+"""
 
 from __future__ import annotations
 
+import math
 import tomllib
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -11,6 +19,76 @@ import numpy as np
 from controller.clik import ClikGains
 
 DEFAULT_PATH = Path(__file__).with_name("gains.toml")
+
+#: Metadata keys of a field exposed as parameters (`Param`) or holding a section (`ParamGroup`).
+PARAM = "param"
+PARAM_GROUP = "param_group"
+_XYZ = ("X", "Y", "Z")
+_YPR = ("PSI", "THE", "PHI")
+_SIX = tuple(str(i) for i in range(1, 7))
+_TWELVE = tuple(str(i) for i in range(1, 13))
+
+
+@dataclass(frozen=True)
+class Param:
+    """How a configuration value becomes vehicle parameters (a float each).
+
+    Attributes
+    ----------
+    name : the name after the section's prefix; ``{}`` stands for the element's
+        suffix when the value is an array (``"KPP_{}"`` -> ``MB_KPP_X`` ...).
+    unit : unit of the value ("" for dimensionless).
+    description : one line (an array element's gets ``[suffix]`` appended).
+    suffixes : one parameter per element, named with these; () for a scalar.
+    below, above : bounds [value / below, value * above] (``below`` inf: from 0); a
+        value of 0 gets [0, 1]. The sanity envelope of a gain; the configuration's
+        own checks (`ControllerConfig.from_dict`) are stricter where they need to be.
+    """
+
+    name: str
+    unit: str
+    description: str
+    suffixes: tuple[str, ...] = ()
+    below: float = 100.0
+    above: float = 10.0
+
+
+@dataclass(frozen=True)
+class ParamGroup:
+    """A nested section whose parameters are named ``<prefix>_<name>``.
+
+    ``fields``: the `Param` of each field of the section's class when that class
+    declares none itself (`controller.clik.ClikGains`, shared by both laws).
+    """
+
+    prefix: str
+    fields: Mapping[str, Param] = field(default_factory=dict)
+
+
+def param(
+    name: str,
+    unit: str,
+    description: str,
+    suffixes: tuple[str, ...] = (),
+    *,
+    allow_zero: bool = False,
+) -> dict:
+    """Field metadata of a gain exposed as parameters (``allow_zero``: bounds from 0)."""
+    below = math.inf if allow_zero else 100.0
+    return {PARAM: Param(name, unit, description, suffixes, below=below)}
+
+
+def group(prefix: str, fields: Mapping[str, Param] | None = None) -> dict:
+    """Field metadata of a nested section whose parameters are prefixed ``prefix``."""
+    return {PARAM_GROUP: ParamGroup(prefix, dict(fields or {}))}
+
+
+#: The CLIK gains of eq. (19) each law has (`controller.clik.ClikGains` fields).
+CLIK_PARAMS = {
+    "K_p": Param("KP_{}", "1/s^2", "CLIK K_p (eq. 19)", _SIX),
+    "K_v": Param("KV_{}", "1/s", "CLIK K_v (eq. 19)", _SIX),
+    "k_N": Param("KN", "1/s", "CLIK null-space damping k_N (eq. 19)"),
+}
 
 
 class GainsError(ValueError):
@@ -64,18 +142,19 @@ def _clik(raw: dict) -> ClikGains:
 class ModelBasedGains:
     """Table III inner/outer-loop gains (eq. 23-25, 31-32) and the Remark 3.2 guards."""
 
-    K_pP: np.ndarray
-    K_pV: np.ndarray
-    K_qP: np.ndarray
-    K_qV: np.ndarray
-    K_phiP: np.ndarray  # [k_psi,P, k_theta,P, k_phi,P]
-    K_phiV: np.ndarray
+    K_pP: np.ndarray = field(metadata=param("KPP_{}", "1/s^2", "position K_p,P (eq. 23)", _XYZ))
+    K_pV: np.ndarray = field(metadata=param("KPV_{}", "1/s", "position K_p,V (eq. 23)", _XYZ))
+    K_qP: np.ndarray = field(metadata=param("KQP_{}", "1/s^2", "joint K_q,P (eq. 25)", _SIX))
+    K_qV: np.ndarray = field(metadata=param("KQV_{}", "1/s", "joint K_q,V (eq. 25)", _SIX))
+    # [k_psi,P, k_theta,P, k_phi,P]
+    K_phiP: np.ndarray = field(metadata=param("K{}_P", "1/s^2", "attitude k_P (eq. 24, 31)", _YPR))
+    K_phiV: np.ndarray = field(metadata=param("K{}_V", "1/s", "attitude k_V (eq. 24, 32)", _YPR))
     compensate_coriolis: bool
     min_thrust_fraction: float
     max_tilt_rad: float
     differentiator_window: int
     differentiator_order: int
-    clik: ClikGains
+    clik: ClikGains = field(metadata=group("CLIK", CLIK_PARAMS))
     reference_filter: str = "taylor"  # "taylor" (ref. [36]) | "command" (2nd-order command filter)
     command_filter_omega_rad_s: float = 30.0
     allocation: str = "clip"  # "clip" | "yaw_last" (keep thrust, then roll/pitch, then yaw)
@@ -85,35 +164,51 @@ class ModelBasedGains:
 class AdaptiveGains:
     """Eq. (47)/(56) and the RBF network of eq. (44)."""
 
-    beta: float
-    Q_velocity: np.ndarray  # (12,) diagonal of the velocity block of Q
+    beta: float = field(metadata=param("BETA", "", "adaptation gain beta (eq. 47)"))
+    # (12,) diagonal of the velocity block of Q
+    Q_velocity: np.ndarray = field(
+        metadata=param("Q_{}", "", "velocity block of Q (eq. 47)", _TWELVE, allow_zero=True)
+    )
     input_indices: np.ndarray
     grid_min: np.ndarray
     grid_max: np.ndarray
     grid_count: np.ndarray
     width: float
     include_bias: bool
-    rho: float
+    rho: float = field(metadata=param("RHO", "", "projection radius rho (eq. 56)"))
     # (12,) diagonal of the cross block Q12 = Q21 of Q (eq. 47, 52); 0 = Table III's Q.
-    Q_cross: np.ndarray = field(default_factory=lambda: np.zeros(12))
+    Q_cross: np.ndarray = field(
+        default_factory=lambda: np.zeros(12),
+        metadata=param("QC_{}", "", "cross block Q12 of Q (eq. 47, 52)", _TWELVE, allow_zero=True),
+    )
 
 
 @dataclass(frozen=True)
 class PidGains:
     """Table IV: eq. (37)-(40) and the PID's CLIK."""
 
-    K_pP: np.ndarray
-    K_pD: np.ndarray
-    K_pI: np.ndarray
-    K_phiP_PI: np.ndarray
-    K_phiI_PI: np.ndarray
-    K_phiP_PID: np.ndarray
-    K_phiD_PID: np.ndarray
-    K_phiI_PID: np.ndarray
-    K_qP: np.ndarray
-    K_qD: np.ndarray
-    K_qI: np.ndarray
-    clik: ClikGains
+    K_pP: np.ndarray = field(metadata=param("KPP_{}", "N/m", "position K_p,P (eq. 37)", _XYZ))
+    K_pD: np.ndarray = field(metadata=param("KPD_{}", "N s/m", "position K_p,D (eq. 37)", _XYZ))
+    K_pI: np.ndarray = field(metadata=param("KPI_{}", "N/(m s)", "position K_p,I (eq. 37)", _XYZ))
+    K_phiP_PI: np.ndarray = field(
+        metadata=param("ATT_PPI_{}", "1/s", "attitude PI K_phi,P (eq. 38)", _YPR)
+    )
+    K_phiI_PI: np.ndarray = field(
+        metadata=param("ATT_IPI_{}", "1/s^2", "attitude PI K_phi,I (eq. 38)", _YPR)
+    )
+    K_phiP_PID: np.ndarray = field(
+        metadata=param("ATT_P_{}", "N m/rad", "attitude PID K_phi,P (eq. 39)", _YPR)
+    )
+    K_phiD_PID: np.ndarray = field(
+        metadata=param("ATT_D_{}", "N m s/rad", "attitude PID K_phi,D (eq. 39)", _YPR)
+    )
+    K_phiI_PID: np.ndarray = field(
+        metadata=param("ATT_I_{}", "N m/(rad s)", "attitude PID K_phi,I (eq. 39)", _YPR)
+    )
+    K_qP: np.ndarray = field(metadata=param("KQP_{}", "N m/rad", "joint K_q,P (eq. 40)", _SIX))
+    K_qD: np.ndarray = field(metadata=param("KQD_{}", "N m s/rad", "joint K_q,D (eq. 40)", _SIX))
+    K_qI: np.ndarray = field(metadata=param("KQI_{}", "N m/(rad s)", "joint K_q,I (eq. 40)", _SIX))
+    clik: ClikGains = field(metadata=group("CLIK", CLIK_PARAMS))
     # First-order low-pass on the attitude rates the loop of eq. (39) uses [s]; 0: none
     # (Table IV). Not in the paper: docs/assumptions.md, "PID baseline".
     rate_filter_tau_s: float = 0.0
@@ -135,9 +230,9 @@ class ControllerConfig:
     control_rate_hz: float
     estimator: str  # "first_order" (the paper's filter) | "observer" (controller/observer.py)
     observer_bandwidth_rad_s: float
-    model_based: ModelBasedGains
-    adaptive: AdaptiveGains
-    pid: PidGains
+    model_based: ModelBasedGains = field(metadata=group("MB"))
+    adaptive: AdaptiveGains = field(metadata=group("AD"))
+    pid: PidGains = field(metadata=group("PID"))
 
     @property
     def dt_s(self) -> float:

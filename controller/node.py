@@ -27,7 +27,7 @@ time does not advance is counted and ignored. The connection closing before
 The vehicle (on by default, `bridge.vehicle`): a PX4-like MAVLink endpoint on
 UDP (GCS ``udpout:127.0.0.1:14550``, API ``udpout:127.0.0.1:14540+N``) in its
 own thread. Each control step publishes the state from the estimate; its events
-are applied before the frame's control step (`mission.flight.FlightPlan`):
+are applied before the frame's control step (`controller.autopilot.navigator.FlightPlan`):
 
 * arm / disarm: motors and arm torques are zero while disarmed and the loop
   does not run; arming again restarts the estimator and the law at the next
@@ -39,12 +39,12 @@ are applied before the frame's control step (`mission.flight.FlightPlan`):
   never reports ON_GROUND: disarm with force after a land);
 * parameters: applied to the running law at once (`refresh_law`);
 * at the end of a mission, one STATUSTEXT with its tracking figures
-  (`mission.flight.figures_text`);
+  (`bridge.tracking_figures.figures_text`);
 * failure injection (MAV_CMD_INJECT_FAILURE, 420, e.g. MAVSDK's
   ``failure.inject``): forwarded to the plant on the TCP link before this
   frame's answer, the plant's COMMAND_ACK relayed to the requester, FAILED
   after 1 s without one; DENIED with ``failure_injection`` off
-  (`controller.vehicle_glue`). A motor OFF or STUCK the plant accepted is taken
+  (`controller.autopilot.failures`). A motor OFF or STUCK the plant accepted is taken
   out of the allocation while ``CA_FAILURE_MODE`` is 1 (`controller.allocation`),
   a stuck one at the thrust of the controls sent last.
 
@@ -83,10 +83,13 @@ from bridge.geometry import (
 )
 from bridge.hil import HilDecoder, HilEncoder, Rejection, decode_odometry
 from bridge.hil import encode_hil_actuator_controls as _encode_actuators
+from bridge.mavlink_enums import Command, Severity
+from bridge.plant_commands import autopilot_heartbeat
+from bridge.tracking_figures import figures_text
+from controller.autopilot.navigator import LAND_EE_HEIGHT_M, FlightPlan
 from controller.config import DEFAULT_PATH, ControllerConfig
 from controller.loop import MAX_PREDICTED_STEPS, ControlLoop, LoopOutput, sim_time_s
 from controller.model import RobotModel
-from mission.flight import LAND_EE_HEIGHT_M, FlightPlan, figures_text
 
 BASE_PORT = 4560
 EXIT_OK = 0
@@ -205,7 +208,7 @@ class ControllerNodeConfig:
                 )
         if self.vehicle:
             from bridge.signing import SigningKeyError, load_key
-            from bridge.vehicle import VehicleConfigError
+            from bridge.vehicle_link import VehicleConfigError
 
             try:
                 self.endpoint_config()
@@ -229,15 +232,15 @@ class ControllerNodeConfig:
     @property
     def vehicle_links(self) -> tuple[str, ...]:
         """The endpoint's links: GCS, API, then the extra ones."""
-        from bridge.vehicle import API_PORT, GCS_PORT
+        from bridge.vehicle_config import API_PORT, GCS_PORT
 
         gcs = self.gcs_link or f"udpout:127.0.0.1:{GCS_PORT}"
         api = self.api_link or f"udpout:127.0.0.1:{API_PORT + self.instance}"
         return (gcs, api, *self.extra_links)
 
     def endpoint_config(self):
-        """The vehicle endpoint's `bridge.vehicle.VehicleEndpointConfig`."""
-        from bridge.vehicle import VehicleEndpointConfig
+        """The vehicle endpoint's `bridge.vehicle_config.VehicleEndpointConfig`."""
+        from bridge.vehicle_config import VehicleEndpointConfig
 
         return VehicleEndpointConfig(
             links=self.vehicle_links, signing_key_file=self.signing_key_file, signing=self.signing
@@ -423,7 +426,7 @@ class ControllerNode:
         self.armed = config.autostart
         self.gate_open = not config.gated
         self.vehicle = None  # bridge.vehicle.VehicleEndpoint once running
-        self.failures = None  # controller.vehicle_glue.FailureForwarder with the vehicle
+        self.failures = None  # controller.autopilot.failures.FailureForwarder with the vehicle
         self._vehicle_counters: dict[str, int] = {}  # the endpoint's, as last read
         self._held_thrusts_n: dict[int, float] = {}  # failed rotor -> the thrust [N] it is held at
         self._answered_motors = np.zeros(8)  # the motor commands of the last answer
@@ -493,7 +496,7 @@ class ControllerNode:
             if cfg.autostart:
                 self._log_path(self.loop.trajectory)
         if cfg.vehicle:
-            from bridge.vehicle import make_vehicle_endpoint
+            from controller.autopilot.endpoint import make_vehicle_endpoint
 
             self.vehicle = make_vehicle_endpoint(
                 cfg.endpoint_config(),
@@ -512,12 +515,9 @@ class ControllerNode:
 
     def _open_failure_forwarder(self) -> None:
         """Let the controller answer MAV_CMD_INJECT_FAILURE: it goes to the plant."""
-        from controller.vehicle_glue import MAV_CMD_INJECT_FAILURE, FailureForwarder
+        from controller.autopilot.failures import FailureForwarder
 
         vehicle = self.vehicle
-        if not hasattr(vehicle, "forward_commands"):  # an endpoint without the hook
-            self._say("warning: the vehicle endpoint cannot forward commands: no failure injection")
-            return
         self.failures = FailureForwarder(
             enabled=self.config.failure_injection,
             send=self._send,
@@ -526,10 +526,10 @@ class ControllerNode:
             say=self._say,
             applied=self._on_failure_applied,
         )
-        vehicle.forward_commands = vehicle.forward_commands | {MAV_CMD_INJECT_FAILURE}
+        vehicle.forward(Command.INJECT_FAILURE)
 
     def _on_failure_applied(self, params: tuple[float, float, float], forces_n) -> None:
-        from controller.vehicle_glue import motor_failures_after
+        from controller.autopilot.failures import motor_failures_after
 
         failed = motor_failures_after(self._held_thrusts_n, params, forces_n)
         if failed != self._held_thrusts_n:
@@ -548,7 +548,7 @@ class ControllerNode:
             text = f"allocation unchanged: {exc}"
             self._say(text)
             if self.vehicle is not None:
-                self.vehicle.notify(text, mavlink.MAV_SEVERITY_CRITICAL)
+                self.vehicle.notify(text, Severity.CRITICAL)
             return
         names = ", ".join(
             f"motor {i + 1}" + (f" (stuck at {f:.2f} N)" if f > 0.0 else "")
@@ -557,7 +557,7 @@ class ControllerNode:
         text = f"allocation: rotors out: {names or 'none'}"
         self._say(text)
         if self.vehicle is not None:
-            self.vehicle.notify(text, mavlink.MAV_SEVERITY_WARNING)
+            self.vehicle.notify(text, Severity.WARNING)
 
     def _close(self) -> None:
         if self._sock is not None:
@@ -615,7 +615,7 @@ class ControllerNode:
             self._say("error: the plant never answered the arm link's handshake (Zenoh)")
             return EXIT_NO_PLANT
         # PX4's greeting; the plant needs no reply and skips it.
-        self._send(mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3))
+        self._send(autopilot_heartbeat())
         if self.armed:
             state = "armed (autostart)"
         elif cfg.gated:
@@ -816,9 +816,9 @@ class ControllerNode:
             self._apply(event, sim_time_s(t_us))
 
     def _apply(self, event, t: float) -> None:
-        from bridge.vehicle import CommandRequest
         from bridge.vehicle_state import (
             ArmEvent,
+            CommandRequest,
             HoldEvent,
             LandEvent,
             MissionAcceptedEvent,
@@ -892,7 +892,7 @@ class ControllerNode:
         return self._model.end_effector_pose(self._xi_meas)
 
     def _apply_param(self, event) -> None:
-        from bridge.params import apply_param
+        from controller.autopilot.parameters import apply_param
 
         if event.name == "CA_FAILURE_MODE":
             self._update_allocation()
@@ -931,7 +931,7 @@ class ControllerNode:
             self.figures_sent = figures_text(figures)
             self._say(f"mission complete at sim t={t:.3f} s: {self.figures_sent}")
             if self.vehicle is not None:
-                self.vehicle.notify(self.figures_sent, mavlink.MAV_SEVERITY_INFO)
+                self.vehicle.notify(self.figures_sent, Severity.INFO)
         if self.vehicle is not None:
             from bridge.vehicle_state import VehicleState
 

@@ -763,9 +763,9 @@ class Launcher:
     def _results(self, outcome: SitlOutcome) -> None:
         """Write results.json from the records; after a failure, over what was flown."""
         from bridge.robot_description import RobotDescription
+        from bridge.tracking_figures import parse_figures
         from controller.model import RobotModel
         from deploy.scenario import metrics
-        from mission.flight import parse_figures
 
         cfg = self.config
         complete = outcome.code == EXIT_OK

@@ -47,9 +47,9 @@ def missions_flown(controller_lines: Iterable[str]) -> list[dict]:
 
     Each: ``kind``, ``items``, ``duration_s`` (mission time), ``complete_sim_t_s``
     (None if it did not complete) and ``figures_from_vehicle`` (its STATUSTEXT,
-    parsed by `mission.flight.parse_figures`, or None).
+    parsed by `bridge.tracking_figures.parse_figures`, or None).
     """
-    from mission.flight import parse_figures
+    from bridge.tracking_figures import parse_figures
 
     out: list[dict] = []
     for line in controller_lines:

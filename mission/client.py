@@ -9,7 +9,7 @@ PX4 SITL's API link; mavsdk's C++ core runs in this process):
 3. arm, start (``start_mission``: DO_SET_MODE AUTO/MISSION), and show the
    progress (``mission_progress``, items reached) on stderr;
 4. wait, within ``timeout_s`` of wall time, for the end of the mission and the
-   controller's tracking-figures STATUSTEXT (`mission.flight.figures_text`),
+   controller's tracking-figures STATUSTEXT (`bridge.tracking_figures.figures_text`),
    print them on stdout and exit 0.
 
 Every refusal shows the vehicle's reason (the STATUSTEXTs it sent meanwhile).
@@ -51,8 +51,9 @@ from typing import TextIO
 
 import numpy as np
 
-from mission.encoding import EndEffectorMission, MissionItem, decode, from_mavsdk, to_mavsdk
-from mission.flight import TrackingFigures, figures_text, parse_figures
+from bridge.mission_items import MissionItem
+from bridge.tracking_figures import TrackingFigures, figures_text, parse_figures
+from mission.encoding import EndEffectorMission, decode, from_mavsdk, to_mavsdk
 from mission.trajectory import PoseWaypointTrajectory, TrajectoryError
 
 EXIT_OK = 0

@@ -69,6 +69,7 @@ from typing import Any
 import numpy as np
 
 from bridge.geometry import rotation_from_ypr, ypr_from_rotation
+from bridge.mission_items import MISSION_TYPE_MISSION, MissionItem, MissionRefusedError
 from mission.trajectory import (
     HelixTrajectory,
     PoseWaypoint,
@@ -79,7 +80,6 @@ from mission.trajectory import (
 ENCODING_VERSION = 1
 MAV_FRAME_MISSION = 2
 MAV_FRAME_LOCAL_ENU = 4
-MISSION_TYPE_MISSION = 0
 #: x, y of MISSION_ITEM_INT in local frames are metres * 1e4 (common.xml).
 POSITION_SCALE = 10_000.0
 _INT32 = (-(2**31), 2**31 - 1)
@@ -113,7 +113,7 @@ _HELIX_LAYOUT = (
 _HALF_PI_F32 = float(np.nextafter(np.float32(math.pi / 2), np.float32(0.0)))
 
 
-class EncodingError(ValueError):
+class EncodingError(MissionRefusedError):
     """An item list is not a valid mission of this encoding, or a value does not fit.
 
     Attributes
@@ -125,49 +125,7 @@ class EncodingError(ValueError):
     """
 
     def __init__(self, message: str, *, seq: int | None, field: str) -> None:
-        super().__init__(message)
-        self.seq = seq
-        self.field = field
-
-
-@dataclass(frozen=True, slots=True)
-class MissionItem:
-    """One MISSION_ITEM_INT, field for field (values already in their wire types).
-
-    Attributes
-    ----------
-    seq : index in the mission.
-    command : MAV_CMD id.
-    frame : MAV_FRAME id.
-    param1, param2, param3, param4 : float32 values (held as Python floats).
-    x, y : int32.
-    z : float32 value.
-    current : 1 for the item the mission starts at (item 0), else 0.
-    autocontinue : 1 to continue to the next item automatically.
-    mission_type : MAV_MISSION_TYPE (0 = MISSION).
-    """
-
-    seq: int
-    command: int
-    frame: int
-    param1: float = 0.0
-    param2: float = 0.0
-    param3: float = 0.0
-    param4: float = 0.0
-    x: int = 0
-    y: int = 0
-    z: float = 0.0
-    current: int = 0
-    autocontinue: int = 1
-    mission_type: int = MISSION_TYPE_MISSION
-
-    def same_as(self, other: MissionItem) -> bool:
-        """Field-for-field equality where NaN equals NaN (``==`` says NaN != NaN)."""
-        for name in self.__slots__:
-            a, b = getattr(self, name), getattr(other, name)
-            if a != b and not (isinstance(a, float) and math.isnan(a) and math.isnan(b)):
-                return False
-        return True
+        super().__init__(message, seq=seq, field=field)
 
 
 @dataclass(frozen=True, eq=False)

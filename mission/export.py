@@ -32,7 +32,8 @@ import math
 from collections.abc import Sequence
 from pathlib import Path
 
-from mission.encoding import MAV_FRAME_MISSION, MissionItem
+from bridge.mission_items import MissionItem
+from mission.encoding import MAV_FRAME_MISSION
 
 HEADER = "QGC WPL 110"
 #: The stations' scale of x, y (param5, param6) into MISSION_ITEM_INT.

@@ -31,7 +31,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from bridge.geometry import ZETA_IDX, pose_error, right_pseudo_inverse
-from mission.encoding import EndEffectorMission, Kind, MissionItem, decode
+from bridge.mission_items import MissionItem, MissionRefusedError
+from mission.encoding import EndEffectorMission, Kind, decode
 from mission.trajectory import HelixTrajectory, PoseWaypointTrajectory
 
 Array = np.ndarray
@@ -39,7 +40,7 @@ Array = np.ndarray
 _PEAK_U = (0.5, 0.5 * (1.0 - 1.0 / math.sqrt(5.0)), 0.5 * (1.0 + 1.0 / math.sqrt(5.0)))
 
 
-class MissionRejectedError(ValueError):
+class MissionRejectedError(MissionRefusedError):
     """A decoded mission failed a check.
 
     Attributes
@@ -48,11 +49,6 @@ class MissionRejectedError(ValueError):
     field : the item field that decides it (``"param1"`` .. ``"z"``) or None when no
         single field does (the vehicle answers MAV_MISSION_INVALID then).
     """
-
-    def __init__(self, message: str, *, seq: int | None, field: str | None = None) -> None:
-        super().__init__(message)
-        self.seq = seq
-        self.field = field
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -147,7 +147,7 @@ def test_a_restarted_loop_is_not_a_return_from_an_outage(robot) -> None:
 def test_a_live_parameter_changes_the_running_law_and_setting_it_back_restores_it(
     robot, law, path, value
 ) -> None:
-    from bridge.params import apply_param
+    from controller.autopilot.parameters import apply_param
     from controller.node import refresh_law
 
     config = ControllerConfig.load()
@@ -489,8 +489,7 @@ def test_no_plant_is_a_clear_error(run) -> None:
 def test_a_stuck_motor_is_held_at_what_the_plant_produced_for_the_last_answer(desc) -> None:
     # Given a flying controller whose last answer the plant turned into thrusts
     from bridge.hil import HilDecoder
-    from bridge.vehicle import CommandRequest
-    from bridge.vehicle_state import ArmEvent, Peer
+    from bridge.vehicle_state import ArmEvent, CommandRequest, Peer
     from controller.node import ControllerNode, ControllerNodeConfig
     from plant.failures import FailureState
 

@@ -3,7 +3,7 @@
 MAV_CMD_INJECT_FAILURE (420) goes from a client to the vehicle endpoint of
 ``amsitl controller``, which forwards it to ``amsitl plant`` on the HIL TCP link
 before the frame's answer and relays the plant's COMMAND_ACK
-(`controller.vehicle_glue`). Each scenario runs a fresh plant (strict lockstep,
+(`controller.autopilot.failures`). Each scenario runs a fresh plant (strict lockstep,
 paced at real time by ``--speed-factor 1`` so that a wall-clock delay is a
 simulated one, seed 0, truth record) and a controller (adaptive law,
 ``--autostart``: the paper's helix from t = 0, per-step log), injects at about
@@ -43,14 +43,14 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
+from bridge.plant_commands import plant_command
 from bridge.robot_description import RobotDescription
-from controller.model import RobotModel
-from controller.vehicle_glue import (
+from controller.autopilot.failures import (
     ACK_TIMEOUT_S,
     FailureForwarder,
     motor_failures_after,
-    plant_command,
 )
+from controller.model import RobotModel
 from deploy.sitl import free_instance, merge_records
 from tests.support.vehicle_rig import free_udp_ports
 from tests.system.test_sitl import Lines, Procs
@@ -401,8 +401,7 @@ class _Wire:
 
 
 def _req(p1: float = 101.0, p2: float = 1.0, p3: float = 1.0, link: int = 0):
-    from bridge.vehicle import CommandRequest
-    from bridge.vehicle_state import Peer
+    from bridge.vehicle_state import CommandRequest, Peer
 
     return CommandRequest(420, (p1, p2, p3, 9.0, 9.0, 9.0, 9.0), Peer(link, 255, 190))
 

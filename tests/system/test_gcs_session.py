@@ -22,9 +22,9 @@ import time
 
 import pytest
 
+from bridge.tracking_figures import parse_figures
 from deploy.scenario import metrics
 from deploy.sitl import free_instance, merge_records
-from mission.flight import parse_figures
 from tests.support.pty_console import PtyConsole
 from tests.support.vehicle_rig import free_udp_ports
 from tests.system.test_mission_fly import MAVPROXY, _random_port

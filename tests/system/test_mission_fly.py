@@ -42,12 +42,12 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
 from bridge.mission_protocol import message_from_item
+from bridge.tracking_figures import parse_figures
 from bridge.vehicle_state import Peer
 from deploy.scenario import metrics
 from deploy.sitl import free_instance, merge_records
 from mission.client import case_study_start_pose
 from mission.encoding import encode, from_mavsdk, to_mavsdk
-from mission.flight import parse_figures
 from mission.trajectory import HelixTrajectory, PoseWaypointTrajectory
 from tests.support.vehicle_rig import (
     free_udp_ports,
@@ -68,7 +68,8 @@ import numpy as np
 import deploy.scenario as sc
 from bridge.geometry import orientation_error
 from controller.model import RobotModel
-from mission.flight import TrackingAccumulator, figures_text
+from bridge.tracking_figures import figures_text
+from controller.autopilot.navigator import TrackingAccumulator
 
 class Loop(sc.ControlLoop):
     # The vehicle's figures come from the estimate: the same accumulation, in-process.

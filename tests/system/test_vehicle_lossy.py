@@ -66,8 +66,9 @@ from mavsdk.plugins.param import Param
 from pymavlink.dialects.v20 import common as mavlink
 
 from bridge.link_proxy import LinkProxy
-from bridge.vehicle import VehicleEndpointConfig, make_vehicle_endpoint
+from bridge.vehicle_config import VehicleEndpointConfig
 from bridge.vehicle_state import HoldEvent, LandEvent
+from controller.autopilot.endpoint import make_vehicle_endpoint
 from controller.config import ControllerConfig
 from mission.encoding import encode, from_mavsdk, to_mavsdk
 from mission.trajectory import HelixTrajectory, PoseWaypointTrajectory

@@ -34,13 +34,16 @@ from mavsdk.plugins.telemetry import Telemetry
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
+from bridge.mission_items import MissionItem
 from bridge.mission_protocol import message_from_item
 from bridge.robot_description import RobotDescription
-from bridge.vehicle import VehicleEndpoint, VehicleEndpointConfig, make_vehicle_endpoint
+from bridge.vehicle import VehicleEndpoint
+from bridge.vehicle_config import VehicleEndpointConfig
 from bridge.vehicle_state import HoldEvent, LandEvent, MissionStartEvent, ParamEvent, Peer
+from controller.autopilot.endpoint import make_vehicle_endpoint
 from controller.config import ControllerConfig
 from controller.model import RobotModel
-from mission.encoding import MissionItem, encode, from_mavsdk, to_mavsdk
+from mission.encoding import encode, from_mavsdk, to_mavsdk
 from mission.trajectory import HelixTrajectory, PoseWaypointTrajectory
 from tests.support.vehicle_rig import (
     TIMEOUT_S,

@@ -43,8 +43,10 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from bridge.mission_protocol import message_from_item
 from bridge.signing import load_key, timestamp_from_unix
-from bridge.vehicle import VehicleEndpoint, VehicleEndpointConfig, make_vehicle_endpoint
+from bridge.vehicle import VehicleEndpoint
+from bridge.vehicle_config import VehicleEndpointConfig
 from bridge.vehicle_state import Peer
+from controller.autopilot.endpoint import make_vehicle_endpoint
 from controller.config import ControllerConfig
 from mission.encoding import encode, from_mavsdk, to_mavsdk
 from mission.trajectory import HelixTrajectory, PoseWaypointTrajectory

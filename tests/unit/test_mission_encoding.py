@@ -16,13 +16,13 @@ import numpy as np
 import pytest
 
 from bridge.geometry import rotation_from_ypr, ypr_from_rotation
+from bridge.mission_items import MissionItem
 from mission.encoding import (
     MAV_FRAME_LOCAL_ENU,
     MAV_FRAME_MISSION,
     Command,
     EncodingError,
     Kind,
-    MissionItem,
     decode,
     encode,
     from_mavsdk,

@@ -10,8 +10,9 @@ import pytest
 from pymavlink import mavutil, mavwp
 from pymavlink.dialects.v20 import common as mavlink
 
+from bridge.mission_items import MissionItem
 from mission.client import case_study_start_pose
-from mission.encoding import MAV_FRAME_MISSION, MissionItem, encode
+from mission.encoding import MAV_FRAME_MISSION, encode
 from mission.export import ExportError, station_value, waypoint_lines, write_waypoints
 from mission.trajectory import HelixTrajectory, PoseWaypointTrajectory
 

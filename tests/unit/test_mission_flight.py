@@ -1,4 +1,4 @@
-"""Unit tests of `mission.flight`: the mission clock, holds and the tracking figures."""
+"""Unit tests of `controller.autopilot.navigator` (the mission clock, holds) and the figures."""
 
 from __future__ import annotations
 
@@ -7,14 +7,9 @@ import math
 import numpy as np
 import pytest
 
+from bridge.tracking_figures import TrackingFigures, figures_text, parse_figures
+from controller.autopilot.navigator import FlightPlan, TrackingAccumulator
 from mission.encoding import decode, encode
-from mission.flight import (
-    FlightPlan,
-    TrackingAccumulator,
-    TrackingFigures,
-    figures_text,
-    parse_figures,
-)
 from mission.trajectory import HelixTrajectory
 
 

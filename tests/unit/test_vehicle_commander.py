@@ -1,4 +1,4 @@
-"""Unit tests of bridge/vehicle_commander.py and bridge/vehicle_modes.py.
+"""Unit tests of controller/autopilot/commander.py and bridge/vehicle_modes.py.
 
 Pure: commands with their seven params, vehicle states and a fake clock in;
 COMMAND_ACK results, events and STATUSTEXT notes out.
@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
+from bridge.command_checks import ARM_FORCE_MAGIC
 from bridge.geometry import rotation_from_ypr
-from bridge.vehicle_commander import ARM_FORCE_MAGIC, Commander
 from bridge.vehicle_modes import FlightMode, base_mode, custom_mode, mode_from_custom
 from bridge.vehicle_state import (
     ArmEvent,
@@ -29,6 +29,7 @@ from bridge.vehicle_state import (
     TakeoffEvent,
     VehicleState,
 )
+from controller.autopilot.commander import Commander
 from mission.encoding import decode, encode
 from mission.trajectory import PoseWaypointTrajectory
 

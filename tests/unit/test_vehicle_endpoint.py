@@ -18,15 +18,10 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from bridge.hil import HilDecoder, HilEncoder
-from bridge.params import vehicle_param_store
 from bridge.signing import LinkEncoder, is_signed, timestamp_from_unix
-from bridge.vehicle import (
-    LinkError,
-    UdpLink,
-    VehicleConfigError,
-    VehicleEndpoint,
-    VehicleEndpointConfig,
-)
+from bridge.vehicle import VehicleEndpoint
+from bridge.vehicle_config import VehicleEndpointConfig
+from bridge.vehicle_link import LinkError, UdpLink, VehicleConfigError
 from bridge.vehicle_modes import FlightMode
 from bridge.vehicle_state import (
     ArmEvent,
@@ -35,6 +30,8 @@ from bridge.vehicle_state import (
     ParamEvent,
     VehicleState,
 )
+from controller.autopilot.endpoint import vehicle_endpoint
+from controller.autopilot.parameters import vehicle_param_store
 from controller.config import ControllerConfig
 from mission.validation import MissionLimits, mission_validator
 from tests.unit.test_vehicle_commander import MISSION, P_E, R_E
@@ -79,7 +76,7 @@ class Gcs:
 @pytest.fixture
 def rig() -> Iterator[tuple[VehicleEndpoint, Gcs, Clock]]:
     gcs, clock = Gcs(), Clock()
-    endpoint = VehicleEndpoint(
+    endpoint = vehicle_endpoint(
         VehicleEndpointConfig(links=(f"udpout:127.0.0.1:{gcs.port}",)),
         params=vehicle_param_store(ControllerConfig.load()),
         validator=mission_validator(limits=MissionLimits()),
@@ -213,7 +210,7 @@ def two_link_rig(tmp_path=None, *, signing=()):
     if signing:
         key_file = tmp_path / "vehicle.key"
         key_file.write_text(KEY.hex())
-    endpoint = VehicleEndpoint(
+    endpoint = vehicle_endpoint(
         VehicleEndpointConfig(
             links=(f"udpout:127.0.0.1:{gcs.port}", f"udpout:127.0.0.1:{api.port}"),
             signing=signing,
@@ -378,7 +375,7 @@ def test_signing_config_is_checked(tmp_path) -> None:
     bad = tmp_path / "bad.key"
     bad.write_bytes(b"short")
     with pytest.raises(VehicleConfigError, match="32 raw bytes"):
-        VehicleEndpoint(
+        vehicle_endpoint(
             VehicleEndpointConfig(
                 links=links2, signing=("required", "off"), signing_key_file=str(bad)
             ),

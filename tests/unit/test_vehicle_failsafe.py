@@ -1,4 +1,4 @@
-"""Unit tests of the commander's link-loss failsafe (bridge/vehicle_commander.py).
+"""Unit tests of the commander's link-loss failsafe (controller/autopilot/commander.py).
 
 Pure, with a fake clock: the test says when each link was heard and calls
 ``tick(now)``; it checks every transition: no peer -> never lost; lost while
@@ -12,7 +12,7 @@ from __future__ import annotations
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from bridge.vehicle_commander import Commander, LinkRole
+from bridge.vehicle_autopilot import LinkRole
 from bridge.vehicle_modes import FlightMode
 from bridge.vehicle_state import (
     HoldEvent,
@@ -22,6 +22,7 @@ from bridge.vehicle_state import (
     MissionState,
     Note,
 )
+from controller.autopilot.commander import Commander
 from tests.unit.test_vehicle_commander import MISSION, ORIGIN_ALT_M, SETTINGS, arm, params, state
 
 GCS, API = 0, 1

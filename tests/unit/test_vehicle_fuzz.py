@@ -38,8 +38,9 @@ from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink
 
 from bridge.hil import HilDecoder, HilEncoder
-from bridge.params import vehicle_param_store
-from bridge.vehicle import VehicleEndpoint, VehicleEndpointConfig
+from bridge.vehicle_config import VehicleEndpointConfig
+from controller.autopilot.endpoint import vehicle_endpoint
+from controller.autopilot.parameters import vehicle_param_store
 from controller.config import ControllerConfig
 from mission.validation import MissionLimits, mission_validator
 
@@ -72,7 +73,7 @@ class Rig:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", 0))
         self.clock = Clock()
-        self.endpoint = VehicleEndpoint(
+        self.endpoint = vehicle_endpoint(
             VehicleEndpointConfig(links=(f"udpout:127.0.0.1:{self.sock.getsockname()[1]}",)),
             params=vehicle_param_store(ControllerConfig.load()),
             validator=mission_validator(limits=MissionLimits()),

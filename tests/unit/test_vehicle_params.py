@@ -1,4 +1,4 @@
-"""Unit tests of bridge/params.py: the vehicle's parameter table, bounds and refusals."""
+"""Unit tests of bridge/params.py and controller/autopilot/parameters.py: the table, bounds, refusals."""
 
 from __future__ import annotations
 
@@ -7,10 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from bridge.params import (
-    ParamError,
-    ParamSpec,
-    ParamStore,
+from bridge.params import ParamError, ParamSpec, ParamStore
+from controller.autopilot.parameters import (
     apply_param,
     gain_param_specs,
     mission_limits,

@@ -86,13 +86,12 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
-from enum import Enum
 
 import numpy as np
-from pymavlink.dialects.v20 import common as mavlink
 
-from bridge.command_checks import ARM_FORCE_MAGIC
+from bridge.command_checks import ARM_FORCE_MAGIC, param_int
+from bridge.mavlink_enums import MODE_FLAG_CUSTOM_MODE_ENABLED, Command, CommandResult, Severity
+from bridge.vehicle_autopilot import CommandReply, LinkRole, Output
 from bridge.vehicle_modes import FlightMode, mode_from_px4
 from bridge.vehicle_state import (
     ArmEvent,
@@ -105,10 +104,9 @@ from bridge.vehicle_state import (
     MissionStartEvent,
     MissionState,
     Note,
-    Outgoing,
     TakeoffEvent,
-    VehicleEvent,
     VehicleState,
+    item_reached,
 )
 from mission.encoding import EndEffectorMission
 from mission.validation import MissionLimits, start_pose_error
@@ -118,45 +116,25 @@ TAKEOFF_DONE_M = 0.2
 WORKSPACE_TOP_M = MissionLimits().workspace_max_W_m[2]
 
 
-class LinkRole(Enum):
-    """What a link carries; it decides which parameter holds its loss time."""
-
-    GCS = "gcs"
-    API = "api"
-
-
-#: Loss time parameter of each role [s] (`bridge.params.failsafe_param_specs`).
+#: Loss time parameter of each role [s] (`controller.autopilot.parameters`).
 LOSS_TIME_PARAM = {LinkRole.GCS: "COM_DL_LOSS_T", LinkRole.API: "COM_OF_LOSS_T"}
 #: Hold before the failsafe lands [s].
 HOLD_TIME_PARAM = "COM_FAIL_ACT_T"
 
 
-Output = Outgoing | Note | VehicleEvent
-
-
-@dataclass(frozen=True)
-class CommandReply:
-    """What a command produced: the COMMAND_ACK result and what else follows."""
-
-    result: int
-    outputs: list[Output] = field(default_factory=list)
-
-
-def param_int(x: float) -> int:
-    """A command parameter as an integer; NaN (MAVSDK's "unused") and infinities give -1."""
-    return int(x) if math.isfinite(x) else -1
-
-
 def _denied(text: str) -> CommandReply:
-    return CommandReply(mavlink.MAV_RESULT_DENIED, [Note(text)])
+    return CommandReply(CommandResult.DENIED, [Note(text)])
 
 
 def _accepted(*outputs: Output) -> CommandReply:
-    return CommandReply(mavlink.MAV_RESULT_ACCEPTED, list(outputs))
+    return CommandReply(CommandResult.ACCEPTED, list(outputs))
 
 
 class Commander:
     """Arming, mode and mission state of the vehicle (see the module docstring).
+
+    It implements `bridge.vehicle_autopilot.Autopilot`, the interface the vehicle
+    endpoint drives.
 
     Parameters
     ----------
@@ -211,6 +189,15 @@ class Commander:
         )
 
     @property
+    def link_roles(self) -> tuple[LinkRole, ...]:
+        """The role of each watched link, by link index (empty: no failsafe)."""
+        return self._link_roles
+
+    def loss_time_s(self, role: LinkRole) -> float:
+        """Loss time of ``role`` [s] (``COM_DL_LOSS_T`` / ``COM_OF_LOSS_T``; 0: not watched)."""
+        return self.setting(LOSS_TIME_PARAM[role]) if role in self._link_roles else 0.0
+
+    @property
     def busy(self) -> str | None:
         """Why the stored mission may not change now, or None."""
         if self.mode is FlightMode.MISSION and self.mission_state is MissionState.ACTIVE:
@@ -250,11 +237,11 @@ class Commander:
         ):
             n = self.mission.reached_count(state.mission_time_s)
             for seq in range(self.reached, n):
-                out.append(Outgoing(mavlink.MAVLink_mission_item_reached_message(seq)))
+                out.append(item_reached(seq))
             self.reached = max(self.reached, n)
             if self.reached == len(self.mission.items):
                 self.mission_state = MissionState.COMPLETE
-                out.append(Note("mission complete", mavlink.MAV_SEVERITY_INFO))
+                out.append(Note("mission complete", Severity.INFO))
         if (
             self.mode is FlightMode.TAKEOFF
             and abs(float(state.p_WB_W_m[2]) - self._takeoff_z_m) <= TAKEOFF_DONE_M
@@ -267,7 +254,7 @@ class Commander:
             self._failsafe = ""
             out += [
                 ArmEvent(False, reason="landed"),
-                Note("landed: disarmed", mavlink.MAV_SEVERITY_INFO),
+                Note("landed: disarmed", Severity.INFO),
             ]
         return out
 
@@ -291,8 +278,8 @@ class Commander:
     def command(self, command: int, p: tuple[float, ...], now_s: float) -> CommandReply:
         """Handle one command; ``p`` holds params 1-7 (x, y of COMMAND_INT as floats)."""
         reply = self._command(command, p, now_s)
-        arming = command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM and p[0] == 1
-        if self._failsafe and reply.result == mavlink.MAV_RESULT_ACCEPTED and not arming:
+        arming = command == Command.COMPONENT_ARM_DISARM and p[0] == 1
+        if self._failsafe and reply.result == CommandResult.ACCEPTED and not arming:
             # PX4's user takeover: the operator's mode (or disarm) ends the failsafe.
             reason, self._failsafe = self._failsafe, ""
             reply.outputs.append(Note(f"failsafe ({reason}) ended: operator took over"))
@@ -315,7 +302,7 @@ class Commander:
         if role not in self._lost:
             return []
         self._lost.discard(role)
-        out: list[Output] = [Note(f"{role.name} link regained", mavlink.MAV_SEVERITY_INFO)]
+        out: list[Output] = [Note(f"{role.name} link regained", Severity.INFO)]
         if self._failsafe and not self._lost:
             self._failsafe = ""
             if self.mode is FlightMode.LAND:
@@ -353,7 +340,7 @@ class Commander:
             self.mode = FlightMode.LAND
             out += [
                 LandEvent(self._failsafe),
-                Note(f"failsafe: {self._failsafe}: landing", mavlink.MAV_SEVERITY_CRITICAL),
+                Note(f"failsafe: {self._failsafe}: landing", Severity.CRITICAL),
             ]
         return out
 
@@ -371,36 +358,34 @@ class Commander:
         hold_s = self.setting(HOLD_TIME_PARAM)
         return [
             HoldEvent(reason),
-            Note(
-                f"failsafe: {reason}: hold, land in {hold_s:.0f} s", mavlink.MAV_SEVERITY_CRITICAL
-            ),
+            Note(f"failsafe: {reason}: hold, land in {hold_s:.0f} s", Severity.CRITICAL),
         ]
 
     # --------------------------------------------------------------- internals
 
     def _command(self, command: int, p: tuple[float, ...], now_s: float) -> CommandReply:
-        if command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
+        if command == Command.COMPONENT_ARM_DISARM:
             return self._arm_disarm(p, now_s)
-        if command == mavlink.MAV_CMD_DO_SET_MODE:
-            if not param_int(p[0]) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+        if command == Command.DO_SET_MODE:
+            if not param_int(p[0]) & MODE_FLAG_CUSTOM_MODE_ENABLED:
                 return _denied(f"mode {p[0]:g} refused: only PX4 custom modes")
             mode = mode_from_px4(param_int(p[1]), param_int(p[2]))
             if mode is None:
                 return _denied(f"mode {param_int(p[1])}/{param_int(p[2])} not available")
             return self._enter(mode, now_s, p)
-        if command == mavlink.MAV_CMD_MISSION_START:
+        if command == Command.MISSION_START:
             if p[0] != 0:
                 return _denied("mission start: only from item 0")
             return self._enter(FlightMode.MISSION, now_s, p)
-        if command == mavlink.MAV_CMD_DO_PAUSE_CONTINUE:
+        if command == Command.DO_PAUSE_CONTINUE:
             return self._enter(FlightMode.MISSION if p[0] == 1 else FlightMode.HOLD, now_s, p)
-        if command == mavlink.MAV_CMD_NAV_LOITER_UNLIM:
+        if command == Command.NAV_LOITER_UNLIM:
             return self._enter(FlightMode.HOLD, now_s, p)
-        if command == mavlink.MAV_CMD_NAV_TAKEOFF:
+        if command == Command.NAV_TAKEOFF:
             return self._enter(FlightMode.TAKEOFF, now_s, p)
-        if command == mavlink.MAV_CMD_NAV_LAND:
+        if command == Command.NAV_LAND:
             return self._enter(FlightMode.LAND, now_s, p)
-        return CommandReply(mavlink.MAV_RESULT_UNSUPPORTED)
+        return CommandReply(CommandResult.UNSUPPORTED)
 
     def _arm_disarm(self, p: tuple[float, ...], now_s: float) -> CommandReply:
         forced = param_int(p[1]) == ARM_FORCE_MAGIC

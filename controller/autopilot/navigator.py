@@ -10,7 +10,7 @@ mission clock and a resume continues it.
 The tracking figures are accumulated over the steps the mission flies (mission time
 in [0, duration)) from the controller's *estimate* of the end-effector pose, and
 sent once at completion as one STATUSTEXT of at most 50 characters
-(:func:`figures_text`, parsed back by :func:`parse_figures`)::
+(`bridge.tracking_figures`: the controller and the mission client share it)::
 
     EE pk 2.93cm rms 0.99cm ori pk 0.050 rms 0.020
 
@@ -24,12 +24,11 @@ orientation error [rad] (vector part of the quaternion of R_d R_e^T, eq. 18), as
 from __future__ import annotations
 
 import math
-import re
-from dataclasses import dataclass
 
 import numpy as np
 
 from bridge.geometry import ypr_from_rotation
+from bridge.tracking_figures import TrackingFigures
 from mission.encoding import EndEffectorMission
 from mission.trajectory import EndEffectorReference, PoseWaypointTrajectory
 
@@ -40,10 +39,6 @@ PEAK_AFTER_S = 20.0
 CLIMB_SPEED_M_S = 0.3
 #: End-effector height [m] a LAND descends to (the airframe has no landing gear).
 LAND_EE_HEIGHT_M = 0.1
-_FIGURES_RX = re.compile(
-    r"^EE pk (?P<pk>[0-9.]+)cm rms (?P<rms>[0-9.]+)cm "
-    r"ori pk (?P<opk>[0-9.]+) rms (?P<orms>[0-9.]+)$"
-)
 
 
 class ShiftedTrajectory:
@@ -89,37 +84,6 @@ def move_trajectory(
 
 
 # ---------------------------------------------------------------- figures
-
-
-@dataclass(frozen=True)
-class TrackingFigures:
-    """End-effector tracking figures of one mission [m, rad] (see the module notes)."""
-
-    pos_peak_m: float
-    pos_rms_m: float
-    ori_peak_rad: float
-    ori_rms_rad: float
-
-
-def figures_text(f: TrackingFigures) -> str:
-    """The STATUSTEXT of ``f`` (<= 50 characters for errors below 10 m and pi rad)."""
-    return (
-        f"EE pk {100.0 * f.pos_peak_m:.2f}cm rms {100.0 * f.pos_rms_m:.2f}cm "
-        f"ori pk {f.ori_peak_rad:.3f} rms {f.ori_rms_rad:.3f}"
-    )
-
-
-def parse_figures(text: str) -> TrackingFigures | None:
-    """The figures in a STATUSTEXT written by :func:`figures_text`, or None if it is not one."""
-    m = _FIGURES_RX.match(text.strip())
-    if m is None:
-        return None
-    return TrackingFigures(
-        pos_peak_m=float(m["pk"]) / 100.0,
-        pos_rms_m=float(m["rms"]) / 100.0,
-        ori_peak_rad=float(m["opk"]),
-        ori_rms_rad=float(m["orms"]),
-    )
 
 
 class TrackingAccumulator:

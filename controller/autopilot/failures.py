@@ -1,4 +1,4 @@
-"""Vehicle glue of the controller process: failure injection forwarded to the plant.
+"""Failure injection: MAV_CMD_INJECT_FAILURE forwarded to the plant, its ACK relayed back.
 
 MAV_CMD_INJECT_FAILURE (420) is what MAVSDK's failure plugin
 (``drone.failure.inject(unit, type, instance)``) and PX4's ``failure`` shell
@@ -7,7 +7,7 @@ command send to the autopilot. PX4 applies it in its own simulated drivers; our
 talking to a HIL simulator would:
 
 1. the vehicle endpoint (`bridge.vehicle`, ``forward_commands``) hands the
-   request over as a `bridge.vehicle.CommandRequest` instead of answering it;
+   request over as a `bridge.vehicle_state.CommandRequest` instead of answering it;
 2. `FailureForwarder.request` sends ``COMMAND_LONG(target 1:200, 420, param1-3
    copied, param4-7 = 0)`` on the plant's TCP link at once. The controller polls
    the endpoint's events before it answers a frame, so the command goes out
@@ -52,28 +52,22 @@ from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
-from pymavlink.dialects.v20 import common as mavlink
+from bridge.mavlink_enums import CommandResult, FailureType, FailureUnit, Severity
+from bridge.plant_commands import injection_result, plant_command
+from bridge.vehicle_state import CommandRequest
 
-MAV_CMD_INJECT_FAILURE = 420
-#: The plant's MAVLink address on the HIL link (`plant.node`: system 1, component 200).
-PLANT_SYSTEM_ID = 1
-PLANT_COMPONENT_ID = 200
 #: Wall time to wait for the plant's COMMAND_ACK before answering FAILED [s].
 ACK_TIMEOUT_S = 1.0
 #: Requests kept waiting for an ACK (late ones included); more are refused TEMPORARILY_REJECTED.
 MAX_PENDING = 16
-_RESULT_NAMES = {
-    mavlink.MAV_RESULT_ACCEPTED: "ACCEPTED",
-    mavlink.MAV_RESULT_TEMPORARILY_REJECTED: "TEMPORARILY_REJECTED",
-    mavlink.MAV_RESULT_DENIED: "DENIED",
-    mavlink.MAV_RESULT_UNSUPPORTED: "UNSUPPORTED",
-    mavlink.MAV_RESULT_FAILED: "FAILED",
-}
 
 
 def result_name(result: int) -> str:
     """MAV_RESULT as text (``"ACCEPTED"``; unknown values as their number)."""
-    return _RESULT_NAMES.get(result, str(result))
+    try:
+        return CommandResult(result).name
+    except ValueError:
+        return str(result)
 
 
 def describe(params: tuple[float, ...]) -> str:
@@ -84,24 +78,6 @@ def describe(params: tuple[float, ...]) -> str:
 
     unit, kind, instance = params[0:3]
     return f"unit {show(unit)} type {show(kind)} instance {show(instance)}"
-
-
-def plant_command(params: tuple[float, ...]) -> mavlink.MAVLink_command_long_message:
-    """The COMMAND_LONG sent to the plant: params 1-3 copied, 4-7 zero, confirmation 0."""
-    p1, p2, p3 = (float(x) for x in params[0:3])
-    return mavlink.MAVLink_command_long_message(
-        PLANT_SYSTEM_ID,
-        PLANT_COMPONENT_ID,
-        MAV_CMD_INJECT_FAILURE,
-        0,
-        p1,
-        p2,
-        p3,
-        0.0,
-        0.0,
-        0.0,
-        0.0,
-    )
 
 
 def motor_failures_after(
@@ -118,14 +94,14 @@ def motor_failures_after(
     """
     unit, kind, instance = (int(x) for x in params)
     out = dict(held_n)
-    if unit != mavlink.FAILURE_UNIT_SYSTEM_MOTOR:
+    if unit != FailureUnit.SYSTEM_MOTOR:
         return out
     for i in range(8) if instance == 0 else [instance - 1]:
-        if kind == mavlink.FAILURE_TYPE_OFF:
+        if kind == FailureType.OFF:
             out[i] = 0.0
-        elif kind == mavlink.FAILURE_TYPE_STUCK:
+        elif kind == FailureType.STUCK:
             out[i] = float(forces_n[i])
-        elif kind == mavlink.FAILURE_TYPE_OK:
+        elif kind == FailureType.OK:
             out.pop(i, None)
     return out
 
@@ -134,7 +110,7 @@ def motor_failures_after(
 class _Pending:
     """A request forwarded to the plant and not ACKed yet."""
 
-    request: object  # bridge.vehicle.CommandRequest
+    request: CommandRequest
     deadline_s: float
     forces_n: tuple[float, ...]  # the thrusts of the last answer when it was forwarded
     expired: bool = False  # answered FAILED already; its late ACK is only consumed
@@ -170,8 +146,8 @@ class FailureForwarder:
         self,
         *,
         enabled: bool,
-        send: Callable[[mavlink.MAVLink_message], None],
-        answer: Callable[[object, int], None],
+        send: Callable[[object], None],
+        answer: Callable[[CommandRequest, int], None],
         notify: Callable[[str, int], None],
         say: Callable[[str], None],
         timeout_s: float = ACK_TIMEOUT_S,
@@ -192,8 +168,10 @@ class FailureForwarder:
         """Requests in flight (not answered yet)."""
         return sum(not p.expired for p in self._pending)
 
-    def request(self, request, *, now_s: float, t_sim_s: float, forces_n: Sequence[float]) -> None:
-        """A client's MAV_CMD_INJECT_FAILURE (a `bridge.vehicle.CommandRequest`).
+    def request(
+        self, request: CommandRequest, *, now_s: float, t_sim_s: float, forces_n: Sequence[float]
+    ) -> None:
+        """A client's MAV_CMD_INJECT_FAILURE (a `bridge.vehicle_state.CommandRequest`).
 
         Forwarded at once (call it before answering the frame of ``t_sim_s``), or
         refused DENIED when injection is disabled. ``forces_n`` (8,) [N]: the rotor
@@ -206,10 +184,10 @@ class FailureForwarder:
         who = f"{peer.system_id}:{peer.component_id}"
         if not self.enabled:
             c.failure_denied += 1
-            self._answer(request, mavlink.MAV_RESULT_DENIED)
+            self._answer(request, CommandResult.DENIED)
             self._notify(
                 "failure injection refused: disabled (SYS_FAILURE_EN 0)",
-                mavlink.MAV_SEVERITY_WARNING,
+                Severity.WARNING,
             )
             self._say(f"failure injection {what} from {who}: DENIED (disabled)")
             return
@@ -218,7 +196,7 @@ class FailureForwarder:
                 return  # a retry of a request in flight: its ACK will answer both
         if len(self._pending) >= MAX_PENDING:
             c.failure_denied += 1
-            self._answer(request, mavlink.MAV_RESULT_TEMPORARILY_REJECTED)
+            self._answer(request, CommandResult.TEMPORARILY_REJECTED)
             self._say(f"failure injection {what} from {who}: too many in flight, rejected")
             return
         self._send(plant_command(request.params))
@@ -226,14 +204,12 @@ class FailureForwarder:
         self._pending.append(_Pending(request, now_s + self.timeout_s, tuple(forces_n)))
         self._say(f"failure injection {what} from {who}: forwarded at sim t={t_sim_s:.3f} s")
 
-    def on_ack(self, msg: mavlink.MAVLink_message) -> bool:
+    def on_ack(self, msg) -> bool:
         """A message from the plant: True if it was an injection ACK (relayed or consumed)."""
-        if msg.get_type() != "COMMAND_ACK" or int(msg.command) != MAV_CMD_INJECT_FAILURE:
-            return False
-        if msg.get_srcComponent() != PLANT_COMPONENT_ID or not self._pending:
+        result = injection_result(msg)
+        if result is None or not self._pending:
             return False
         p = self._pending.popleft()
-        result = int(msg.result)
         what = describe(p.request.params)
         if p.expired:
             self._say(f"failure injection {what}: late ACK {result_name(result)} (answered FAILED)")
@@ -241,18 +217,14 @@ class FailureForwarder:
             return True
         self.counters.failure_acks += 1
         self._answer(p.request, result)
-        severity = (
-            mavlink.MAV_SEVERITY_WARNING
-            if result == mavlink.MAV_RESULT_ACCEPTED
-            else mavlink.MAV_SEVERITY_NOTICE
-        )
+        severity = Severity.WARNING if result == CommandResult.ACCEPTED else Severity.NOTICE
         self._notify(f"failure injection {what}: {result_name(result)}", severity)
         self._say(f"failure injection {what}: plant answered {result_name(result)}")
         self._report_applied(p, result)
         return True
 
     def _report_applied(self, p: _Pending, result: int) -> None:
-        if result == mavlink.MAV_RESULT_ACCEPTED and self._applied is not None:
+        if result == CommandResult.ACCEPTED and self._applied is not None:
             self._applied(tuple(float(x) for x in p.request.params[0:3]), p.forces_n)
 
     def poll(self, now_s: float) -> None:
@@ -262,9 +234,7 @@ class FailureForwarder:
                 continue
             p.expired = True
             self.counters.failure_timeouts += 1
-            self._answer(p.request, mavlink.MAV_RESULT_FAILED)
+            self._answer(p.request, CommandResult.FAILED)
             what = describe(p.request.params)
-            self._notify(
-                f"failure injection {what}: no answer from the plant", mavlink.MAV_SEVERITY_WARNING
-            )
+            self._notify(f"failure injection {what}: no answer from the plant", Severity.WARNING)
             self._say(f"failure injection {what}: no ACK within {self.timeout_s} s: FAILED")
