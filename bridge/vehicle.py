@@ -7,15 +7,17 @@ API/offboard link on ``udpout:127.0.0.1:14540 + instance`` (MAVSDK connects with
 sender instead. The protocol logic lives in pure state machines, this shell only
 moves bytes and time:
 
-* `bridge.vehicle_commander` -- arming, modes, mission progress (COMMAND_ACK results),
+* the commander it is given (`bridge.vehicle_autopilot.Autopilot`, the autopilot's
+  `controller.autopilot.commander`) -- arming, modes, mission progress, failsafes,
 * `bridge.mission_protocol` -- mission upload/download/clear, atomic, validated,
-* `bridge.params` -- the parameter table with units and bounds,
-* `bridge.vehicle_telemetry` -- HEARTBEAT, telemetry streams and their rates.
+* `bridge.params` -- the parameter protocol on a table with units and bounds,
+* `bridge.vehicle_telemetry` -- HEARTBEAT, telemetry streams and their rates,
+* `bridge.vehicle_signing` -- MAVLink 2 signing per link.
 
 Embedding in the controller process (narrow interface, never blocks the caller)::
 
-    endpoint = make_vehicle_endpoint(VehicleEndpointConfig.for_instance(0),
-                                     controller_config=config, desc=desc)
+    endpoint = make_vehicle_endpoint(VehicleEndpointConfig.for_instance(0),  # controller.
+                                     controller_config=config, desc=desc)   # autopilot.endpoint
     endpoint.start()                      # its own thread: sockets, timers, telemetry
     ...
     endpoint.publish(VehicleState(...))   # each control step (latest wins)
@@ -30,7 +32,7 @@ define them (`bridge.command_checks`): a malformed one is DENIED with a STATUSTE
 saying which parameter and why, counted in ``commands_malformed``, and never acted on.
 
 Commands the controller answers itself (MAV_CMD_INJECT_FAILURE, forwarded to the
-plant): put their ids in ``forward_commands``; each one received becomes a
+plant): :meth:`VehicleEndpoint.forward` them; each one received becomes a
 `CommandRequest` event and gets no COMMAND_ACK from the endpoint. The controller
 answers it later with :meth:`VehicleEndpoint.answer` (thread-safe; the ACK goes out
 at the next pass, on the requester's link, to the requester).
@@ -38,21 +40,17 @@ at the next pass, on the requester's link, to the requester).
 ``step(now_s)`` does one non-blocking pass instead of the thread, for a caller that
 polls from its own loop (or a test with a fake clock).
 
-Security: MAVLink 2 signing per link (`bridge.signing`): ``signing_key_file``
-holds the vehicle's key, ``signing`` gives each link ``off``, ``optional`` or
-``required``. Links that are not ``off`` sign every frame they send. On a
-``required`` link a frame that is unsigned, wrongly signed or replayed is dropped
-before anything reads it (no reply, no effect, not even link liveness), counted
-in ``counters`` (``signing_unsigned``, ``signing_bad``, ``signing_replay``) and
-reported by a STATUSTEXT at most every ``signing_warn_interval_s`` per link; on an
-``optional`` link unsigned frames pass too (signed ones must still verify and be
-fresh). SETUP_SIGNING changes the key only
-while disarmed and only when it is itself signed with the current key (any
-link), so the first key comes from the key file, never over the air; an all-zero
-key (signing off) is refused too. A new key is used at once and written back to
-the key file.
+Security: MAVLink 2 signing per link (`bridge.signing`, `bridge.vehicle_signing`):
+``signing_key_file`` holds the vehicle's key, ``signing`` gives each link ``off``,
+``optional`` or ``required``. Links that are not ``off`` sign every frame they send.
+On a ``required`` link a frame that is unsigned, wrongly signed or replayed is
+dropped before anything reads it (no reply, no effect, not even link liveness); on
+an ``optional`` link unsigned frames pass too (signed ones must still verify and be
+fresh). SETUP_SIGNING changes the key only while disarmed and only when it is
+itself signed with the current key (any link), so the first key comes from the key
+file, never over the air; an all-zero key (signing off) is refused too.
 
-Link loss: the commander (`bridge.vehicle_commander`) watches each link's peer
+Link loss: the commander watches each link's peer
 (from its first MAV_TYPE_GCS HEARTBEAT on, as PX4); ``link_roles`` says which links
 are ground stations' (loss time ``COM_DL_LOSS_T``, fed by GCS heartbeats only) and
 which are API links (``COM_OF_LOSS_T``, fed by any message), and a role is lost
@@ -75,21 +73,15 @@ from collections.abc import Callable
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from bridge.command_checks import check_command, command_name, param_int
+from bridge.command_checks import check_command, command_name
 from bridge.mission_items import Validator
 from bridge.mission_protocol import MissionProtocol
 from bridge.params import ParamStore, on_param_read, on_param_set, param_value
-from bridge.signing import (
-    SigningGate,
-    SigningKeyError,
-    Verdict,
-    load_key,
-    save_key,
-    timestamp_from_unix,
-)
+from bridge.signing import Verdict
 from bridge.vehicle_autopilot import Autopilot, LinkRole
 from bridge.vehicle_config import VehicleEndpointConfig
-from bridge.vehicle_link import UdpLink, VehicleConfigError
+from bridge.vehicle_link import UdpLink
+from bridge.vehicle_signing import DROP_COUNTERS, EndpointSigning
 from bridge.vehicle_state import (
     CommanderStatus,
     CommandRequest,
@@ -103,33 +95,19 @@ from bridge.vehicle_state import (
     statustext_messages,
 )
 from bridge.vehicle_telemetry import (
-    ON_REQUEST,
     STREAMS,
+    TELEMETRY_COMMANDS,
     TelemetryContext,
     TelemetryScheduler,
+    telemetry_command,
 )
 
 #: Links whose loss time is shorter than this are probed with PING (see the module docstring).
 PROBE_BELOW_S = 3.0
 _MISSION_MESSAGES = frozenset(
-    {
-        "MISSION_COUNT",
-        "MISSION_ITEM_INT",
-        "MISSION_ITEM",
-        "MISSION_REQUEST_LIST",
-        "MISSION_REQUEST_INT",
-        "MISSION_REQUEST",
-        "MISSION_CLEAR_ALL",
-        "MISSION_ACK",
-    }
+    "MISSION_COUNT MISSION_ITEM_INT MISSION_ITEM MISSION_REQUEST_LIST MISSION_REQUEST_INT "
+    "MISSION_REQUEST MISSION_CLEAR_ALL MISSION_ACK".split()
 )
-
-
-_DROP_COUNTERS = {
-    Verdict.UNSIGNED: "signing_unsigned",
-    Verdict.BAD_SIGNATURE: "signing_bad",
-    Verdict.REPLAY: "signing_replay",
-}
 
 
 class VehicleEndpoint:
@@ -167,13 +145,18 @@ class VehicleEndpoint:
         self._clock = clock
         self._wall_clock = wall_clock
         self._boot_s = clock()
-        key = None
-        if config.signing_key_file is not None:
-            try:
-                key = load_key(config.signing_key_file)
-            except SigningKeyError as exc:
-                raise VehicleConfigError(str(exc)) from None
-        self.signing = SigningGate(key, config.signing_modes())
+        self.counters: dict[str, int] = {
+            "rx": 0,
+            "commands": 0,
+            "commands_malformed": 0,
+            "ignored": 0,
+            "errors": 0,
+            "signing_unsigned": 0,
+            "signing_bad": 0,
+            "signing_replay": 0,
+            "setup_signing_refused": 0,
+        }
+        self.signing = EndpointSigning(config, wall_clock=wall_clock, counters=self.counters)
         self._roles = config.roles()
         self.commander = commander
         self.missions = MissionProtocol(
@@ -187,9 +170,9 @@ class VehicleEndpoint:
                 url,
                 system_id=config.system_id,
                 component_id=config.component_id,
-                key=key if self.signing.signs(i) else None,
+                key=self.signing.key if self.signing.gate.signs(i) else None,
                 link_id=i,
-                ticks=self._ticks,
+                ticks=self.signing.ticks,
             )
             for i, url in enumerate(config.links)
         ]
@@ -211,19 +194,7 @@ class VehicleEndpoint:
         self.on_note: Callable[[Note], None] | None = None
         #: Commands answered by the controller (`CommandRequest`), not by the endpoint.
         self.forward_commands: frozenset[int] = frozenset()  # see `forward`
-        self.counters: dict[str, int] = {
-            "rx": 0,
-            "commands": 0,
-            "commands_malformed": 0,
-            "ignored": 0,
-            "errors": 0,
-            "signing_unsigned": 0,
-            "signing_bad": 0,
-            "signing_replay": 0,
-            "setup_signing_refused": 0,
-        }
         self.last_error = ""
-        self._warned_s = [-math.inf for _ in self.links]
         self._next_probe_s = -math.inf
         self._ping_seq = 0
 
@@ -264,8 +235,8 @@ class VehicleEndpoint:
             out[pre + "rx"] = st.frames
             for name in ("garbage_bytes", "bad_crc", "bad_frames", "unknown_id"):
                 out[pre + name] = getattr(st, name)
-            dropped = self.signing.dropped_by_link[i]
-            for verdict, counter in _DROP_COUNTERS.items():
+            dropped = self.signing.gate.dropped_by_link[i]
+            for verdict, counter in DROP_COUNTERS.items():
                 out[pre + counter] = dropped[verdict]
             out[pre + "tx_errors"] = link.tx_errors
         return out
@@ -284,11 +255,7 @@ class VehicleEndpoint:
 
     def answer(self, request: CommandRequest, result: int) -> None:
         """COMMAND_ACK ``result`` for a `CommandRequest` (thread-safe, sent at the next pass)."""
-        peer = request.peer
-        ack = mavlink.MAVLink_command_ack_message(
-            request.command, result, 0, 0, peer.system_id, peer.component_id
-        )
-        self._notes.put(Outgoing(ack, to=peer))
+        self._notes.put(Outgoing(_ack(request.command, result, request.peer), to=request.peer))
 
     # --------------------------------------------------------------- lifecycle
 
@@ -346,7 +313,7 @@ class VehicleEndpoint:
                 if self._own(msg):
                     self.counters["ignored"] += 1  # our own frames echoed back
                     continue
-                accepted, verdict = self._admit(msg, i)
+                accepted, verdict = self.signing.admit(msg, i)
                 if not accepted:
                     continue
                 try:
@@ -357,7 +324,7 @@ class VehicleEndpoint:
                     self.counters["errors"] += 1
                     self.last_error = f"{msg.get_type()}: {exc!r}"
         self._emit(self.commander.tick(now))
-        self._warn_dropped(now)
+        self._emit(self.signing.warnings(now))
         self._probe(now)
         self._emit(self.missions.poll(now))
         self._status = self.commander.status()
@@ -377,62 +344,10 @@ class VehicleEndpoint:
         due = min((s.next_due_s() for s in self._schedulers), default=math.inf)
         return min(due, self._next_probe_s)
 
-    # ------------------------------------------------------------------ signing
-
-    def _ticks(self) -> int:
-        """Signing timestamp now: the wall clock, never behind a timestamp accepted."""
-        return max(timestamp_from_unix(self._wall_clock()), self.signing.timestamp)
-
     def _own(self, msg: mavlink.MAVLink_message) -> bool:
         return msg.get_srcSystem() == self.config.system_id and (
             msg.get_srcComponent() == self.config.component_id
         )
-
-    def _admit(self, msg: mavlink.MAVLink_message, link: int) -> tuple[bool, Verdict | None]:
-        """Whether the link's signing mode lets ``msg`` in, and the signature verdict."""
-        admission = self.signing.admit(msg.get_msgbuf(), link, now_ticks=self._ticks())
-        if not admission.accepted:
-            assert admission.verdict is not None
-            self.counters[_DROP_COUNTERS[admission.verdict]] += 1
-        return admission.accepted, admission.verdict
-
-    def _warn_dropped(self, now: float) -> None:
-        """One STATUSTEXT per link and interval about frames the signing check dropped."""
-        for i in range(len(self.links)):
-            if not self.signing.dropped[i]:
-                continue
-            if now - self._warned_s[i] < self.config.signing_warn_interval_s:
-                continue
-            dropped = self.signing.take_dropped(i)
-            what = ", ".join(f"{n} {v.value}" for v, n in dropped.items())
-            self._emit([Note(f"signing: dropped {what} on the {self.config.names()[i]} link")])
-            self._warned_s[i] = now
-
-    def _on_setup_signing(self, msg: mavlink.MAVLink_message, verdict: Verdict | None) -> None:
-        """SETUP_SIGNING: a new key, under the policy of `bridge.signing.SigningGate`."""
-        key = bytes(msg.secret_key)
-        why = self.signing.setup_refusal(
-            msg.get_msgbuf(),
-            verdict,
-            new_key=key,
-            armed=self.commander.armed,
-            now_ticks=self._ticks(),
-        )
-        if why:
-            self.counters["setup_signing_refused"] += 1
-            self._emit([Note(f"setup signing refused: {why}")])
-            return
-        self.signing.rekey(key, initial_timestamp=int(msg.initial_timestamp))
-        for i, link in enumerate(self.links):
-            if self.signing.signs(i):
-                link.encoder.set_key(key)
-        text = "signing key changed"
-        if self.config.signing_key_file is not None:
-            try:
-                save_key(self.config.signing_key_file, key)
-            except OSError as exc:  # the new key works until a restart; say so
-                text += f", not saved ({exc.strerror})"
-        self._emit([Note(text, mavlink.MAV_SEVERITY_NOTICE)])
 
     def _probe(self, now: float) -> None:
         """PING request on links with a short loss time (their peers answer it)."""
@@ -498,7 +413,8 @@ class VehicleEndpoint:
             if replies:
                 self.links[peer.link].send(replies)
         elif kind == "SETUP_SIGNING":
-            self._on_setup_signing(msg, verdict)
+            notes = self.signing.setup(msg, verdict, armed=self.commander.armed, links=self.links)
+            self._emit(notes)
         elif kind == "PING":
             if msg.target_system == 0 and msg.target_component == 0:  # a request: answer it
                 self.links[link].send(
@@ -530,59 +446,22 @@ class VehicleEndpoint:
         if why is not None:  # malformed: DENIED before anything reads it
             self.counters["commands_malformed"] += 1
             self._emit([Note(f"{command_name(command)} refused: {why}")])
-            self.links[peer.link].send(
-                [
-                    mavlink.MAVLink_command_ack_message(
-                        command, mavlink.MAV_RESULT_DENIED, 0, 0, peer.system_id, peer.component_id
-                    )
-                ]
-            )
+            self.links[peer.link].send([_ack(command, mavlink.MAV_RESULT_DENIED, peer)])
             return
         if command in self.forward_commands:
             self._emit([CommandRequest(command, p, peer)])  # no ACK now: `answer` sends it
             return
-        sched = self._schedulers[peer.link]
         after: list[mavlink.MAVLink_message] = []
-        if command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
-            result, why = sched.set_interval(param_int(p[0]), p[1])
+        if command in TELEMETRY_COMMANDS:
+            sched = self._schedulers[peer.link]
+            result, after, why = telemetry_command(command, p, sched, lambda: self._context(now))
             if why:
-                self._emit([Note(f"set message interval: {why}")])
-        elif command == mavlink.MAV_CMD_GET_MESSAGE_INTERVAL:
-            result = mavlink.MAV_RESULT_ACCEPTED
-            after = [
-                mavlink.MAVLink_message_interval_message(
-                    param_int(p[0]), sched.interval_us(param_int(p[0]))
-                )
-            ]
-        elif command in (
-            mavlink.MAV_CMD_REQUEST_MESSAGE,
-            mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,
-        ):
-            msg_id = (
-                param_int(p[0])
-                if command == mavlink.MAV_CMD_REQUEST_MESSAGE
-                else mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION
-            )
-            builder = ON_REQUEST.get(msg_id)
-            after = builder(self._context(now)) if builder is not None else []
-            if command == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES and p[0] == 0:
-                result, after = mavlink.MAV_RESULT_ACCEPTED, []  # p1 0: nothing requested
-            elif builder is None:
-                result = mavlink.MAV_RESULT_UNSUPPORTED
-            else:
-                result = (
-                    mavlink.MAV_RESULT_ACCEPTED
-                    if after
-                    else mavlink.MAV_RESULT_TEMPORARILY_REJECTED
-                )
+                self._emit([Note(why)])
         else:
             reply = self.commander.command(command, p, now)
             result = reply.result
             self._emit(reply.outputs)
-        ack = mavlink.MAVLink_command_ack_message(
-            command, result, 0, 0, peer.system_id, peer.component_id
-        )
-        self.links[peer.link].send([ack, *after])
+        self.links[peer.link].send([_ack(command, result, peer), *after])
 
     # ------------------------------------------------------------------ output
 
@@ -609,3 +488,10 @@ class VehicleEndpoint:
                 self._events.put(out)
                 if self.on_event is not None:
                     self.on_event(out)
+
+
+def _ack(command: int, result: int, peer: Peer) -> mavlink.MAVLink_command_ack_message:
+    """COMMAND_ACK of ``command`` with ``result``, to ``peer``."""
+    return mavlink.MAVLink_command_ack_message(
+        command, result, 0, 0, peer.system_id, peer.component_id
+    )

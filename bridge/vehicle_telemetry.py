@@ -49,6 +49,7 @@ from dataclasses import dataclass
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
+from bridge.command_checks import param_int
 from bridge.frames import (
     GeodeticOrigin,
     angular_rate_frd_from_flu,
@@ -419,3 +420,61 @@ class TelemetryScheduler:
     def next_due_s(self) -> float:
         """Earliest scheduled time [s] (inf when nothing is scheduled yet)."""
         return min(self._next_s.values(), default=math.inf)
+
+
+#: The commands the telemetry answers itself (`telemetry_command`).
+TELEMETRY_COMMANDS = frozenset(
+    {
+        mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
+        mavlink.MAV_CMD_GET_MESSAGE_INTERVAL,
+        mavlink.MAV_CMD_REQUEST_MESSAGE,
+        mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,
+    }
+)
+
+
+def telemetry_command(
+    command: int,
+    p: tuple[float, ...],
+    sched: TelemetryScheduler,
+    context: Callable[[], TelemetryContext],
+) -> tuple[int, list[Message], str]:
+    """A command of `TELEMETRY_COMMANDS` on one link: its COMMAND_ACK result, what follows it.
+
+    Parameters
+    ----------
+    command : MAV_CMD id; ``p`` its params 1-7.
+    sched : the link's telemetry scheduler (message intervals).
+    context : what a requested message is built from (called only if one is).
+
+    Returns
+    -------
+    (result, after, why)
+        MAV_RESULT, the messages sent after the ACK, a STATUSTEXT text ("" for none).
+    """
+    after: list[Message] = []
+    why = ""
+    if command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+        result, refusal = sched.set_interval(param_int(p[0]), p[1])
+        why = f"set message interval: {refusal}" if refusal else ""
+    elif command == mavlink.MAV_CMD_GET_MESSAGE_INTERVAL:
+        result = mavlink.MAV_RESULT_ACCEPTED
+        msg_id = param_int(p[0])
+        after = [mavlink.MAVLink_message_interval_message(msg_id, sched.interval_us(msg_id))]
+    else:
+        msg_id = (
+            param_int(p[0])
+            if command == mavlink.MAV_CMD_REQUEST_MESSAGE
+            else mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION
+        )
+        builder = ON_REQUEST.get(msg_id)
+        after = builder(context()) if builder is not None else []
+        if command == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES and p[0] == 0:
+            result, after = mavlink.MAV_RESULT_ACCEPTED, []  # p1 0: nothing requested
+        elif builder is None:
+            result = mavlink.MAV_RESULT_UNSUPPORTED
+        else:
+            result = (
+                mavlink.MAV_RESULT_ACCEPTED if after else mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+            )
+    return result, after, why
