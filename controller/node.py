@@ -2,7 +2,8 @@
 
 It takes PX4's place as the TCP *client* of the plant (127.0.0.1:4560+N),
 retrying ``connect()`` as PX4 does, with TCP_NODELAY, and joins the arm link on
-Zenoh (``am/<N>/arm/*``, connecting to the plant's ``tcp/127.0.0.1:7447+N``).
+Zenoh (``am/<N>/arm/*``, connecting to the plant's ``tcp/127.0.0.1:7447+N``;
+`controller.plant_link`). Its settings: `controller.node_config`.
 
 Per frame of the plant (time t = the frame's ``time_usec``):
 
@@ -24,29 +25,10 @@ arrive within ``joint_state_timeout_s`` is counted and its sample skipped
 time does not advance is counted and ignored. The connection closing before
 ``duration_s`` is reached is an error (exit code 5, with the sim time).
 
-The vehicle (on by default, `bridge.vehicle`): a PX4-like MAVLink endpoint on
-UDP (GCS ``udpout:127.0.0.1:14550``, API ``udpout:127.0.0.1:14540+N``) in its
-own thread. Each control step publishes the state from the estimate; its events
-are applied before the frame's control step (`controller.autopilot.navigator.FlightPlan`):
-
-* arm / disarm: motors and arm torques are zero while disarmed and the loop
-  does not run; arming again restarts the estimator and the law at the next
-  sample, holding the end-effector where it is;
-* mission start: the decoded mission's trajectory, its clock starting at that
-  step (a resume continues it); hold: the current reference pose, the mission
-  clock stopped; takeoff / land: a straight end-effector move up / down to
-  0.1 m above the ground, then hold (the airframe has no landing gear, so it
-  never reports ON_GROUND: disarm with force after a land);
-* parameters: applied to the running law at once (`refresh_law`);
-* at the end of a mission, one STATUSTEXT with its tracking figures
-  (`bridge.tracking_figures.figures_text`);
-* failure injection (MAV_CMD_INJECT_FAILURE, 420, e.g. MAVSDK's
-  ``failure.inject``): forwarded to the plant on the TCP link before this
-  frame's answer, the plant's COMMAND_ACK relayed to the requester, FAILED
-  after 1 s without one; DENIED with ``failure_injection`` off
-  (`controller.autopilot.failures`). A motor OFF or STUCK the plant accepted is taken
-  out of the allocation while ``CA_FAILURE_MODE`` is 1 (`controller.allocation`),
-  a stuck one at the thrust of the controls sent last.
+The vehicle (on by default): a PX4-like MAVLink endpoint (`bridge.vehicle`) on UDP
+in its own thread, whose events are applied before the frame's control step
+(`controller.autopilot.pilot`); parameters of the running law are applied at once
+(`refresh_law`).
 
 The start gate (strict lockstep, on unless ``--autostart`` or ``--no-start-gate``):
 frame 0 is held unanswered, so the plant's world stays at its initial hover at
@@ -63,202 +45,37 @@ commands are not followed).
 from __future__ import annotations
 
 import math
-import select
 import signal
 import socket
 import sys
 import time
-from dataclasses import dataclass, field
-from typing import TextIO
+from typing import TYPE_CHECKING, TextIO
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from bridge.arm_messages import SEQ_MODULO, JointState, TorqueCmd
-from bridge.geometry import (
-    body_rate_from_euler_rates,
-    orientation_error,
-    rotation_from_ypr,
-    ypr_from_rotation,
-)
+from bridge.geometry import orientation_error, ypr_from_rotation
 from bridge.hil import HilDecoder, HilEncoder, Rejection, decode_odometry
 from bridge.hil import encode_hil_actuator_controls as _encode_actuators
-from bridge.mavlink_enums import Command, Severity
-from bridge.plant_commands import autopilot_heartbeat
+from bridge.mavlink_enums import Severity
 from bridge.tracking_figures import figures_text
-from controller.autopilot.navigator import LAND_EE_HEIGHT_M, FlightPlan
-from controller.config import DEFAULT_PATH, ControllerConfig
-from controller.loop import MAX_PREDICTED_STEPS, ControlLoop, LoopOutput, sim_time_s
+from controller.autopilot.navigator import FlightPlan
+from controller.autopilot.pilot import VehicleSide
+from controller.config import ControllerConfig
+from controller.loop import ControlLoop, LoopOutput, sim_time_s
 from controller.model import RobotModel
+from controller.plant_link import EXIT_OK, PlantLink
+from controller.record import ControllerCounters, ControllerRecord
+
+if TYPE_CHECKING:
+    from controller.node_config import ControllerNodeConfig
 
 BASE_PORT = 4560
-EXIT_OK = 0
 EXIT_CONFIG = 2
-EXIT_NO_PLANT = 4  # no plant within the connect timeout
-EXIT_PLANT_GONE = 5  # the plant closed the link (or went silent) before the run ended
 #: PX4's autopilot identity on the simulator link (system 1, component 1).
 AUTOPILOT_COMPONENT_ID = 1
-_WAIT_SLICE_S = 0.05
-_CONNECT_RETRY_S = 0.01
 LAWS = ("adaptive", "model_based", "pid")
-_NAN3 = np.full(3, math.nan)
-_NAN3.flags.writeable = False
-
-
-class ControllerConfigError(ValueError):
-    """An impossible controller-process setting."""
-
-
-@dataclass(frozen=True)
-class ControllerNodeConfig:
-    """Settings of the controller process.
-
-    Attributes
-    ----------
-    instance : vehicle instance N (TCP 4560+N, Zenoh 7447+N, keys am/<N>/...).
-    host : the plant's address.
-    port : the plant's TCP port; None = 4560 + instance.
-    zenoh_connect : the plant's Zenoh endpoint; None = ``tcp/<host>:7447+N``.
-    law : adaptive | model_based | pid.
-    gains_path : the gains TOML (`controller.config`).
-    autostart : arm at start (until the mission link exists).
-    duration_s : stop cleanly at the first frame at or after this sim time; None = never.
-    connect_timeout_s : wall time to reach the plant (TCP and Zenoh) [s].
-    frame_timeout_s : wall time without any byte from the plant, once its first
-        frame came, before giving up [s]; the plant's lockstep timeout (a
-        strict-lockstep plant answered within it has no reason to be silent), so
-        a stalled plant is reported within the same bound as a stalled
-        controller. Until the first frame, ``connect_timeout_s`` applies.
-    joint_state_timeout_s : wall time to wait for a frame's joint state [s].
-    float32_motor_commands : model the float32 wire in the loop (always true on a real link).
-    log_path : write the per-step log and counters (.npz) here, at exit and every
-        ``checkpoint_s`` of wall time while flying (atomically: a reader, or a run whose
-        controller was SIGKILLed, finds the last complete checkpoint); None = no log.
-    checkpoint_s : wall time between checkpoints of the log [s]; 0 = only at exit.
-    vehicle : run the MAVLink vehicle endpoint (`bridge.vehicle`).
-    gcs_link, api_link : its links (``udpout:HOST:PORT`` / ``udpin:HOST:PORT``);
-        None = PX4 SITL's ``udpout:127.0.0.1:14550`` and ``udpout:127.0.0.1:14540+N``.
-    extra_links : more links of the same kinds (another ground station, a script).
-    start_gate : hold frame 0 until armed and told to fly (see the module notes);
-        ignored with ``autostart``.
-    linger_s : after a run that flew a mission, keep the endpoint up this long [s]
-        so that the last MISSION_CURRENT and STATUSTEXT reach the clients.
-    rerun : Rerun sink spec (`bridge.rerun_sink`) for the controller's share of the
-        run; None = off.
-    recording_id : Rerun recording id shared with the other processes of the run.
-    zenoh_config, zenoh_credentials : Zenoh JSON5 configuration and credentials files
-        (`bridge.zenoh_link.ArmLink.open`); None = the built-in peer configuration.
-    signing_key_file : the vehicle's MAVLink 2 signing key (`bridge.signing`); None = none.
-    signing : signing mode per vehicle link (`vehicle_links` order: GCS, API, extra),
-        ``off`` / ``optional`` / ``required``; empty = all off.
-    failure_injection : ``SYS_FAILURE_EN``'s start value: forward MAV_CMD_INJECT_FAILURE
-        to the plant (False, PX4's default ``SYS_FAILURE_EN = 0``: answer DENIED).
-    """
-
-    instance: int = 0
-    host: str = "127.0.0.1"
-    port: int | None = None
-    zenoh_connect: str | None = None
-    law: str = "adaptive"
-    gains_path: str = str(DEFAULT_PATH)
-    autostart: bool = False
-    duration_s: float | None = None
-    connect_timeout_s: float = 30.0
-    frame_timeout_s: float = 1.0
-    joint_state_timeout_s: float = 1.0
-    float32_motor_commands: bool = True
-    log_path: str | None = None
-    checkpoint_s: float = 1.0
-    vehicle: bool = True
-    gcs_link: str | None = None
-    api_link: str | None = None
-    extra_links: tuple[str, ...] = ()
-    start_gate: bool = True
-    linger_s: float = 1.0
-    rerun: str | None = None
-    recording_id: str | None = None
-    zenoh_config: str | None = None
-    zenoh_credentials: str | None = None
-    signing_key_file: str | None = None
-    signing: tuple[str, ...] = ()
-    failure_injection: bool = False
-
-    def __post_init__(self) -> None:
-        if self.instance < 0:
-            raise ControllerConfigError(f"instance must be >= 0, got {self.instance}")
-        if self.law not in LAWS:
-            raise ControllerConfigError(f"law must be one of {LAWS}, got {self.law!r}")
-        for name in ("connect_timeout_s", "frame_timeout_s", "joint_state_timeout_s"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0.0):
-                raise ControllerConfigError(f"{name} must be finite and > 0, got {value}")
-        if self.duration_s is not None and not self.duration_s >= 0.0:
-            raise ControllerConfigError(f"duration_s must be >= 0, got {self.duration_s}")
-        if not (math.isfinite(self.checkpoint_s) and self.checkpoint_s >= 0.0):
-            raise ControllerConfigError(
-                f"checkpoint_s must be finite and >= 0, got {self.checkpoint_s}"
-            )
-        if not (math.isfinite(self.linger_s) and self.linger_s >= 0.0):
-            raise ControllerConfigError(f"linger_s must be finite and >= 0, got {self.linger_s}")
-        for link in self.vehicle_links:
-            kind, _, port = link.rpartition(":")
-            if kind.split(":")[0] not in ("udpout", "udpin") or not port.isdigit():
-                raise ControllerConfigError(
-                    f"vehicle link {link!r} is not udpout:HOST:PORT or udpin:HOST:PORT"
-                )
-        if self.vehicle:
-            from bridge.signing import SigningKeyError, load_key
-            from bridge.vehicle_link import VehicleConfigError
-
-            try:
-                self.endpoint_config()
-                if self.signing_key_file is not None:
-                    load_key(self.signing_key_file)  # readable and well formed, or say so now
-            except (VehicleConfigError, SigningKeyError) as exc:
-                raise ControllerConfigError(f"vehicle: {exc}") from None
-        if self.rerun is not None:
-            from bridge.rerun_sink import RerunSinkError, parse_sink
-
-            try:
-                parse_sink(self.rerun)
-            except RerunSinkError as exc:
-                raise ControllerConfigError(f"--rerun: {exc}") from None
-
-    @property
-    def gated(self) -> bool:
-        """Frame 0 waits at the start gate."""
-        return self.start_gate and not self.autostart
-
-    @property
-    def vehicle_links(self) -> tuple[str, ...]:
-        """The endpoint's links: GCS, API, then the extra ones."""
-        from bridge.vehicle_config import API_PORT, GCS_PORT
-
-        gcs = self.gcs_link or f"udpout:127.0.0.1:{GCS_PORT}"
-        api = self.api_link or f"udpout:127.0.0.1:{API_PORT + self.instance}"
-        return (gcs, api, *self.extra_links)
-
-    def endpoint_config(self):
-        """The vehicle endpoint's `bridge.vehicle_config.VehicleEndpointConfig`."""
-        from bridge.vehicle_config import VehicleEndpointConfig
-
-        return VehicleEndpointConfig(
-            links=self.vehicle_links, signing_key_file=self.signing_key_file, signing=self.signing
-        )
-
-    @property
-    def tcp_port(self) -> int:
-        """The plant's TCP port."""
-        return BASE_PORT + self.instance if self.port is None else self.port
-
-    @property
-    def zenoh_endpoint(self) -> str:
-        """The plant's Zenoh endpoint."""
-        from bridge.zenoh_link import default_endpoint
-
-        if self.zenoh_connect is not None:
-            return self.zenoh_connect
-        return default_endpoint(self.instance, host=self.host)
 
 
 # ---------------------------------------------------------------- decoding (pure)
@@ -278,63 +95,6 @@ def xi_from_pose_message(msg: mavlink.MAVLink_odometry_message, q_rad: np.ndarra
         xi[3:6] = ypr_from_rotation(pose.R_WB)
     xi[6:12] = q_rad
     return xi
-
-
-@dataclass
-class ControllerRecord:
-    """The controller's side of each control step (see `deploy.scenario.RunLog.record`)."""
-
-    t_us: list[int] = field(default_factory=list)
-    ref_p_W_m: list[np.ndarray] = field(default_factory=list)
-    ref_R_WE: list[np.ndarray] = field(default_factory=list)
-    xi_r: list[np.ndarray] = field(default_factory=list)
-    delta_hat_norm: list[float] = field(default_factory=list)
-    status: list[int] = field(default_factory=list)
-    saturated: list[bool] = field(default_factory=list)
-
-    def add(self, t_us: int, out: LoopOutput) -> None:
-        """Append one step."""
-        self.t_us.append(t_us)
-        self.ref_p_W_m.append(out.ref.p_W_m)
-        self.ref_R_WE.append(out.ref.R_WE)
-        self.xi_r.append(out.xi_r)
-        self.delta_hat_norm.append(out.delta_hat_norm)
-        self.status.append(int(out.status))
-        self.saturated.append(out.saturated)
-
-    def save(self, path: str, counters: dict) -> None:
-        """Write the record and the counters (JSON) to ``path`` (.npz), atomically."""
-        import json
-        import os
-
-        n = len(self.t_us)
-        tmp = f"{path}.tmp.npz"
-        np.savez(
-            tmp,
-            t_us=np.asarray(self.t_us, dtype=np.int64),
-            ref_p_W_m=np.asarray(self.ref_p_W_m, dtype=float).reshape(n, 3),
-            ref_R_WE=np.asarray(self.ref_R_WE, dtype=float).reshape(n, 3, 3),
-            xi_r=np.asarray(self.xi_r, dtype=float).reshape(n, 12),
-            delta_hat_norm=np.asarray(self.delta_hat_norm, dtype=float),
-            status=np.asarray(self.status, dtype=np.int64),
-            saturated=np.asarray(self.saturated, dtype=bool),
-            counters=np.array(json.dumps(counters)),
-        )
-        os.replace(tmp, path)
-
-
-@dataclass
-class ControllerCounters:
-    """Counters of the controller process (monotonic)."""
-
-    frames: int = 0  # ODOMETRY frames taken
-    control_steps: int = 0
-    answers: int = 0
-    invalid_pose: int = 0  # rejected or non-finite ODOMETRY
-    missing_joint_state: int = 0
-    stale_frames: int = 0  # time_usec not after the previous frame's
-    guard_steps: int = 0  # law status other than OK
-    reanchors: int = 0  # estimate restarted from the pose after an outage
 
 
 # ---------------------------------------------------------------- live parameters
@@ -385,7 +145,7 @@ def _law_sections(law_name: str) -> tuple[str, ...]:
 # ---------------------------------------------------------------- the shell
 
 
-class ControllerNode:
+class ControllerNode(VehicleSide, PlantLink):
     """The controller process: owns the socket, the Zenoh link, the vehicle and the signals.
 
     Parameters
@@ -496,68 +256,7 @@ class ControllerNode:
             if cfg.autostart:
                 self._log_path(self.loop.trajectory)
         if cfg.vehicle:
-            from controller.autopilot.endpoint import make_vehicle_endpoint
-
-            self.vehicle = make_vehicle_endpoint(
-                cfg.endpoint_config(),
-                controller_config=self.gains,
-                desc=self.desc,
-            )
-            # --failure-injection is SYS_FAILURE_EN's start value (set before the thread runs)
-            self.vehicle.params.set("SYS_FAILURE_EN", float(cfg.failure_injection))
-            self._open_failure_forwarder()
-            if self.recorder is not None:
-                self.recorder.watch_vehicle(self.vehicle)
-            self.vehicle.start()
-            gcs, api, *extra = cfg.vehicle_links
-            more = f", also {', '.join(extra)}" if extra else ""
-            self._say(f"vehicle endpoint: GCS {gcs}, API {api} (MAVSDK: udpin://{api[7:]}){more}")
-
-    def _open_failure_forwarder(self) -> None:
-        """Let the controller answer MAV_CMD_INJECT_FAILURE: it goes to the plant."""
-        from controller.autopilot.failures import FailureForwarder
-
-        vehicle = self.vehicle
-        self.failures = FailureForwarder(
-            enabled=self.config.failure_injection,
-            send=self._send,
-            answer=vehicle.answer,
-            notify=vehicle.notify,
-            say=self._say,
-            applied=self._on_failure_applied,
-        )
-        vehicle.forward(Command.INJECT_FAILURE)
-
-    def _on_failure_applied(self, params: tuple[float, float, float], forces_n) -> None:
-        from controller.autopilot.failures import motor_failures_after
-
-        failed = motor_failures_after(self._held_thrusts_n, params, forces_n)
-        if failed != self._held_thrusts_n:
-            self._held_thrusts_n = failed
-            self._update_allocation()
-
-    def _update_allocation(self) -> None:
-        """Allocate around the failed motors if ``CA_FAILURE_MODE`` is 1 (PX4's)."""
-        mode = self.vehicle.params.get("CA_FAILURE_MODE") if self.vehicle is not None else 1.0
-        rotors = self._held_thrusts_n if mode == 1.0 else {}
-        if rotors == self.loop.allocation.held_thrusts_n:
-            return
-        try:
-            self.loop.set_failed_rotors(rotors)
-        except ValueError as exc:  # e.g. every motor off: nothing to allocate to
-            text = f"allocation unchanged: {exc}"
-            self._say(text)
-            if self.vehicle is not None:
-                self.vehicle.notify(text, Severity.CRITICAL)
-            return
-        names = ", ".join(
-            f"motor {i + 1}" + (f" (stuck at {f:.2f} N)" if f > 0.0 else "")
-            for i, f in sorted(rotors.items())
-        )
-        text = f"allocation: rotors out: {names or 'none'}"
-        self._say(text)
-        if self.vehicle is not None:
-            self.vehicle.notify(text, Severity.WARNING)
+            self._open_vehicle()
 
     def _close(self) -> None:
         if self._sock is not None:
@@ -577,102 +276,7 @@ class ControllerNode:
             self.recorder.close()
             self.recorder = None
 
-    def _connect(self) -> int:
-        from bridge.zenoh_link import ArmLink, Role
-
-        cfg = self.config
-        deadline = time.monotonic() + cfg.connect_timeout_s
-        # Zenoh first: the plant publishes frame 0's joint state as soon as the TCP link
-        # is up and its publisher matches, and a put before our subscription is lost.
-        self._link = ArmLink.open(
-            instance=cfg.instance,
-            role=Role.CONTROLLER,
-            connect=[cfg.zenoh_endpoint],
-            config_file=cfg.zenoh_config,
-            credentials_file=cfg.zenoh_credentials,
-        )
-        while not self._stop:
-            try:
-                sock = socket.create_connection(
-                    (cfg.host, cfg.tcp_port), timeout=max(0.01, deadline - time.monotonic())
-                )
-                break
-            except OSError:
-                if time.monotonic() >= deadline:
-                    self._say(
-                        f"error: no plant on {cfg.host}:{cfg.tcp_port} within "
-                        f"{cfg.connect_timeout_s} s"
-                    )
-                    return EXIT_NO_PLANT
-                time.sleep(_CONNECT_RETRY_S)  # PX4 retries every ~500 us; 10 ms is plenty
-        else:
-            return EXIT_OK
-        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        sock.settimeout(cfg.frame_timeout_s)  # bounds a blocked send
-        self._sock = sock
-        remaining = max(0.0, deadline - time.monotonic())
-        if not self._link.wait_ready(remaining):
-            self._say("error: the plant never answered the arm link's handshake (Zenoh)")
-            return EXIT_NO_PLANT
-        # PX4's greeting; the plant needs no reply and skips it.
-        self._send(autopilot_heartbeat())
-        if self.armed:
-            state = "armed (autostart)"
-        elif cfg.gated:
-            state = "disarmed; holding the plant at its first frame until armed and started"
-        else:
-            state = "disarmed"
-        self._say(
-            f"connected to {cfg.host}:{cfg.tcp_port}, zenoh {cfg.zenoh_endpoint}; "
-            f"law {cfg.law}, {state}"
-        )
-        return EXIT_OK
-
     # ------------------------------------------------------------- main loop
-    def _serve(self) -> int:
-        sock, cfg = self._sock, self.config
-        last_rx = time.monotonic()
-        silence_limit_s = cfg.connect_timeout_s  # the plant may still be opening its sinks
-        while not self._stop:
-            readable, _, _ = select.select([sock], [], [], _WAIT_SLICE_S)
-            if self.failures is not None:
-                self.failures.poll(time.monotonic())  # overdue ACKs: FAILED, even while stalled
-            if self._held is not None:
-                self._wait_at_gate()
-                last_rx = time.monotonic()  # the plant waits for us, silently
-            if not readable:
-                if time.monotonic() - last_rx > silence_limit_s:
-                    return self._plant_gone(f"no data from the plant for {silence_limit_s} s")
-                continue
-            try:
-                data = sock.recv(65536)
-            except OSError as exc:
-                return self._plant_gone(f"connection error ({exc})")
-            if not data:
-                if self._done:
-                    break
-                return self._plant_gone("the plant closed the connection")
-            last_rx = time.monotonic()
-            silence_limit_s = cfg.frame_timeout_s
-            for msg in self._decoder.feed(data):
-                kind = msg.get_type()
-                if kind == "ODOMETRY":
-                    self._on_frame(msg)
-                elif kind == "COMMAND_ACK" and self.failures is not None:
-                    self.failures.on_ack(msg)
-                if self._done:
-                    self.request_stop("duration reached")
-                    break
-            if self._send_error:
-                return self._plant_gone(self._send_error)
-        self._say(f"stopping: {self.stop_reason}")
-        return EXIT_OK
-
-    def _plant_gone(self, why: str) -> int:
-        t = max(self._last_t_us, 0) * 1e-6
-        self._say(f"error: {why} at sim t={t:.3f} s; exiting")
-        return EXIT_PLANT_GONE
-
     def _on_frame(self, msg: mavlink.MAVLink_odometry_message) -> None:
         t_us = int(msg.time_usec)
         c = self.counters
@@ -760,20 +364,6 @@ class ControllerNode:
         self._last_ref = out.ref
         self._report(sim_time_s(t_us), out)
 
-    def _answered_thrusts_n(self) -> np.ndarray:
-        """Thrusts (8,) [N] the plant produced for the last answer (what a STUCK holds).
-
-        Its motor commands through the float32 wire and the motor map, the failed rotors
-        at their held thrusts. Taken when an injection is forwarded, not per frame: by
-        then (strict lockstep) the ACK of every injection the plant applied before that
-        answer's frame has arrived, so the held thrusts are those it flew with.
-        """
-        wire = self._answered_motors.astype(np.float32).astype(float)
-        produced = self.loop.allocation.force_from_command(wire)
-        for i, held in self._held_thrusts_n.items():
-            produced[i] = held
-        return produced
-
     def _answer(self, t_us: int) -> None:
         armed = self.armed and self.loop.started
         motors = self._motors if armed else np.zeros(8)
@@ -784,113 +374,7 @@ class ControllerNode:
         self._send(_encode_actuators(time_usec=t_us, motors=motors, armed=armed, lockstep=True))
         self.counters.answers += 1
 
-    def _joint_state(self, t_us: int) -> JointState | None:
-        """The joint state of frame ``t_us`` (waits up to the timeout); None if it never came."""
-        js = self._pending.pop(t_us, None)
-        if js is not None:
-            return js
-        deadline = time.monotonic() + self.config.joint_state_timeout_s
-        while True:
-            msg = self._link.recv(max(0.0, deadline - time.monotonic()))
-            if msg is None:
-                return None
-            if msg.t_us == t_us:
-                return msg
-            if msg.t_us > t_us:  # a later frame's: keep it for then
-                self._pending[msg.t_us] = msg
-                return None
-            # older than this frame: a frame we already answered, drop it
-
-    def _send(self, msg) -> None:
-        try:
-            self._sock.sendall(self._encoder.pack(msg))
-        except OSError as exc:  # reset or a send blocked past the frame timeout
-            self._send_error = self._send_error or f"send failed ({exc})"
-
     # ------------------------------------------------------------- the vehicle
-    def _service_vehicle(self, t_us: int) -> None:
-        """Apply the endpoint's events (before this frame's control step)."""
-        if self.vehicle is None:
-            return
-        for event in self.vehicle.poll_events():
-            self._apply(event, sim_time_s(t_us))
-
-    def _apply(self, event, t: float) -> None:
-        from bridge.vehicle_state import (
-            ArmEvent,
-            CommandRequest,
-            HoldEvent,
-            LandEvent,
-            MissionAcceptedEvent,
-            MissionClearedEvent,
-            MissionStartEvent,
-            ParamEvent,
-            TakeoffEvent,
-        )
-
-        if self.failures is not None and isinstance(event, CommandRequest):
-            # the only command the endpoint forwards to us (420)
-            self.failures.request(
-                event, now_s=time.monotonic(), t_sim_s=t, forces_n=self._answered_thrusts_n()
-            )
-        elif isinstance(event, ParamEvent):
-            self._apply_param(event)
-        elif isinstance(event, MissionAcceptedEvent):
-            m = event.mission
-            self._say(
-                f"mission accepted: {m.kind.name.lower()}, {len(m.items)} items, "
-                f"{m.duration_s:.1f} s"
-            )
-        elif isinstance(event, MissionClearedEvent):
-            self._say("mission cleared")
-        elif self.config.autostart:
-            self._say(f"ignored {type(event).__name__}: --autostart flies on its own")
-        elif isinstance(event, ArmEvent):
-            self.armed = event.armed
-            if event.armed:
-                # Restart the estimator and the law at the next sample (no stale state),
-                # holding the end-effector where it is until told otherwise.
-                self.loop.started = False
-                self._last_ref = None
-                self._set_plan(self.plan.hold, t, self._pose_now())
-            self._say(f"{'armed' if event.armed else 'disarmed'} ({event.reason or 'command'})")
-        elif isinstance(event, MissionStartEvent):
-            self._set_plan(self.plan.start, event.mission, resume=event.resume, t_s=t)
-            self._log_path(self.plan.trajectory, t0=t)
-            self.gate_open = True
-            what = "resumed" if event.resume else "started"
-            self._say(
-                f"mission {what} at sim t={t:.3f} s "
-                f"(mission time {self.plan.mission_time_s(t):.3f} s)"
-            )
-        elif isinstance(event, HoldEvent):
-            self._set_plan(self.plan.hold, t, self._pose_now())
-            self.gate_open = self.gate_open or self.armed
-            held = self.plan.mission_time_s(t)
-            self._say(
-                f"hold at sim t={t:.3f} s"
-                + (f" (mission held at {held:.3f} s)" if math.isfinite(held) else "")
-            )
-        elif isinstance(event, TakeoffEvent | LandEvent):
-            p, R = self._pose_now()
-            if isinstance(event, TakeoffEvent):
-                target = p + np.array([0.0, 0.0, event.altitude_W_m - self._xi_meas[2]])
-            else:
-                target = np.array([p[0], p[1], LAND_EE_HEIGHT_M])
-            self._set_plan(self.plan.move, t, (p, R), target)
-            self.gate_open = self.gate_open or self.armed
-            self._say(f"{type(event).__name__[:-5].lower()}: end-effector to z={target[2]:.2f} m")
-
-    def _set_plan(self, change, *args, **kwargs) -> None:
-        change(*args, **kwargs)
-        self.loop.trajectory = self.plan.trajectory
-
-    def _pose_now(self) -> tuple[np.ndarray, np.ndarray]:
-        """The end-effector pose to hold: the current reference, else the measured pose."""
-        if self._last_ref is not None and self.loop.started:
-            return np.array(self._last_ref.p_W_m), np.array(self._last_ref.R_WE)
-        return self._model.end_effector_pose(self._xi_meas)
-
     def _apply_param(self, event) -> None:
         from controller.autopilot.parameters import apply_param
 
@@ -932,49 +416,9 @@ class ControllerNode:
             self._say(f"mission complete at sim t={t:.3f} s: {self.figures_sent}")
             if self.vehicle is not None:
                 self.vehicle.notify(self.figures_sent, Severity.INFO)
-        if self.vehicle is not None:
-            from bridge.vehicle_state import VehicleState
-
-            ypr = xi[3:6]
-            self.vehicle.publish(
-                VehicleState(
-                    valid=bool(
-                        np.all(np.isfinite(xi)) and self.loop.invalid_samples < MAX_PREDICTED_STEPS
-                    ),
-                    p_WB_W_m=xi[0:3],
-                    R_WB=rotation_from_ypr(ypr),
-                    v_WB_W_m_s=xi_dot[0:3],
-                    omega_B_rad_s=body_rate_from_euler_rates(ypr, xi_dot[3:6]),
-                    p_WE_W_m=p_e,
-                    R_WE=R_e,
-                    ee_position_error_W_m=e_p,
-                    ee_orientation_error_rad=2.0 * math.asin(min(1.0, e_o)),
-                    mission_time_s=self.plan.mission_time_s(t),
-                )
-            )
+        self._publish_estimate(t, xi, xi_dot, (p_e, R_e), e_p, e_o)
         if self.recorder is not None:
             self.recorder.step(t, out, xi, e_p_norm, e_o)
-
-    def _publish_measured(self, xi: np.ndarray) -> None:
-        """The state while the loop does not run: the measured pose, at rest."""
-        if self.vehicle is None:
-            return
-        from bridge.vehicle_state import VehicleState
-
-        ok = bool(np.all(np.isfinite(xi)))
-        p_e, R_e = self._model.end_effector_pose(xi) if ok else (_NAN3, np.full((3, 3), math.nan))
-        self.vehicle.publish(
-            VehicleState(
-                valid=ok,
-                p_WB_W_m=np.array(xi[0:3]),
-                R_WB=rotation_from_ypr(xi[3:6]) if ok else np.full((3, 3), math.nan),
-                v_WB_W_m_s=np.zeros(3),
-                omega_B_rad_s=np.zeros(3),
-                p_WE_W_m=p_e,
-                R_WE=R_e,
-                mission_time_s=self.plan.mission_time_s(max(self._last_t_us, 0) * 1e-6),
-            )
-        )
 
     def _log_path(self, trajectory, *, t0: float = 0.0) -> None:
         if self.recorder is not None:

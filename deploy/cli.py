@@ -282,7 +282,8 @@ def _add_plant_parser(sub) -> argparse.ArgumentParser:
 
 def _cmd_controller(args: argparse.Namespace) -> int:
     from controller.config import DEFAULT_PATH, GainsError
-    from controller.node import ControllerConfigError, ControllerNodeConfig, run_controller
+    from controller.node import run_controller
+    from controller.node_config import ControllerConfigError, ControllerNodeConfig
 
     try:
         config = ControllerNodeConfig(

@@ -36,7 +36,7 @@ from bridge.robot_description import RobotDescription
 from bridge.zenoh_link import ArmLink, Role, default_endpoint
 from controller.config import ControllerConfig
 from controller.loop import ControlLoop, float32_motor_channel
-from controller.node import EXIT_NO_PLANT, EXIT_PLANT_GONE
+from controller.plant_link import EXIT_NO_PLANT, EXIT_PLANT_GONE
 from deploy.scenario import PoseWire
 from deploy.sitl import free_instance
 from plant.motor import RotorMotors
@@ -490,7 +490,8 @@ def test_a_stuck_motor_is_held_at_what_the_plant_produced_for_the_last_answer(de
     # Given a flying controller whose last answer the plant turned into thrusts
     from bridge.hil import HilDecoder
     from bridge.vehicle_state import ArmEvent, CommandRequest, Peer
-    from controller.node import ControllerNode, ControllerNodeConfig
+    from controller.node import ControllerNode
+    from controller.node_config import ControllerNodeConfig
     from plant.failures import FailureState
 
     class _Sink:  # the plant's links: what is sent, kept

@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from controller.node import EXIT_PLANT_GONE
+from controller.plant_link import EXIT_PLANT_GONE
 from deploy.scenario import Scenario, metrics, run_in_process
 from deploy.sitl import Launcher, SitlConfig, free_instance
 from tests.support.vehicle_rig import free_udp_ports

@@ -320,7 +320,7 @@ def test_link_modes_one_for_all_or_one_per_link() -> None:
 
 
 def test_controller_signing_options_are_checked_and_reach_the_endpoint(tmp_path) -> None:
-    from controller.node import ControllerConfigError, ControllerNodeConfig
+    from controller.node_config import ControllerConfigError, ControllerNodeConfig
     from deploy.cli import main
 
     key = tmp_path / "vehicle.key"
