@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, field
 
 import numpy as np
 import pytest
@@ -14,7 +15,7 @@ from controller.autopilot.parameters import (
     mission_limits,
     vehicle_param_store,
 )
-from controller.config import ControllerConfig
+from controller.config import ControllerConfig, Param, group, param
 
 
 @pytest.fixture(scope="module")
@@ -106,3 +107,50 @@ def test_ca_failure_mode_takes_0_or_1_only(store) -> None:
     assert not refused.accepted and refused.value == 1.0 and "whole number" in refused.reason
     assert not store.set("CA_FAILURE_MODE", 2.0).accepted
     assert store.set("CA_FAILURE_MODE", 0.0).accepted and store.get("CA_FAILURE_MODE") == 0.0
+
+
+def test_the_table_is_generated_from_the_field_metadata() -> None:
+    # Given a configuration whose fields declare parameters (controller.config's metadata)
+    @dataclass(frozen=True)
+    class Inner:
+        k: float = field(default=4.0, metadata=param("K", "1/s", "a gain"))
+
+    @dataclass(frozen=True)
+    class Shared:  # declares nothing itself: its section says what its fields are
+        g: float = 0.5
+
+    @dataclass(frozen=True)
+    class Section:
+        v: np.ndarray = field(
+            default_factory=lambda: np.array([2.0, 0.0]),
+            metadata=param("V_{}", "m", "a vector", ("A", "B"), allow_zero=True),
+        )
+        plain: float = 3.0  # no metadata: no parameter
+        inner: Inner = field(default_factory=Inner, metadata=group("IN"))
+        shared: Shared = field(
+            default_factory=Shared, metadata=group("SH", {"g": Param("G", "", "shared gain")})
+        )
+
+    @dataclass(frozen=True)
+    class Top:
+        s: Section = field(default_factory=Section, metadata=group("S"))
+
+    # When the table is generated, then each element is a parameter named, bounded and
+    # located as declared: [v/100, 10 v], from 0 where 0 is allowed, [0, 1] for a 0
+    got = [(s.name, s.default, s.min, s.max, s.unit, s.path) for s in gain_param_specs(Top())]
+    assert got == [
+        ("S_V_A", 2.0, 0.0, 20.0, "m", ("s", "v", 0)),
+        ("S_V_B", 0.0, 0.0, 1.0, "m", ("s", "v", 1)),
+        ("S_IN_K", 4.0, float(np.float32(0.04)), 40.0, "1/s", ("s", "inner", "k")),
+        ("S_SH_G", 0.5, float(np.float32(0.005)), 5.0, "", ("s", "shared", "g")),
+    ]
+    assert gain_param_specs(Top())[0].description == "a vector[A]"
+
+
+def test_every_gain_of_the_configuration_is_in_the_table_once(config) -> None:
+    # Tables III-IV by hand: model-based 3+3+6+6+3+3 and its CLIK 6+6+1 = 37; adaptive
+    # 1+12+1+12 = 26; PID 8 x 3 + 3 x 6 and its CLIK 13 = 55; then 14 settings.
+    specs = gain_param_specs(config)
+    assert len(specs) == 37 + 26 + 55
+    assert len(vehicle_param_store(config)) == 37 + 26 + 55 + 14
+    assert len({s.path for s in specs}) == len(specs)
