@@ -16,7 +16,7 @@ MAVLink's ``common.xml`` (pymavlink carries them: ``enums["MAV_CMD"][id].param``
 * reserved parameters are ignored whatever they hold, as PX4 does (MAVSDK sends
   NaN, QGroundControl and MAVProxy 0).
 
-This vehicle flies straight up and down where it is (`bridge.vehicle_commander`),
+This vehicle flies straight up and down where it is (`controller.autopilot.commander`),
 so a takeoff, land or loiter *position* other than "here" (NaN, or 0 from clients
 that zero unused fields) is refused rather than ignored; a yaw is accepted and
 ignored (the vehicle keeps its heading), as PX4 does without a magnetometer. The

@@ -4,9 +4,12 @@ Controller -> endpoint: :class:`VehicleState`, a snapshot the controller publish
 whenever it likes (every control step or slower); the endpoint keeps the latest.
 Endpoint -> controller: the events below, drained without blocking, and
 :class:`CommanderStatus`, the endpoint's commanded state (armed, mode, mission).
-The endpoint is the vehicle's commander (as PX4's ``commander`` is): it decides
-arming and modes from the commands it accepts and tells the controller through
-events; the controller reports physics and the mission clock.
+The endpoint runs the vehicle's commander (as PX4's ``commander``;
+`controller.autopilot.commander`, injected through `bridge.vehicle_autopilot`): it
+decides arming and modes from the commands it accepts and tells the controller
+through events; the controller reports physics and the mission clock. These types
+are the contract of the two sides, so they live with the protocol (`bridge`); a
+mission travels as `bridge.mission_items.StoredMission`.
 
 Frames and units are the project's (world ENU z-up, body FLU, SI); the endpoint
 converts to NED/FRD through `bridge.frames` when it builds telemetry.
@@ -173,7 +176,8 @@ class ParamEvent:
     """A parameter was set (validated against its bounds): apply it to the running law.
 
     ``path`` locates the value in `controller.config.ControllerConfig` (None for
-    values the endpoint uses itself, e.g. ``MIS_*``); `bridge.params.apply_param`.
+    values the endpoint uses itself, e.g. ``MIS_*``);
+    `controller.autopilot.parameters.apply_param`.
     """
 
     name: str

@@ -277,7 +277,7 @@ class ControllerNode(VehicleSide, PlantLink):
             self.recorder = None
 
     # ------------------------------------------------------------- main loop
-    def _on_frame(self, msg: mavlink.MAVLink_odometry_message) -> None:
+    def _on_frame(self, msg) -> None:  # an ODOMETRY message (`bridge.hil`)
         t_us = int(msg.time_usec)
         c = self.counters
         if t_us <= self._last_t_us:
