@@ -16,6 +16,7 @@ from __future__ import annotations
 import select
 import socket
 import time
+from collections.abc import Callable
 
 from bridge.arm_messages import JointState
 from bridge.hil import HilDecoder, HilEncoder
@@ -46,6 +47,10 @@ class PlantLink:
     _done: bool
     _send_error: str
     _last_t_us: int
+    _on_frame: Callable[[object], None]
+    _wait_at_gate: Callable[[], None]
+    _say: Callable[[str], None]
+    request_stop: Callable[[str], None]
 
     def _connect(self) -> int:
         from bridge.zenoh_link import ArmLink, Role

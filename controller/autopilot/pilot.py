@@ -33,6 +33,8 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -55,6 +57,12 @@ from controller.autopilot.navigator import LAND_EE_HEIGHT_M, FlightPlan
 from controller.loop import MAX_PREDICTED_STEPS, ControlLoop, sim_time_s
 from controller.model import RobotModel
 
+if TYPE_CHECKING:
+    from bridge.robot_description import RobotDescription
+    from bridge.vehicle import VehicleEndpoint
+    from controller.config import ControllerConfig
+    from controller.node_config import ControllerNodeConfig
+
 _NAN3 = np.full(3, math.nan)
 _NAN3.flags.writeable = False
 
@@ -63,11 +71,14 @@ class VehicleSide:
     """The vehicle endpoint, failure forwarding and flight plan of the controller process."""
 
     # What it uses of `controller.node.ControllerNode`.
-    config: object  # controller.node_config.ControllerNodeConfig
+    config: ControllerNodeConfig
+    desc: RobotDescription
+    gains: ControllerConfig
     loop: ControlLoop
     plan: FlightPlan
-    vehicle: object | None  # bridge.vehicle.VehicleEndpoint once running
+    vehicle: VehicleEndpoint | None  # once running
     failures: FailureForwarder | None
+    recorder: object | None  # controller.viewer_log.ControllerViewerLog with --rerun
     armed: bool
     gate_open: bool
     _model: RobotModel
@@ -76,6 +87,10 @@ class VehicleSide:
     _last_t_us: int
     _held_thrusts_n: dict[int, float]
     _answered_motors: np.ndarray
+    _say: Callable[[str], None]
+    _send: Callable[[object], None]  # to the plant (`controller.plant_link.PlantLink`)
+    _apply_param: Callable[[ParamEvent], None]
+    _log_path: Callable[..., None]
 
     def _open_vehicle(self) -> None:
         """Start the endpoint (heartbeats from now on) with failure forwarding."""
