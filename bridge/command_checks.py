@@ -16,7 +16,7 @@ MAVLink's ``common.xml`` (pymavlink carries them: ``enums["MAV_CMD"][id].param``
 * reserved parameters are ignored whatever they hold, as PX4 does (MAVSDK sends
   NaN, QGroundControl and MAVProxy 0).
 
-This vehicle flies straight up and down where it is (`bridge.vehicle_commander`),
+This vehicle flies straight up and down where it is (`controller.autopilot.commander`),
 so a takeoff, land or loiter *position* other than "here" (NaN, or 0 from clients
 that zero unused fields) is refused rather than ignored; a yaw is accepted and
 ignored (the vehicle keeps its heading), as PX4 does without a magnetometer. The
@@ -52,6 +52,11 @@ from pymavlink.dialects.v20 import common as mavlink
 
 ARM_FORCE_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM p2 that forces (PX4, MAVSDK kill())
 MAX_MESSAGE_ID = 2**24 - 1  # MAVLink 2 message ids are 24 bits
+
+
+def param_int(x: float) -> int:
+    """A command parameter as an integer; NaN (MAVSDK's "unused") and infinities give -1."""
+    return int(x) if math.isfinite(x) else -1
 
 
 def _enum_values(name: str) -> frozenset[float]:

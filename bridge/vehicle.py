@@ -7,15 +7,17 @@ API/offboard link on ``udpout:127.0.0.1:14540 + instance`` (MAVSDK connects with
 sender instead. The protocol logic lives in pure state machines, this shell only
 moves bytes and time:
 
-* `bridge.vehicle_commander` -- arming, modes, mission progress (COMMAND_ACK results),
+* the commander it is given (`bridge.vehicle_autopilot.Autopilot`, the autopilot's
+  `controller.autopilot.commander`) -- arming, modes, mission progress, failsafes,
 * `bridge.mission_protocol` -- mission upload/download/clear, atomic, validated,
-* `bridge.params` -- the parameter table with units and bounds,
-* `bridge.vehicle_telemetry` -- HEARTBEAT, telemetry streams and their rates.
+* `bridge.params` -- the parameter protocol on a table with units and bounds,
+* `bridge.vehicle_telemetry` -- HEARTBEAT, telemetry streams and their rates,
+* `bridge.vehicle_signing` -- MAVLink 2 signing per link.
 
 Embedding in the controller process (narrow interface, never blocks the caller)::
 
-    endpoint = make_vehicle_endpoint(VehicleEndpointConfig.for_instance(0),
-                                     controller_config=config, desc=desc)
+    endpoint = make_vehicle_endpoint(VehicleEndpointConfig.for_instance(0),  # controller.
+                                     controller_config=config, desc=desc)   # autopilot.endpoint
     endpoint.start()                      # its own thread: sockets, timers, telemetry
     ...
     endpoint.publish(VehicleState(...))   # each control step (latest wins)
@@ -30,7 +32,7 @@ define them (`bridge.command_checks`): a malformed one is DENIED with a STATUSTE
 saying which parameter and why, counted in ``commands_malformed``, and never acted on.
 
 Commands the controller answers itself (MAV_CMD_INJECT_FAILURE, forwarded to the
-plant): put their ids in ``forward_commands``; each one received becomes a
+plant): :meth:`VehicleEndpoint.forward` them; each one received becomes a
 `CommandRequest` event and gets no COMMAND_ACK from the endpoint. The controller
 answers it later with :meth:`VehicleEndpoint.answer` (thread-safe; the ACK goes out
 at the next pass, on the requester's link, to the requester).
@@ -38,21 +40,17 @@ at the next pass, on the requester's link, to the requester).
 ``step(now_s)`` does one non-blocking pass instead of the thread, for a caller that
 polls from its own loop (or a test with a fake clock).
 
-Security: MAVLink 2 signing per link (`bridge.signing`): ``signing_key_file``
-holds the vehicle's key, ``signing`` gives each link ``off``, ``optional`` or
-``required``. Links that are not ``off`` sign every frame they send. On a
-``required`` link a frame that is unsigned, wrongly signed or replayed is dropped
-before anything reads it (no reply, no effect, not even link liveness), counted
-in ``counters`` (``signing_unsigned``, ``signing_bad``, ``signing_replay``) and
-reported by a STATUSTEXT at most every ``signing_warn_interval_s`` per link; on an
-``optional`` link unsigned frames pass too (signed ones must still verify and be
-fresh). SETUP_SIGNING changes the key only
-while disarmed and only when it is itself signed with the current key (any
-link), so the first key comes from the key file, never over the air; an all-zero
-key (signing off) is refused too. A new key is used at once and written back to
-the key file.
+Security: MAVLink 2 signing per link (`bridge.signing`, `bridge.vehicle_signing`):
+``signing_key_file`` holds the vehicle's key, ``signing`` gives each link ``off``,
+``optional`` or ``required``. Links that are not ``off`` sign every frame they send.
+On a ``required`` link a frame that is unsigned, wrongly signed or replayed is
+dropped before anything reads it (no reply, no effect, not even link liveness); on
+an ``optional`` link unsigned frames pass too (signed ones must still verify and be
+fresh). SETUP_SIGNING changes the key only while disarmed and only when it is
+itself signed with the current key (any link), so the first key comes from the key
+file, never over the air; an all-zero key (signing off) is refused too.
 
-Link loss: the commander (`bridge.vehicle_commander`) watches each link's peer
+Link loss: the commander watches each link's peer
 (from its first MAV_TYPE_GCS HEARTBEAT on, as PX4); ``link_roles`` says which links
 are ground stations' (loss time ``COM_DL_LOSS_T``, fed by GCS heartbeats only) and
 which are API links (``COM_OF_LOSS_T``, fed by any message), and a role is lost
@@ -72,180 +70,44 @@ import select
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import common as mavlink
 
 from bridge.command_checks import check_command, command_name
-from bridge.frames import PX4_SITL_HOME, GeodeticOrigin
-from bridge.mission_protocol import MissionProtocol, Validator, remembered
-from bridge.params import MAV_PARAM_TYPE_REAL32, ParamStore, mission_limits, vehicle_param_store
-from bridge.signing import (
-    SigningGate,
-    SigningKeyError,
-    SigningMode,
-    Verdict,
-    load_key,
-    save_key,
-    timestamp_from_unix,
-)
-from bridge.vehicle_commander import (
-    HOLD_TIME_PARAM,
-    LOSS_TIME_PARAM,
-    Commander,
-    LinkRole,
-    param_int,
-)
-from bridge.vehicle_link import LinkError as LinkError  # re-exported
-from bridge.vehicle_link import UdpLink as UdpLink  # re-exported
-from bridge.vehicle_link import VehicleConfigError as VehicleConfigError  # re-exported
+from bridge.mission_items import Validator
+from bridge.mission_protocol import MissionProtocol
+from bridge.params import ParamStore, on_param_read, on_param_set, param_value
+from bridge.signing import Verdict
+from bridge.vehicle_autopilot import Autopilot, LinkRole
+from bridge.vehicle_config import VehicleEndpointConfig
+from bridge.vehicle_link import UdpLink
+from bridge.vehicle_signing import DROP_COUNTERS, EndpointSigning
 from bridge.vehicle_state import (
     CommanderStatus,
+    CommandRequest,
     MissionAcceptedEvent,
     MissionClearedEvent,
     Note,
     Outgoing,
-    ParamEvent,
     Peer,
     VehicleEvent,
     VehicleState,
     statustext_messages,
 )
 from bridge.vehicle_telemetry import (
-    ON_REQUEST,
     STREAMS,
+    TELEMETRY_COMMANDS,
     TelemetryContext,
     TelemetryScheduler,
+    telemetry_command,
 )
 
-GCS_PORT = 14550
-API_PORT = 14540
 #: Links whose loss time is shorter than this are probed with PING (see the module docstring).
 PROBE_BELOW_S = 3.0
 _MISSION_MESSAGES = frozenset(
-    {
-        "MISSION_COUNT",
-        "MISSION_ITEM_INT",
-        "MISSION_ITEM",
-        "MISSION_REQUEST_LIST",
-        "MISSION_REQUEST_INT",
-        "MISSION_REQUEST",
-        "MISSION_CLEAR_ALL",
-        "MISSION_ACK",
-    }
+    "MISSION_COUNT MISSION_ITEM_INT MISSION_ITEM MISSION_REQUEST_LIST MISSION_REQUEST_INT "
+    "MISSION_REQUEST MISSION_CLEAR_ALL MISSION_ACK".split()
 )
-
-
-_DROP_COUNTERS = {
-    Verdict.UNSIGNED: "signing_unsigned",
-    Verdict.BAD_SIGNATURE: "signing_bad",
-    Verdict.REPLAY: "signing_replay",
-}
-
-
-@dataclass(frozen=True)
-class CommandRequest:
-    """A command in ``forward_commands``: the controller answers it (`VehicleEndpoint.answer`).
-
-    Attributes
-    ----------
-    command : MAV_CMD id.
-    params : params 1-7 (COMMAND_INT's x, y as floats), as received (NaN possible).
-    peer : who sent it (the ACK goes back to it).
-    """
-
-    command: int
-    params: tuple[float, ...]
-    peer: Peer
-
-
-@dataclass(frozen=True, kw_only=True)
-class VehicleEndpointConfig:
-    """Identity, links and protocol timing of the endpoint.
-
-    Attributes
-    ----------
-    system_id, component_id : our MAVLink address (MAVSDK takes component 1 as the
-        autopilot).
-    links : ``udpout:HOST:PORT`` (send to a listener) or ``udpin:HOST:PORT`` (listen).
-    origin : geodetic position of the world origin (telemetry, takeoff altitude).
-    state_timeout_s : a vehicle state older than this is no state [s].
-    mission_item_timeout_s, mission_retries : mission upload re-request timing: PX4's
-        (``mavlink_mission.h``: re-request after 250 ms, give up after 5 s). MAVSDK
-        waits 5 x 0.5 s for the next request, so a lost request or item must be
-        re-requested well within 2.5 s for uploads to survive a lossy link.
-    max_mission_items : largest mission accepted.
-    link_roles : ``"gcs"`` or ``"api"`` per link (which loss time applies); empty:
-        the second link is the API link and every other one a ground station's
-        (`for_instance` order; an extra link defaults to the longer GCS loss time,
-        the safe side if it is a ground station such as MAVProxy).
-    link_names : names for STATUSTEXT ("GCS link lost"); empty: from the roles.
-    signing_key_file : the 32-byte signing key (`bridge.signing.parse_key`), or None.
-    signing : ``"off"``, ``"optional"`` or ``"required"`` per link; empty: all off.
-    signing_warn_interval_s : at most one STATUSTEXT per link about dropped frames
-        in this time [s].
-    ping_interval_s : PING probe period on links with a short loss time [s].
-    """
-
-    system_id: int = 1
-    component_id: int = 1
-    links: tuple[str, ...] = (f"udpout:127.0.0.1:{GCS_PORT}", f"udpout:127.0.0.1:{API_PORT}")
-    origin: GeodeticOrigin = field(default_factory=lambda: PX4_SITL_HOME)
-    state_timeout_s: float = 0.5
-    mission_item_timeout_s: float = 0.25
-    mission_retries: int = 20
-    max_mission_items: int = 2000
-    link_roles: tuple[str, ...] = ()
-    link_names: tuple[str, ...] = ()
-    signing_key_file: str | None = None
-    signing: tuple[str, ...] = ()
-    signing_warn_interval_s: float = 5.0
-    ping_interval_s: float = 0.25
-
-    def __post_init__(self) -> None:
-        n = len(self.links)
-        for name in ("link_roles", "link_names", "signing"):
-            given = getattr(self, name)
-            if given and len(given) != n:
-                raise VehicleConfigError(f"{name} has {len(given)} entries for {n} links")
-        try:
-            self.roles()
-            modes = self.signing_modes()
-        except ValueError as exc:
-            raise VehicleConfigError(str(exc)) from None
-        if self.signing_key_file is None and any(m is not SigningMode.OFF for m in modes):
-            raise VehicleConfigError("signing is on for a link but no signing_key_file is set")
-        if not self.ping_interval_s > 0.0 or not self.signing_warn_interval_s >= 0.0:
-            raise VehicleConfigError("ping_interval_s must be > 0, signing_warn_interval_s >= 0")
-
-    def roles(self) -> tuple[LinkRole, ...]:
-        """The role of each link."""
-        if self.link_roles:
-            return tuple(LinkRole(r) for r in self.link_roles)
-        return tuple(LinkRole.API if i == 1 else LinkRole.GCS for i in range(len(self.links)))
-
-    def names(self) -> tuple[str, ...]:
-        """The name of each link: GCS, API, GCS2, ... unless given."""
-        if self.link_names:
-            return self.link_names
-        seen: dict[LinkRole, int] = {}
-        out = []
-        for role in self.roles():
-            seen[role] = seen.get(role, 0) + 1
-            out.append(role.name + (str(seen[role]) if seen[role] > 1 else ""))
-        return tuple(out)
-
-    def signing_modes(self) -> tuple[SigningMode, ...]:
-        """The signing mode of each link."""
-        if self.signing:
-            return tuple(SigningMode(m) for m in self.signing)
-        return (SigningMode.OFF,) * len(self.links)
-
-    @classmethod
-    def for_instance(cls, instance: int = 0, **overrides) -> VehicleEndpointConfig:
-        """PX4 SITL's ports: GCS 14550, API 14540 + instance, all on 127.0.0.1."""
-        links = (f"udpout:127.0.0.1:{GCS_PORT}", f"udpout:127.0.0.1:{API_PORT + instance}")
-        return cls(links=links, **overrides)
 
 
 class VehicleEndpoint:
@@ -254,9 +116,11 @@ class VehicleEndpoint:
     Parameters
     ----------
     config : identity, links and timing.
-    params : the parameter table (`bridge.params.vehicle_param_store`).
+    params : the parameter table (`controller.autopilot.parameters.vehicle_param_store`).
     validator : decodes and validates an uploaded item list (`mission.validation.
         mission_validator`).
+    commander : the autopilot's decisions (`bridge.vehicle_autopilot.Autopilot`;
+        `controller.autopilot.endpoint.vehicle_endpoint` builds the endpoint with one).
     clock : monotonic time [s] for the thread, :meth:`publish` and link loss.
     wall_clock : Unix time [s], for signing timestamps only.
 
@@ -272,6 +136,7 @@ class VehicleEndpoint:
         *,
         params: ParamStore,
         validator: Validator,
+        commander: Autopilot,
         clock: Callable[[], float] = time.monotonic,
         wall_clock: Callable[[], float] = time.time,
     ) -> None:
@@ -280,24 +145,20 @@ class VehicleEndpoint:
         self._clock = clock
         self._wall_clock = wall_clock
         self._boot_s = clock()
-        key = None
-        if config.signing_key_file is not None:
-            try:
-                key = load_key(config.signing_key_file)
-            except SigningKeyError as exc:
-                raise VehicleConfigError(str(exc)) from None
-        self.signing = SigningGate(key, config.signing_modes())
+        self.counters: dict[str, int] = {
+            "rx": 0,
+            "commands": 0,
+            "commands_malformed": 0,
+            "ignored": 0,
+            "errors": 0,
+            "signing_unsigned": 0,
+            "signing_bad": 0,
+            "signing_replay": 0,
+            "setup_signing_refused": 0,
+        }
+        self.signing = EndpointSigning(config, wall_clock=wall_clock, counters=self.counters)
         self._roles = config.roles()
-        # A hand-made parameter table without the COM_* values has no failsafe.
-        has_failsafe = all(
-            params.index(n) is not None for n in (*LOSS_TIME_PARAM.values(), HOLD_TIME_PARAM)
-        )
-        self.commander = Commander(
-            setting=params.get,
-            origin_alt_msl_m=config.origin.alt_msl_m,
-            state_timeout_s=config.state_timeout_s,
-            link_roles=self._roles if has_failsafe else (),
-        )
+        self.commander = commander
         self.missions = MissionProtocol(
             validate=validator,
             item_timeout_s=config.mission_item_timeout_s,
@@ -309,13 +170,13 @@ class VehicleEndpoint:
                 url,
                 system_id=config.system_id,
                 component_id=config.component_id,
-                key=key if self.signing.signs(i) else None,
+                key=self.signing.key if self.signing.gate.signs(i) else None,
                 link_id=i,
-                ticks=self._ticks,
+                ticks=self.signing.ticks,
             )
             for i, url in enumerate(config.links)
         ]
-        self._has_failsafe = has_failsafe
+        self._has_failsafe = bool(commander.link_roles)
         self._schedulers = [TelemetryScheduler() for _ in self.links]
         self._events: queue.SimpleQueue[VehicleEvent] = queue.SimpleQueue()
         # STATUSTEXTs and deferred COMMAND_ACKs from the controller's thread.
@@ -332,20 +193,8 @@ class VehicleEndpoint:
         #: Called with every STATUSTEXT `Note` sent, on the endpoint's thread (Rerun's log).
         self.on_note: Callable[[Note], None] | None = None
         #: Commands answered by the controller (`CommandRequest`), not by the endpoint.
-        self.forward_commands: frozenset[int] = frozenset()
-        self.counters: dict[str, int] = {
-            "rx": 0,
-            "commands": 0,
-            "commands_malformed": 0,
-            "ignored": 0,
-            "errors": 0,
-            "signing_unsigned": 0,
-            "signing_bad": 0,
-            "signing_replay": 0,
-            "setup_signing_refused": 0,
-        }
+        self.forward_commands: frozenset[int] = frozenset()  # see `forward`
         self.last_error = ""
-        self._warned_s = [-math.inf for _ in self.links]
         self._next_probe_s = -math.inf
         self._ping_seq = 0
 
@@ -386,8 +235,8 @@ class VehicleEndpoint:
             out[pre + "rx"] = st.frames
             for name in ("garbage_bytes", "bad_crc", "bad_frames", "unknown_id"):
                 out[pre + name] = getattr(st, name)
-            dropped = self.signing.dropped_by_link[i]
-            for verdict, counter in _DROP_COUNTERS.items():
+            dropped = self.signing.gate.dropped_by_link[i]
+            for verdict, counter in DROP_COUNTERS.items():
                 out[pre + counter] = dropped[verdict]
             out[pre + "tx_errors"] = link.tx_errors
         return out
@@ -396,13 +245,17 @@ class VehicleEndpoint:
         """Send a STATUSTEXT from the controller (e.g. a failsafe) on every link."""
         self._notes.put(Note(text, severity))
 
+    def forward(self, *commands: int) -> None:
+        """Hand ``commands`` (MAV_CMD ids) to the controller as `CommandRequest` events.
+
+        Call before :meth:`start`; each one received then gets no COMMAND_ACK from the
+        endpoint until the controller's :meth:`answer`.
+        """
+        self.forward_commands = self.forward_commands | frozenset(commands)
+
     def answer(self, request: CommandRequest, result: int) -> None:
         """COMMAND_ACK ``result`` for a `CommandRequest` (thread-safe, sent at the next pass)."""
-        peer = request.peer
-        ack = mavlink.MAVLink_command_ack_message(
-            request.command, result, 0, 0, peer.system_id, peer.component_id
-        )
-        self._notes.put(Outgoing(ack, to=peer))
+        self._notes.put(Outgoing(_ack(request.command, result, request.peer), to=request.peer))
 
     # --------------------------------------------------------------- lifecycle
 
@@ -460,7 +313,7 @@ class VehicleEndpoint:
                 if self._own(msg):
                     self.counters["ignored"] += 1  # our own frames echoed back
                     continue
-                accepted, verdict = self._admit(msg, i)
+                accepted, verdict = self.signing.admit(msg, i)
                 if not accepted:
                     continue
                 try:
@@ -471,7 +324,7 @@ class VehicleEndpoint:
                     self.counters["errors"] += 1
                     self.last_error = f"{msg.get_type()}: {exc!r}"
         self._emit(self.commander.tick(now))
-        self._warn_dropped(now)
+        self._emit(self.signing.warnings(now))
         self._probe(now)
         self._emit(self.missions.poll(now))
         self._status = self.commander.status()
@@ -491,62 +344,10 @@ class VehicleEndpoint:
         due = min((s.next_due_s() for s in self._schedulers), default=math.inf)
         return min(due, self._next_probe_s)
 
-    # ------------------------------------------------------------------ signing
-
-    def _ticks(self) -> int:
-        """Signing timestamp now: the wall clock, never behind a timestamp accepted."""
-        return max(timestamp_from_unix(self._wall_clock()), self.signing.timestamp)
-
     def _own(self, msg: mavlink.MAVLink_message) -> bool:
         return msg.get_srcSystem() == self.config.system_id and (
             msg.get_srcComponent() == self.config.component_id
         )
-
-    def _admit(self, msg: mavlink.MAVLink_message, link: int) -> tuple[bool, Verdict | None]:
-        """Whether the link's signing mode lets ``msg`` in, and the signature verdict."""
-        admission = self.signing.admit(msg.get_msgbuf(), link, now_ticks=self._ticks())
-        if not admission.accepted:
-            assert admission.verdict is not None
-            self.counters[_DROP_COUNTERS[admission.verdict]] += 1
-        return admission.accepted, admission.verdict
-
-    def _warn_dropped(self, now: float) -> None:
-        """One STATUSTEXT per link and interval about frames the signing check dropped."""
-        for i in range(len(self.links)):
-            if not self.signing.dropped[i]:
-                continue
-            if now - self._warned_s[i] < self.config.signing_warn_interval_s:
-                continue
-            dropped = self.signing.take_dropped(i)
-            what = ", ".join(f"{n} {v.value}" for v, n in dropped.items())
-            self._emit([Note(f"signing: dropped {what} on the {self.config.names()[i]} link")])
-            self._warned_s[i] = now
-
-    def _on_setup_signing(self, msg: mavlink.MAVLink_message, verdict: Verdict | None) -> None:
-        """SETUP_SIGNING: a new key, under the policy of `bridge.signing.SigningGate`."""
-        key = bytes(msg.secret_key)
-        why = self.signing.setup_refusal(
-            msg.get_msgbuf(),
-            verdict,
-            new_key=key,
-            armed=self.commander.armed,
-            now_ticks=self._ticks(),
-        )
-        if why:
-            self.counters["setup_signing_refused"] += 1
-            self._emit([Note(f"setup signing refused: {why}")])
-            return
-        self.signing.rekey(key, initial_timestamp=int(msg.initial_timestamp))
-        for i, link in enumerate(self.links):
-            if self.signing.signs(i):
-                link.encoder.set_key(key)
-        text = "signing key changed"
-        if self.config.signing_key_file is not None:
-            try:
-                save_key(self.config.signing_key_file, key)
-            except OSError as exc:  # the new key works until a restart; say so
-                text += f", not saved ({exc.strerror})"
-        self._emit([Note(text, mavlink.MAV_SEVERITY_NOTICE)])
 
     def _probe(self, now: float) -> None:
         """PING request on links with a short loss time (their peers answer it)."""
@@ -556,7 +357,7 @@ class VehicleEndpoint:
         for link, role in zip(self.links, self._roles, strict=True):
             if role is LinkRole.GCS:
                 continue  # only GCS heartbeats keep a GCS link alive: a PING answer would not
-            if 0.0 < self.params.get(LOSS_TIME_PARAM[role]) < PROBE_BELOW_S:
+            if 0.0 < self.commander.loss_time_s(role) < PROBE_BELOW_S:
                 self._ping_seq = (self._ping_seq + 1) % 2**32
                 t_us = int((now - self._boot_s) * 1e6)
                 link.send([mavlink.MAVLink_ping_message(t_us, self._ping_seq, 0, 0)])
@@ -603,25 +404,17 @@ class VehicleEndpoint:
             self._emit(self.commander.set_current(int(msg.seq)))
             self._progress = (-1, self._progress[1])  # answer with MISSION_CURRENT now
         elif kind == "PARAM_REQUEST_LIST":
-            self.links[link].send([self._param_value(i) for i in range(len(self.params))])
+            self.links[link].send([param_value(self.params, i) for i in range(len(self.params))])
         elif kind == "PARAM_REQUEST_READ":
-            index = int(msg.param_index)
-            if index < 0:
-                index = self.params.index(_param_name(msg.param_id))
-            if index is not None and 0 <= index < len(self.params):
-                self.links[link].send([self._param_value(index)])
-            else:
-                self.links[link].send(
-                    [
-                        _param_error(
-                            msg, peer, int(msg.param_index), mavlink.MAV_PARAM_ERROR_DOES_NOT_EXIST
-                        )
-                    ]
-                )
+            self.links[link].send(on_param_read(self.params, msg, peer))
         elif kind == "PARAM_SET":
-            self._on_param_set(msg, peer)
+            replies, outputs = on_param_set(self.params, msg, peer)
+            self._emit(outputs)
+            if replies:
+                self.links[peer.link].send(replies)
         elif kind == "SETUP_SIGNING":
-            self._on_setup_signing(msg, verdict)
+            notes = self.signing.setup(msg, verdict, armed=self.commander.armed, links=self.links)
+            self._emit(notes)
         elif kind == "PING":
             if msg.target_system == 0 and msg.target_component == 0:  # a request: answer it
                 self.links[link].send(
@@ -653,102 +446,22 @@ class VehicleEndpoint:
         if why is not None:  # malformed: DENIED before anything reads it
             self.counters["commands_malformed"] += 1
             self._emit([Note(f"{command_name(command)} refused: {why}")])
-            self.links[peer.link].send(
-                [
-                    mavlink.MAVLink_command_ack_message(
-                        command, mavlink.MAV_RESULT_DENIED, 0, 0, peer.system_id, peer.component_id
-                    )
-                ]
-            )
+            self.links[peer.link].send([_ack(command, mavlink.MAV_RESULT_DENIED, peer)])
             return
         if command in self.forward_commands:
             self._emit([CommandRequest(command, p, peer)])  # no ACK now: `answer` sends it
             return
-        sched = self._schedulers[peer.link]
         after: list[mavlink.MAVLink_message] = []
-        if command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
-            result, why = sched.set_interval(param_int(p[0]), p[1])
+        if command in TELEMETRY_COMMANDS:
+            sched = self._schedulers[peer.link]
+            result, after, why = telemetry_command(command, p, sched, lambda: self._context(now))
             if why:
-                self._emit([Note(f"set message interval: {why}")])
-        elif command == mavlink.MAV_CMD_GET_MESSAGE_INTERVAL:
-            result = mavlink.MAV_RESULT_ACCEPTED
-            after = [
-                mavlink.MAVLink_message_interval_message(
-                    param_int(p[0]), sched.interval_us(param_int(p[0]))
-                )
-            ]
-        elif command in (
-            mavlink.MAV_CMD_REQUEST_MESSAGE,
-            mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,
-        ):
-            msg_id = (
-                param_int(p[0])
-                if command == mavlink.MAV_CMD_REQUEST_MESSAGE
-                else mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION
-            )
-            builder = ON_REQUEST.get(msg_id)
-            after = builder(self._context(now)) if builder is not None else []
-            if command == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES and p[0] == 0:
-                result, after = mavlink.MAV_RESULT_ACCEPTED, []  # p1 0: nothing requested
-            elif builder is None:
-                result = mavlink.MAV_RESULT_UNSUPPORTED
-            else:
-                result = (
-                    mavlink.MAV_RESULT_ACCEPTED
-                    if after
-                    else mavlink.MAV_RESULT_TEMPORARILY_REJECTED
-                )
+                self._emit([Note(why)])
         else:
             reply = self.commander.command(command, p, now)
             result = reply.result
             self._emit(reply.outputs)
-        ack = mavlink.MAVLink_command_ack_message(
-            command, result, 0, 0, peer.system_id, peer.component_id
-        )
-        self.links[peer.link].send([ack, *after])
-
-    def _on_param_set(self, msg: mavlink.MAVLink_message, peer: Peer) -> None:
-        name = _param_name(msg.param_id)
-        index = self.params.index(name)
-        if index is None:
-            self._emit([Note(f"unknown parameter {name}")])
-            self.links[peer.link].send(
-                [_param_error(msg, peer, -1, mavlink.MAV_PARAM_ERROR_DOES_NOT_EXIST)]
-            )
-            return
-        if int(msg.param_type) != MAV_PARAM_TYPE_REAL32:
-            self._emit([Note(f"{name} refused: type {msg.param_type}, only REAL32 (9)")])
-            self.links[peer.link].send([self._param_value(index)])
-            return
-        result = self.params.set(name, float(msg.param_value))
-        if not result.accepted:
-            # PARAM_ERROR tells a client that knows it (MAVSDK: VALUE_OUT_OF_RANGE) at once;
-            # the PARAM_VALUE with the unchanged value tells every other one that the
-            # set did not happen (the classic protocol's way).
-            self._emit([Note(result.reason)])
-            self.links[peer.link].send(
-                [
-                    _param_error(msg, peer, index, mavlink.MAV_PARAM_ERROR_VALUE_OUT_OF_RANGE),
-                    self._param_value(index),
-                ]
-            )
-            return
-        self._emit(
-            [
-                Outgoing(self._param_value(index)),  # to every link: all clients see it
-                ParamEvent(name, result.value, self.params.specs[index].path),
-            ]
-        )
-
-    def _param_value(self, index: int) -> mavlink.MAVLink_param_value_message:
-        spec = self.params.specs[index]
-        return mavlink.MAVLink_param_value_message(
-            spec.name.encode(),
-            self.params.value_at(index),
-            MAV_PARAM_TYPE_REAL32,
-            len(self.params),
-            index,
-        )
+        self.links[peer.link].send([_ack(command, result, peer), *after])
 
     # ------------------------------------------------------------------ output
 
@@ -777,59 +490,8 @@ class VehicleEndpoint:
                     self.on_event(out)
 
 
-def _param_error(
-    msg: mavlink.MAVLink_message, peer: Peer, index: int, error: int
-) -> mavlink.MAVLink_param_error_message:
-    """PARAM_ERROR answering a PARAM_SET / PARAM_REQUEST_READ of ``peer``."""
-    return mavlink.MAVLink_param_error_message(
-        peer.system_id, peer.component_id, _param_name(msg.param_id).encode(), index, error
+def _ack(command: int, result: int, peer: Peer) -> mavlink.MAVLink_command_ack_message:
+    """COMMAND_ACK of ``command`` with ``result``, to ``peer``."""
+    return mavlink.MAVLink_command_ack_message(
+        command, result, 0, 0, peer.system_id, peer.component_id
     )
-
-
-def _param_name(raw: str | bytes) -> str:
-    """param_id as text: pymavlink gives str or bytes, NUL-padded to 16."""
-    if isinstance(raw, bytes):
-        raw = raw.decode("ascii", "replace")
-    return raw.split("\x00", 1)[0]
-
-
-def make_vehicle_endpoint(
-    config: VehicleEndpointConfig,
-    *,
-    controller_config,
-    desc=None,
-    clock: Callable[[], float] = time.monotonic,
-) -> VehicleEndpoint:
-    """An endpoint with the vehicle's parameter table and the full mission validation.
-
-    Parameters
-    ----------
-    config : identity, links, timing.
-    controller_config : `controller.config.ControllerConfig` whose gains become parameters.
-    desc : `bridge.robot_description.RobotDescription` for the CLIK reachability check
-        (the endpoint builds its own `controller.model.RobotModel` from it: Pinocchio's
-        data is not shared with the controller's thread); without it only the limits
-        and the workspace are checked.
-    clock : monotonic time [s].
-    """
-    from mission.validation import Reachability, mission_validator
-
-    params = vehicle_param_store(controller_config)
-    reach = None
-    if desc is not None:
-        from controller.model import RobotModel  # Pinocchio only where reachability is asked
-
-        reach = Reachability(
-            RobotModel(desc), joint_limits_rad=desc.joint_limit_rad, xi_nominal=desc.initial_xi()
-        )
-
-    def limits():
-        if reach is not None:  # MIS_MIN_ALT applies from the next upload on
-            reach.min_vehicle_altitude_m = params.get("MIS_MIN_ALT")
-        return mission_limits(params)
-
-    validator = remembered(
-        mission_validator(limits=limits, reachability=reach),
-        lambda: (mission_limits(params), params.get("MIS_MIN_ALT")),  # what a result depends on
-    )
-    return VehicleEndpoint(config, params=params, validator=validator, clock=clock)

@@ -4,9 +4,12 @@ Controller -> endpoint: :class:`VehicleState`, a snapshot the controller publish
 whenever it likes (every control step or slower); the endpoint keeps the latest.
 Endpoint -> controller: the events below, drained without blocking, and
 :class:`CommanderStatus`, the endpoint's commanded state (armed, mode, mission).
-The endpoint is the vehicle's commander (as PX4's ``commander`` is): it decides
-arming and modes from the commands it accepts and tells the controller through
-events; the controller reports physics and the mission clock.
+The endpoint runs the vehicle's commander (as PX4's ``commander``;
+`controller.autopilot.commander`, injected through `bridge.vehicle_autopilot`): it
+decides arming and modes from the commands it accepts and tells the controller
+through events; the controller reports physics and the mission clock. These types
+are the contract of the two sides, so they live with the protocol (`bridge`); a
+mission travels as `bridge.mission_items.StoredMission`.
 
 Frames and units are the project's (world ENU z-up, body FLU, SI); the endpoint
 converts to NED/FRD through `bridge.frames` when it builds telemetry.
@@ -20,8 +23,8 @@ from enum import IntEnum
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
+from bridge.mission_items import StoredMission
 from bridge.vehicle_modes import FlightMode
-from mission.encoding import EndEffectorMission
 
 Array = np.ndarray
 
@@ -114,7 +117,7 @@ class CommanderStatus:
 
     armed: bool
     mode: FlightMode
-    mission: EndEffectorMission | None
+    mission: StoredMission | None
     mission_state: MissionState
     home_W_m: Array | None
     failsafe: str = ""
@@ -137,7 +140,7 @@ class ArmEvent:
 class MissionStartEvent:
     """Fly ``mission``: from mission time 0, or from where it was held if ``resume``."""
 
-    mission: EndEffectorMission
+    mission: StoredMission
     resume: bool
 
 
@@ -173,7 +176,8 @@ class ParamEvent:
     """A parameter was set (validated against its bounds): apply it to the running law.
 
     ``path`` locates the value in `controller.config.ControllerConfig` (None for
-    values the endpoint uses itself, e.g. ``MIS_*``); `bridge.params.apply_param`.
+    values the endpoint uses itself, e.g. ``MIS_*``);
+    `controller.autopilot.parameters.apply_param`.
     """
 
     name: str
@@ -185,7 +189,7 @@ class ParamEvent:
 class MissionAcceptedEvent:
     """A new mission was uploaded, validated and stored (it replaces the old one)."""
 
-    mission: EndEffectorMission
+    mission: StoredMission
 
 
 @dataclass(frozen=True)
@@ -218,11 +222,32 @@ class Peer:
 
 
 @dataclass(frozen=True)
+class CommandRequest:
+    """A command the endpoint forwards: the controller answers it (`VehicleEndpoint.answer`).
+
+    Attributes
+    ----------
+    command : MAV_CMD id.
+    params : params 1-7 (COMMAND_INT's x, y as floats), as received (NaN possible).
+    peer : who sent it (the ACK goes back to it).
+    """
+
+    command: int
+    params: tuple[float, ...]
+    peer: Peer
+
+
+@dataclass(frozen=True)
 class Outgoing:
     """A message to send: to one peer's link, or to every link when ``to`` is None."""
 
     msg: mavlink.MAVLink_message
     to: Peer | None = None
+
+
+def item_reached(seq: int) -> Outgoing:
+    """MISSION_ITEM_REACHED of item ``seq``, to every link."""
+    return Outgoing(mavlink.MAVLink_mission_item_reached_message(seq))
 
 
 @dataclass(frozen=True)

@@ -54,8 +54,9 @@ from typing import Any, TextIO
 
 import numpy as np
 
+from bridge.mission_items import MissionItem
 from mission.decoding import decode
-from mission.encoding import EndEffectorMission, MissionItem
+from mission.encoding import EndEffectorMission
 from mission.figures import TrackingFigures, figures_text, parse_figures
 from mission.trajectory import PoseWaypointTrajectory, TrajectoryError
 

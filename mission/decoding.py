@@ -15,19 +15,18 @@ from collections.abc import Iterable, Sequence
 import numpy as np
 
 from bridge.geometry import rotation_from_ypr
+from bridge.mission_items import MISSION_TYPE_MISSION, MissionItem
 from mission.encoding import (
     ENCODING_VERSION,
     HELIX_LAYOUT,
     INT32_RANGE,
     MAV_FRAME_LOCAL_ENU,
     MAV_FRAME_MISSION,
-    MISSION_TYPE_MISSION,
     PITCH_LIMIT_RAD,
     Command,
     EncodingError,
     EndEffectorMission,
     Kind,
-    MissionItem,
     encode,
     metres,
 )

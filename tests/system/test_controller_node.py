@@ -33,7 +33,7 @@ from bridge.robot_description import RobotDescription
 from bridge.zenoh_link import ArmLink, Role, default_endpoint
 from controller.config import ControllerConfig
 from controller.loop import ControlLoop, float32_motor_channel
-from controller.node import EXIT_NO_PLANT, EXIT_PLANT_GONE
+from controller.plant_link import EXIT_NO_PLANT, EXIT_PLANT_GONE
 from deploy.scenario import PoseWire, case_study_helix
 from deploy.sitl import free_instance
 from plant.frame_builder import FrameBuilder
@@ -449,9 +449,9 @@ def test_no_plant_is_a_clear_error(run) -> None:
 def test_a_stuck_motor_is_held_at_what_the_plant_produced_for_the_last_answer(desc) -> None:
     # Given a flying controller whose last answer the plant turned into thrusts
     from bridge.mavlink_stream import HilDecoder
-    from bridge.vehicle import CommandRequest
-    from bridge.vehicle_state import ArmEvent, Peer
-    from controller.node import ControllerNode, ControllerNodeConfig
+    from bridge.vehicle_state import ArmEvent, CommandRequest, Peer
+    from controller.node import ControllerNode
+    from controller.node_config import ControllerNodeConfig
     from plant.failures import FailureState
 
     class _Sink:  # the plant's links: what is sent, kept

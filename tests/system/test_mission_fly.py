@@ -68,8 +68,8 @@ import numpy as np
 import deploy.scenario as sc
 from bridge.geometry import orientation_error
 from controller.model import RobotModel
+from controller.autopilot.navigator import TrackingAccumulator
 from mission.figures import figures_text
-from mission.flight import TrackingAccumulator
 
 class Loop(sc.ControlLoop):
     # The vehicle's figures come from the estimate: the same accumulation, in-process.

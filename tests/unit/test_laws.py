@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 
 from bridge import geometry as co
-from bridge.params import apply_param
 from controller.adaptive import lyapunov_q
+from controller.autopilot.parameters import apply_param
 from controller.config import DEFAULT_PATH, ControllerConfig, GainsError
 from controller.hierarchical_law import (
     body_torque_from_u_mu,

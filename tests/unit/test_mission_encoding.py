@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from bridge.geometry import rotation_from_ypr, ypr_from_rotation
+from bridge.mission_items import MissionItem
 from mission.client import from_mavsdk, to_mavsdk
 from mission.decoding import decode, quantise
 from mission.encoding import (
@@ -24,7 +25,6 @@ from mission.encoding import (
     Command,
     EncodingError,
     Kind,
-    MissionItem,
     encode,
 )
 from mission.trajectory import HelixTrajectory, PoseWaypointTrajectory

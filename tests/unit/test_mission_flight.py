@@ -1,4 +1,4 @@
-"""Unit tests of `mission.flight`: the mission clock, holds and the figures' accumulation."""
+"""Unit tests of `controller.autopilot.navigator` (the mission clock, holds) and the figures."""
 
 from __future__ import annotations
 
@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 
+from controller.autopilot.navigator import FlightPlan, TrackingAccumulator
 from mission.decoding import decode
 from mission.encoding import encode
 from mission.figures import TrackingFigures
-from mission.flight import FlightPlan, TrackingAccumulator
 from mission.trajectory import HelixTrajectory
 
 
