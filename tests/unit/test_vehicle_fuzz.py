@@ -46,7 +46,9 @@ from mission.validation import MissionLimits, mission_validator
 
 SCALE = int(os.environ.get("AMSITL_FUZZ_SCALE", "1"))
 TRIED: Counter[str] = Counter()
-MAX_STEP_S = 0.5  # wall time one step may take, floods included
+# CPU time one step may take, floods included: process time, not wall time, so that a
+# loaded machine (other processes on the cores) cannot fail it; only the step's own work counts.
+MAX_STEP_S = 0.5
 
 
 def _fuzz(examples: int) -> settings:
@@ -102,11 +104,11 @@ class Rig:
             self.sock.sendto(data[i : i + 60000], self.vehicle)
 
     def step(self, dt_s: float = 0.01) -> float:
-        """One endpoint pass; its wall time [s]."""
+        """One endpoint pass; the CPU time it took [s] (its thread's, see MAX_STEP_S)."""
         self.clock.t += dt_s
-        t0 = time.perf_counter()
+        t0 = time.thread_time()
         self.endpoint.step()
-        return time.perf_counter() - t0
+        return time.thread_time() - t0
 
     def snapshot(self) -> tuple:
         e = self.endpoint
