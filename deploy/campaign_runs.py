@@ -1,7 +1,8 @@
 """The runs of a campaign: the settings a spec can give, and what a run's settings build.
 
 `SETTINGS` are the keys besides ``helix.<parameter>`` and ``gains.<table>.<name>``
-(`deploy.campaign_spec`). `Inputs.build` turns a run's flat settings into the law,
+(`deploy.campaign_spec`), generated from the run configuration (`deploy.run_config`:
+a key is a setting's name without its section). `Inputs.build` turns a run's flat settings into the law,
 `deploy.scenario.Scenario` and `controller.config.ControllerConfig` that
 `deploy.scenario.run_in_process` flies; `Inputs.key` is the run's key: a hash of its
 full settings, the project version and the contents of ``gains.toml``, ``robot.toml``
@@ -14,7 +15,6 @@ import copy
 import functools
 import hashlib
 import json
-import math
 import subprocess
 import tomllib
 from collections.abc import Callable
@@ -25,24 +25,14 @@ from typing import Any
 from bridge.robot_description import DEFAULT_PATH as ROBOT_PATH
 from controller.config import DEFAULT_PATH as GAINS_PATH
 from controller.config import ControllerConfig, GainsError
-from deploy.scenario import LAWS, Scenario
-from plant import disturbances as dist
-from plant.mjcf import DEFAULT_INTEGRATOR, INTEGRATORS
-from plant.physics import MeasurementNoise
+from deploy.run_config import RunConfig, RunConfigError, entries, problem
+from deploy.scenario import Scenario
 
 ROOT = Path(__file__).resolve().parent.parent
-HELIX_PARAMETERS = (
-    "radius_m", "rise_per_turn_m", "turns", "duration_s", "hover_s", "t_start_s",
-    "start_angle_rad", "yaw_change_rad", "roll_change_rad",
-)  # fmt: skip
 
 
 class SpecError(ValueError):
     """A campaign spec that cannot run as written; the message names the key."""
-
-
-def is_number(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
 @dataclass(frozen=True)
@@ -55,39 +45,17 @@ class Setting:
     nullable: bool = False  # default None allowed (TOML has no null: never written)
 
 
-def _at_least(lo: float, strict: bool = False) -> Callable[[Any], str]:
-    def check(v: float) -> str:
-        ok = v > lo if strict else v >= lo
-        return "" if ok else f"must be {'>' if strict else '>='} {lo:g}, got {v!r}"
-
-    return check
+def _setting(e) -> Setting:
+    default = list(e.default) if isinstance(e.default, tuple) else e.default
+    return Setting(e.meta.kind, default, functools.partial(problem, e.meta), e.meta.nullable)
 
 
-def _one_of(options: tuple[str, ...]) -> Callable[[Any], str]:
-    return lambda v: "" if v in options else f"must be one of {', '.join(options)}; got {v!r}"
-
-
-def _outage(v: list) -> str:
-    return "" if 0 <= v[0] < v[1] else f"must be [start, end] with 0 <= start < end, got {v!r}"
-
-
+# The run configuration's settings a campaign takes (`deploy.run_config`), by key.
+_CAMPAIGN = [e for e in entries() if "campaign" in e.meta.commands]
 SETTINGS: dict[str, Setting] = {
-    "seed": Setting("int", 0, _at_least(0)),
-    "law": Setting("str", "adaptive", _one_of(LAWS)),
-    "duration_s": Setting("float", None, _at_least(0.0, strict=True), nullable=True),
-    "physics_rate_hz": Setting("float", 1000.0, _at_least(0.0, strict=True)),
-    "wire_float32": Setting("bool", True),
-    "true_velocities": Setting("bool", False),
-    "pose_outage_s": Setting("pair", None, _outage, nullable=True),
-    "payload_kg": Setting("float", 0.0, _at_least(0.0)),
-    "payload_offset_m": Setting("vec3", [0.0, 0.0, 0.0]),
-    "disturbance_gain": Setting("float", 1.0, _at_least(0.0)),  # scales K_w of eq. (73)
-    "disturbance_start_s": Setting("float", dist.AERO_ONSET_S, _at_least(0.0)),  # t_w
-    "pose_noise_scale": Setting("float", 1.0, _at_least(0.0)),  # scales the Sec. 6 stds
-    "friction_gain": Setting("float", 1.0, _at_least(0.0)),  # scales F of eq. (74)
-    "waypoints": Setting("str", None, nullable=True),  # a pose-waypoint CSV file
-    "integrator": Setting("str", DEFAULT_INTEGRATOR, _one_of(INTEGRATORS)),  # MuJoCo's
+    e.key: _setting(e) for e in _CAMPAIGN if not e.key.startswith("helix.")
 }
+HELIX_PARAMETERS = tuple(e.path[-1] for e in _CAMPAIGN if e.key.startswith("helix."))
 
 
 @functools.cache
@@ -159,57 +127,30 @@ class Inputs:
 
     def trajectory(self, settings: dict):
         """None (the paper's helix), a modified helix, or the waypoint file's trajectory."""
-        helix = {k[6:]: v for k, v in settings.items() if k.startswith("helix.")}
+        helix = {k: v for k, v in settings.items() if k.startswith("helix.")}
         path = settings.get("waypoints")
         if not helix and not path:
             return None
         ident = json.dumps([helix, path], sort_keys=True)
         if ident not in self._trajectories:
-            from mission.client import MissionFileError, case_study_start_pose, read_waypoint_file
-            from mission.trajectory import HelixTrajectory, TrajectoryError
-
             try:
-                if path:
-                    traj = read_waypoint_file(self.spec_dir / path)
-                else:
-                    p0, R0 = case_study_start_pose()
-                    traj = HelixTrajectory(p0_W_m=p0, R0_WE=R0, **helix)
-            except MissionFileError as exc:
-                raise SpecError(f"waypoints: {exc}") from None
-            except TrajectoryError as exc:
-                raise SpecError(f"helix: {exc}") from None
-            self._trajectories[ident] = traj
+                mission = RunConfig().with_values({**helix, "waypoints": path}).mission
+                self._trajectories[ident] = mission.trajectory(self.spec_dir)
+            except RunConfigError as exc:
+                raise SpecError(str(exc).removeprefix("mission.")) from None
         return self._trajectories[ident]
 
     def build(self, settings: dict) -> tuple[str, Scenario, ControllerConfig]:
         """(law, scenario, controller config) of one run's settings; SpecError if they do not build."""
-        s = settings
-        config = self.config(s)
-        nominal = MeasurementNoise()
-        k = s["pose_noise_scale"]
-        scenario = Scenario(
-            seed=s["seed"],
-            duration_s=s["duration_s"],
-            physics_rate_hz=s["physics_rate_hz"],
-            control_rate_hz=config.control_rate_hz,
-            noise=MeasurementNoise(
-                vehicle_position_m=nominal.vehicle_position_m * k,
-                vehicle_orientation_rad=nominal.vehicle_orientation_rad * k,
-                joint_rad=nominal.joint_rad * k,
-            ),
-            disturbances=dist.DisturbanceConfig(
-                force_gain=dist.AERO_FORCE_GAIN * s["disturbance_gain"],
-                torque_gain=dist.AERO_TORQUE_GAIN * s["disturbance_gain"],
-                t_w_s=s["disturbance_start_s"],
-                joint_friction_gain=dist.JOINT_FRICTION_GAIN * s["friction_gain"],
-            ),
-            true_velocities=s["true_velocities"],
-            wire_float32=s["wire_float32"],
-            pose_outage_s=None if s["pose_outage_s"] is None else tuple(s["pose_outage_s"]),
-            payload_kg=s["payload_kg"],
-            payload_offset_m=tuple(s["payload_offset_m"]),
-            trajectory=self.trajectory(s),
-            integrator=s["integrator"],
+        config = self.config(settings)
+        try:
+            run = RunConfig().with_values(
+                {k: v for k, v in settings.items() if not k.startswith("gains.")}
+            )
+        except RunConfigError as exc:
+            raise SpecError(str(exc)) from None
+        scenario = run.scenario_of(
+            control_rate_hz=config.control_rate_hz, trajectory=self.trajectory(settings)
         )
         ratio = scenario.physics_rate_hz / scenario.control_rate_hz
         if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
@@ -217,7 +158,7 @@ class Inputs:
                 f"physics_rate_hz: {scenario.physics_rate_hz:g} Hz is not a whole multiple "
                 f"of the control rate {scenario.control_rate_hz:g} Hz"
             )
-        return s["law"], scenario, config
+        return run.controller.law, scenario, config
 
 
 def project_version() -> str:

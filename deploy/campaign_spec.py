@@ -44,8 +44,8 @@ from deploy.campaign_runs import (
     Setting,
     SpecError,
     gain_default,
-    is_number,
 )
+from deploy.run_config import is_number, typed
 
 DISTRIBUTIONS = ("uniform", "normal", "loguniform", "choice")
 
@@ -122,22 +122,10 @@ def _typed(where: str, key: str, v: Any) -> Any:
         setting = Setting("float", None)
     else:
         setting = SETTINGS[key]
-    kind = setting.kind
-    if kind == "int" and not (isinstance(v, int) and not isinstance(v, bool)):
-        raise wrong("an integer")
-    if kind == "float":
-        if not is_number(v):
-            raise wrong("a finite number")
-        v = float(v)
-    if kind == "bool" and not isinstance(v, bool):
-        raise wrong("true or false")
-    if kind == "str" and not isinstance(v, str):
-        raise wrong("a string")
-    if kind in ("vec3", "pair"):
-        n = 3 if kind == "vec3" else 2
-        if not (isinstance(v, list) and len(v) == n and all(map(is_number, v))):
-            raise wrong(f"a list of {n} numbers")
-        v = [float(x) for x in v]
+    try:
+        v = typed(setting.kind, v)
+    except TypeError as exc:
+        raise wrong(str(exc)) from None
     problem = setting.check(v)
     if problem:
         raise SpecError(f"{where}.{key}: {problem}")
