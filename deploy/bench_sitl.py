@@ -26,8 +26,10 @@ import numpy as np
 
 def bench_sitl(*, duration_s: float = 10.0, law: str = "adaptive", seed: int = 0) -> dict:
     """Run both, print the figures, return them."""
+    from deploy.run_config import RunConfig
     from deploy.scenario import Scenario, run_in_process
-    from deploy.sitl import Launcher, SitlConfig, free_instance
+    from deploy.sitl import Launcher, free_instance
+    from deploy.sitl_config import SitlConfig
 
     t0 = time.perf_counter()
     log = run_in_process(law, Scenario(seed=seed, duration_s=duration_s))
@@ -36,12 +38,10 @@ def bench_sitl(*, duration_s: float = 10.0, law: str = "adaptive", seed: int = 0
     def launch(rerun: bool):
         with tempfile.TemporaryDirectory() as tmp:
             config = SitlConfig(
-                law=law,
-                duration_s=duration_s,
-                mission=None,  # the controller arms itself: the run equals the in-process one
+                run=RunConfig().with_values({"law": law, "seed": seed, "duration_s": duration_s}),
+                mode="autostart",  # the controller arms itself: the run equals the in-process one
                 rerun=f"save={Path(tmp) / 'run.rrd'}" if rerun else "",
                 out_dir=Path(tmp),
-                seed=seed,
                 instance=free_instance(),
             )
             outcome = Launcher(config, log=io.StringIO()).launch()  # children's lines: not shown

@@ -288,14 +288,17 @@ def run_campaign(
     address: str | None = None,
     record_worst: int = 0,
     stream: TextIO = sys.stderr,
+    base=None,
 ) -> int:
     """Run a campaign into ``out_dir``; 0 when every run has a row, 130 if interrupted.
 
-    Raises `deploy.campaign_spec.SpecError` before anything starts for a bad spec.
+    ``base``: the `deploy.run_config.RunConfig` every run starts from (None: the
+    defaults; ``amsitl campaign --run-config``). Raises `deploy.campaign_spec.SpecError`
+    before anything starts for a bad spec.
     """
     from deploy import campaign_report as report
 
-    campaign = load_spec(spec_path)  # validated: nothing has started yet
+    campaign = load_spec(spec_path, base=base)  # validated: nothing has started yet
     out = Path(out_dir)
     store = RowStore(out)
     (out / "spec.toml").write_text(Path(spec_path).read_text())

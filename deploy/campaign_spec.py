@@ -233,8 +233,11 @@ def _setting_kind(key: str) -> str:
 # ------------------------------------------------------------------ the spec
 
 
-def load_spec(path: str | Path) -> Campaign:
+def load_spec(path: str | Path, *, base=None) -> Campaign:
     """Read and validate a campaign spec; every run's scenario is built once to check it.
+
+    ``base``: the `deploy.run_config.RunConfig` whose settings every run starts from
+    (None: the defaults); the spec's settings win over it.
 
     Raises
     ------
@@ -279,7 +282,7 @@ def load_spec(path: str | Path) -> Campaign:
     if "waypoints" in seen and any(k.startswith("helix.") for k in seen):
         raise SpecError("waypoints: cannot be set together with helix.* parameters")
 
-    base = {k: s.default for k, s in SETTINGS.items()}
+    base = {k: s.default for k, s in SETTINGS.items()} if base is None else base.flat()
     base.update({k: _typed("campaign", k, v) for k, v in fixed.items()})
     grid = [(k, _levels(k, v)) for k, v in factors.items()]
     draws: list[dict[str, Any]] = [{}]

@@ -16,8 +16,8 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
+from deploy.run_config import RunConfig
 from deploy.scenario import LAWS, Scenario, metrics, run_in_process
-from plant.mjcf import DEFAULT_INTEGRATOR
 
 # What the paper reports (Sec. 6, Figs. 4 and 8); None where it gives no number.
 PAPER = {
@@ -210,28 +210,34 @@ def write_recordings(logs: dict, out_dir: Path, *, seed: int) -> list[Path]:
 def reproduce(
     out_dir: Path,
     *,
-    seed: int = 0,
-    duration_s: float | None = None,
+    run: RunConfig | None = None,
     jobs: int = 1,
     rerun: bool = True,
-    integrator: str = DEFAULT_INTEGRATOR,
+    **settings,
 ) -> int:
     """Run the case study, write figures and results into ``out_dir``; 0 if every check passes.
 
-    ``integrator``: MuJoCo's (`plant.mjcf.INTEGRATORS`); an unknown one raises
-    `plant.mjcf.IntegratorError` before anything is written.
+    ``run``: what is flown (`deploy.run_config.RunConfig`; None: the paper's scenario),
+    every law on it (its ``controller.law`` is not read); ``settings``: run-configuration
+    settings by key over it (``seed=3``, ``duration_s=2.5``, ``integrator="RK4"``). A bad
+    one raises `deploy.run_config.RunConfigError` before anything is written.
     """
     from bridge.robot_description import RobotDescription
     from deploy.figures import write_figures
 
-    scenario = Scenario(seed=seed, duration_s=duration_s, integrator=integrator)
+    run = (run or RunConfig()).with_values(settings)
+    run.check_command("reproduce")
+    seed, duration_s = run.scenario.seed, run.scenario.duration_s
+    scenario = run.scenario_of(trajectory=run.mission.trajectory())
     out_dir.mkdir(parents=True, exist_ok=True)
     results, logs = run_laws(scenario, jobs=jobs)
     checks = assess(results, max_force_n=RobotDescription.load().max_rotor_force_n)
     doc = {law: {k: v for k, v in r.items() if k != "wall_time_s"} for law, r in results.items()}
     doc["paper"] = PAPER
     doc["checks"] = [c.__dict__ for c in checks]
-    doc["scenario"] = {"seed": seed, "duration_s": duration_s, "integrator": integrator}
+    doc["scenario"] = {"seed": seed, "duration_s": duration_s, "integrator": scenario.integrator}
+    defaults = RunConfig().flat()  # and any other setting that is not the paper's
+    doc["scenario"].update({k: v for k, v in run.flat().items() if defaults.get(k) != v})
     (out_dir / "results.json").write_text(json.dumps(doc, indent=2) + "\n")
     (out_dir / "results.md").write_text(results_markdown(results, checks, scenario))
     flown = {law: a for law, a in logs.items() if len(a["t_s"])}  # a run lost at once: no curve

@@ -351,8 +351,12 @@ class RunConfig:
                 f"{', amsitl '.join(meta.commands)})"
             )
 
-    def scenario_of(self, *, control_rate_hz: float, trajectory=None):
-        """The in-process run's `deploy.scenario.Scenario` (``trajectory``: `mission_trajectory`)."""
+    def scenario_of(self, *, control_rate_hz: float | None = None, trajectory=None):
+        """The in-process run's `deploy.scenario.Scenario`.
+
+        ``control_rate_hz``: the gains' (None: the scenario's default, the paper's gains');
+        ``trajectory``: `MissionSettings.trajectory` (built by the caller, who may cache it).
+        """
         from deploy.scenario import Scenario
         from plant import disturbances as dist
         from plant.physics import MeasurementNoise
@@ -360,11 +364,12 @@ class RunConfig:
         p, s = self.plant, self.scenario
         nominal = MeasurementNoise()
         k = p.pose_noise_scale
+        rate = {} if control_rate_hz is None else {"control_rate_hz": control_rate_hz}
         return Scenario(
             seed=s.seed,
             duration_s=s.duration_s,
             physics_rate_hz=p.physics_rate_hz,
-            control_rate_hz=control_rate_hz,
+            **rate,
             noise=MeasurementNoise(
                 vehicle_position_m=nominal.vehicle_position_m * k,
                 vehicle_orientation_rad=nominal.vehicle_orientation_rad * k,

@@ -1,4 +1,7 @@
-"""The SITL launcher (``amsitl sitl``): plant, controller and mission client as processes.
+"""The SITL launcher (``amsitl sitl``): start, supervise and stop its processes.
+
+Its settings and the children's command lines are `deploy.sitl_config`; the records
+merged into results.json are `deploy.sitl_results`.
 
 By default it runs the whole chain, each child in its own session and process
 group, their stderr forwarded:
@@ -11,8 +14,8 @@ group, their stderr forwarded:
   stdout forwarded to ours.
 
 The plant and the controller run for the mission's duration plus
-``MISSION_TAIL_S`` (the step at the mission's end must be flown for it to
-complete). With ``--no-mission`` (``mission = None``) it is the two-process run
+`deploy.sitl_config.MISSION_TAIL_S` (the step at the mission's end must be flown for it to
+complete). With ``--no-mission`` (``mode = "autostart"``) it is the two-process run
 of the earlier issue: the controller ``--autostart``s and flies the paper's helix
 from t = 0 for ``--duration``, bit-identical to `deploy.scenario.run_in_process`
 (tests/system/test_sitl.py).
@@ -51,20 +54,12 @@ removed, or kept if the merge fails); for ``spawn`` / ``web`` the launcher opens
 the viewer and the children connect to it). A relative PATH is taken from the
 launcher's working directory. Default: ``save=DIR/run.rrd`` when headless,
 ``spawn`` with a display.
-
-Where the truth comes from: the plant records, per frame, the true xi, the
-controls it applied and the disturbance (`plant.node.TruthRecord`); the
-controller records, per control step, its reference and status
-(`controller.node.ControllerRecord`). Neither goes through MAVLink, so the
-merged log is the in-process log to the last bit when the runs agree.
 """
 
 from __future__ import annotations
 
 import contextlib
 import ctypes
-import json
-import math
 import os
 import signal
 import socket
@@ -72,12 +67,12 @@ import subprocess
 import sys
 import threading
 import time
-import uuid
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TextIO
 
-import numpy as np
+from deploy.sitl_config import CONTROLLER_LOG, PLANT_RECORD, SitlConfig
+from deploy.sitl_results import write_results
 
 EXIT_OK = 0
 EXIT_CHILD_FAILED = 1
@@ -90,284 +85,6 @@ _FOLLOW_GRACE_S = 5.0
 # pins them), and how long a peer's failure waits for one (the plant writes its record first).
 _PLANT_FAULTS = {6: "physics diverged", 7: "crashed"}
 _ROOT_CAUSE_GRACE_S = 3.0
-#: Simulated time flown after the mission's end [s]: its last step must be flown.
-MISSION_TAIL_S = 0.5
-PLANT_RECORD = "plant_record.npz"
-CONTROLLER_LOG = "controller_log.npz"
-DEFAULT_MISSION = ("helix",)
-
-
-class SitlConfigError(ValueError):
-    """An impossible launcher setting."""
-
-
-@dataclass(frozen=True)
-class SitlConfig:
-    """Settings of one SITL run.
-
-    Attributes
-    ----------
-    law : adaptive | model_based | pid.
-    duration_s : simulated time [s] with ``mission = None``; None = the helix's 60 s.
-        A mission lasts as long as it says.
-    out_dir : where results.json, the records and the Rerun files go.
-    seed : the plant's noise seed.
-    speed_factor : sim/wall pace of the plant; None = as fast as lockstep allows.
-    instance : vehicle instance N (TCP 4560+N, Zenoh 7447+N, MAVLink API 14540+N).
-    gains_path : the controller's gains TOML; None = the default.
-    lockstep_timeout_s : the plant's strict-lockstep stall timeout [s].
-    connect_timeout_s : wall time for the processes to connect [s].
-    mission : arguments of ``amsitl mission fly`` (``("helix", "--turns", "1")``,
-        ``("path/waypoints.csv",)``); None = no mission client, the controller
-        ``--autostart``s.
-    start_timeout_s : with a mission, the plant's lockstep timeout while frame 0
-        waits at the controller's start gate (``amsitl plant --start-timeout``) [s].
-    gcs : ground-station mode (``amsitl sitl --gcs``, `deploy.sitl_gcs`): no mission
-        client, the controller disarmed at its start gate for as long as the operator
-        needs, ``duration_s`` None = until Ctrl-C, which is the run's normal end.
-    api_port, gcs_port : the controller's MAVLink UDP ports; None = 14540 + N, 14550.
-    rerun : Rerun sink spec; None = the default (module notes); "" = off.
-    zenoh_config, zenoh_credentials : the controller's Zenoh files.
-    plant_zenoh_config, plant_zenoh_credentials : the plant's.
-    signing_key_file, signing : the controller's MAVLink signing key and modes (GCS,
-        API; `controller.node.ControllerNodeConfig`). With the API link
-        ``required`` the mission client (MAVSDK, which cannot sign) talks through a
-        re-signing `bridge.link_proxy.LinkProxy` the launcher runs (module notes).
-    failure_injection : start the controller with ``SYS_FAILURE_EN`` 1.
-    integrator : the plant's MuJoCo integrator (`plant.mjcf.INTEGRATORS`).
-    python : interpreter for the children.
-    payload_kg, payload_offset_m : an unmodelled point mass on the last link, in the plant
-        only (``amsitl plant --payload-kg --payload-offset``).
-    """
-
-    law: str = "adaptive"
-    duration_s: float | None = None
-    out_dir: Path = Path("sitl_out")
-    seed: int = 0
-    speed_factor: float | None = None
-    instance: int = 0
-    gains_path: str | None = None
-    lockstep_timeout_s: float = 1.0
-    connect_timeout_s: float = 30.0
-    mission: tuple[str, ...] | None = DEFAULT_MISSION
-    start_timeout_s: float = 60.0
-    gcs: bool = False
-    api_port: int | None = None
-    gcs_port: int | None = None
-    rerun: str | None = None
-    zenoh_config: str | None = None
-    zenoh_credentials: str | None = None
-    plant_zenoh_config: str | None = None
-    plant_zenoh_credentials: str | None = None
-    signing_key_file: str | None = None
-    signing: tuple[str, ...] = ()
-    failure_injection: bool = False
-    integrator: str = "implicit"  # plant.mjcf.DEFAULT_INTEGRATOR (a test pins the two equal)
-    python: str = sys.executable
-    payload_kg: float = 0.0
-    payload_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    recording_id: str = field(default_factory=lambda: str(uuid.uuid4()))
-    _mission_s: float = field(init=False, default=float("nan"), repr=False)
-
-    def __post_init__(self) -> None:
-        from deploy.scenario import LAWS
-
-        if self.law not in LAWS:
-            raise SitlConfigError(f"law must be one of {LAWS}, got {self.law!r}")
-        from plant.mjcf import IntegratorError, check_integrator
-
-        try:
-            check_integrator(self.integrator)
-        except IntegratorError as exc:
-            raise SitlConfigError(str(exc)) from None
-        if self.duration_s is not None and not self.duration_s > 0.0:
-            raise SitlConfigError(f"duration must be > 0 s, got {self.duration_s}")
-        if self.gcs and self.mission is not None:
-            raise SitlConfigError(
-                "--gcs flies what the ground station uploads: no mission client "
-                "(write a mission file for the station with `amsitl mission export`)"
-            )
-        if self.mission is not None and self.duration_s is not None:
-            raise SitlConfigError(
-                "--duration is for --no-mission: a mission lasts as long as it says "
-                "(shorten the helix with --turns / --helix-duration / --hover)"
-            )
-        if self.gcs and self.speed_factor is None:
-            object.__setattr__(self, "speed_factor", 1.0)  # a person flies it: real time
-        if self.speed_factor is not None and not self.speed_factor > 0.0:
-            raise SitlConfigError(f"speed factor must be > 0, got {self.speed_factor}")
-        if self.instance < 0:
-            raise SitlConfigError(f"instance must be >= 0, got {self.instance}")
-        from bridge.robot_description import DescriptionError
-        from plant.mjcf import Payload
-
-        try:
-            Payload(self.payload_kg, self.payload_offset_m)
-        except DescriptionError as exc:
-            raise SitlConfigError(str(exc)) from None
-        if not self.start_timeout_s > 0.0:
-            raise SitlConfigError(f"start timeout must be > 0 s, got {self.start_timeout_s}")
-        if self.rerun:
-            from bridge.rerun_sink import RerunSinkError, parse_sink
-
-            try:
-                parse_sink(self.rerun)
-            except RerunSinkError as exc:
-                raise SitlConfigError(f"--rerun: {exc}") from None
-        if self.mission is not None:
-            object.__setattr__(self, "_mission_s", mission_duration_s(self.mission))
-        # The children run in the repository: a relative DIR is the launcher's.
-        object.__setattr__(self, "out_dir", Path(self.out_dir).absolute())
-        if len(self.signing) not in (0, 2) or (self.signing and self.signing_key_file is None):
-            raise SitlConfigError("signing: one mode per link (GCS, API) and a key file")
-        if self.signing_key_file is not None:
-            from bridge.signing import SigningKeyError, load_key
-
-            try:
-                load_key(self.signing_key_file)
-            except SigningKeyError as exc:
-                raise SitlConfigError(str(exc)) from None
-
-    @property
-    def proxied(self) -> bool:
-        """The mission client talks to the API link through the re-signing proxy."""
-        return bool(self.signing) and self.signing[1] == "required" and self.mission is not None
-
-    @property
-    def mission_window_s(self) -> float:
-        """Simulated time [s] the results cover: the mission's, or the fixed duration."""
-        from mission.trajectory import HELIX_DURATION_S, HELIX_HOVER_S
-
-        if self.mission is not None:
-            return self._mission_s
-        if self.duration_s is not None:
-            return self.duration_s
-        if self.gcs:
-            return math.inf  # whatever the operator flies, until Ctrl-C
-        return HELIX_DURATION_S + HELIX_HOVER_S
-
-    @property
-    def sim_duration_s(self) -> float:
-        """The simulated duration of the plant and the controller [s]."""
-        tail = MISSION_TAIL_S if self.mission is not None else 0.0
-        return self.mission_window_s + tail
-
-    @property
-    def api_udp_port(self) -> int:
-        """The controller's API (MAVSDK) port."""
-        return 14540 + self.instance if self.api_port is None else self.api_port
-
-    def rerun_sink(self):
-        """The parsed sink of the run, or None when off."""
-        from bridge.rerun_sink import default_sink, parse_sink
-
-        if self.rerun == "":
-            return None
-        sink = (
-            default_sink(self.out_dir / "run.rrd") if self.rerun is None else parse_sink(self.rerun)
-        )
-        if sink.path is not None:  # the children run elsewhere (the repository)
-            sink = replace(sink, path=sink.path.absolute())
-        return sink
-
-    def _rerun_args(self) -> list[str]:
-        # The spec as is: each child derives its own sink from it (`SinkSpec.for_process`).
-        sink = self.rerun_sink()
-        if sink is None:
-            return []
-        return ["--rerun", str(sink), "--recording-id", self.recording_id]
-
-    def plant_command(self) -> list[str]:
-        """The plant's command line."""
-        # With a mission, frame 0 waits at the controller's start gate for the client's
-        # connect, upload, download, arm and start: the plant's start timeout covers that,
-        # and every later stall gets the ordinary lockstep timeout.
-        cmd = [self.python, "-m", "deploy.cli", "plant", "--instance", str(self.instance)]
-        cmd += ["--lockstep", "strict", *self._duration_args()]
-        cmd += ["--seed", str(self.seed), "--timeout", repr(self.lockstep_timeout_s)]
-        if self.gcs:
-            start_s = 0.0  # no limit: the operator arms and starts when ready
-        elif self.mission is not None:
-            start_s = self.start_timeout_s
-        else:
-            start_s = self.lockstep_timeout_s  # --autostart answers at once
-        cmd += ["--start-timeout", repr(start_s)]
-        cmd += ["--connect-timeout", repr(self.connect_timeout_s)]
-        cmd += ["--record", str(self.out_dir / PLANT_RECORD)]
-        if self.speed_factor is not None:
-            cmd += ["--speed-factor", repr(self.speed_factor)]
-        if self.plant_zenoh_config:
-            cmd += ["--zenoh-config", self.plant_zenoh_config]
-        if self.plant_zenoh_credentials:
-            cmd += ["--zenoh-credentials", self.plant_zenoh_credentials]
-        cmd += ["--integrator", self.integrator]
-        if self.payload_kg:
-            cmd += ["--payload-kg", repr(self.payload_kg)]
-            cmd += ["--payload-offset", *map(repr, self.payload_offset_m)]
-        return cmd + self._rerun_args()
-
-    def controller_command(self) -> list[str]:
-        """The controller's command line."""
-        cmd = [self.python, "-m", "deploy.cli", "controller", "--instance", str(self.instance)]
-        cmd += ["--law", self.law, *self._duration_args()]
-        if self.mission is None and not self.gcs:
-            cmd += ["--autostart"]
-        cmd += ["--connect-timeout", repr(self.connect_timeout_s)]
-        # the plant's stall bound, for its joint states and its frames
-        cmd += ["--joint-timeout", repr(self.lockstep_timeout_s)]
-        frame_period_s = 0.005 / (self.speed_factor or math.inf)  # paced: frames this far apart
-        cmd += ["--frame-timeout", repr(max(self.lockstep_timeout_s, 2.0 * frame_period_s))]
-        cmd += ["--log", str(self.out_dir / CONTROLLER_LOG)]
-        cmd += ["--api-link", f"udpout:127.0.0.1:{self.api_udp_port}"]
-        if self.gcs_port is not None:
-            cmd += ["--gcs-link", f"udpout:127.0.0.1:{self.gcs_port}"]
-        if self.gains_path is not None:
-            cmd += ["--config", self.gains_path]
-        if self.zenoh_config:
-            cmd += ["--zenoh-config", self.zenoh_config]
-        if self.zenoh_credentials:
-            cmd += ["--zenoh-credentials", self.zenoh_credentials]
-        if self.signing:
-            cmd += ["--signing-key", str(self.signing_key_file)]
-            cmd += ["--signing", ",".join(self.signing)]
-        if self.failure_injection:
-            cmd += ["--failure-injection"]
-        return cmd + self._rerun_args()
-
-    def _duration_args(self) -> list[str]:
-        s = self.sim_duration_s
-        return [] if math.isinf(s) else ["--duration", repr(s)]
-
-    def mission_command(self, client_port: int | None = None) -> list[str] | None:
-        """The mission client's command line (None without a mission).
-
-        ``client_port``: the re-signing proxy's client side, when `proxied`.
-        """
-        if self.mission is None:
-            return None
-        url = f"udpin://127.0.0.1:{client_port or self.api_udp_port}"
-        return [self.python, "-m", "deploy.cli", "mission", "fly", *self.mission, "--connect", url]
-
-
-def mission_duration_s(args: tuple[str, ...]) -> float:
-    """Mission time [s] of ``amsitl mission fly ARGS`` (built as the client builds it).
-
-    Raises
-    ------
-    SitlConfigError
-        If the arguments or the mission are invalid.
-    """
-    from deploy.cli import _mission_items, build_parser
-    from mission.encoding import decode
-
-    try:
-        ns = build_parser().parse_args(["mission", "fly", *args])
-    except SystemExit:
-        raise SitlConfigError(f"bad mission arguments: {' '.join(args)}") from None
-    try:
-        return decode(_mission_items(ns)).duration_s
-    except ValueError as exc:
-        raise SitlConfigError(f"mission: {exc}") from None
 
 
 # ------------------------------------------------------------ child processes
@@ -466,66 +183,6 @@ def _forward_stdout(child: Child, sink: TextIO, out: list[tuple[float, str]]) ->
         line = raw.decode(errors="replace").rstrip("\n")
         out.append((time.monotonic(), line))
         print(line, file=sink, flush=True)
-
-
-# ------------------------------------------------------------------ results
-
-
-def merge_records(plant_path: Path, controller_path: Path, robot, *, t_end_s: float = math.inf):
-    """The run's `deploy.scenario.RunLog` from the plant's truth and the controller's log.
-
-    One entry per control step before ``t_end_s`` [s]; each is paired with the plant
-    frame of the same time_usec (the truth at that instant and the controls applied
-    over it).
-    """
-    from deploy.scenario import RunLog
-
-    # dict(): an NpzFile reads its array from disk at every [] (quadratic in a loop)
-    with np.load(plant_path) as f:
-        plant = dict(f)
-    with np.load(controller_path) as f:
-        ctrl = dict(f)
-    row_of = {int(t): i for i, t in enumerate(plant["t_us"])}
-    log = RunLog()
-    for j, t_us in enumerate(ctrl["t_us"]):
-        i = row_of.get(int(t_us))
-        if i is None:  # a step the plant did not simulate (the last frame's answer)
-            continue
-        if int(t_us) * 1e-6 >= t_end_s:  # the tail after a mission's end
-            break
-        log.record(
-            robot,
-            t_s=float(int(t_us) * 1e-6),
-            ref_p_W_m=ctrl["ref_p_W_m"][j],
-            ref_R_WE=ctrl["ref_R_WE"][j],
-            xi_r=ctrl["xi_r"][j],
-            delta_hat_norm=float(ctrl["delta_hat_norm"][j]),
-            status=int(ctrl["status"][j]),
-            saturated=bool(ctrl["saturated"][j]),
-            xi_true=plant["xi"][i],
-            applied=plant["applied"][i],
-            disturbance_n=plant["disturbance_n"][i],
-        )
-    health = {
-        "plant": json.loads(str(plant["health"])),
-        "controller": json.loads(str(ctrl["counters"])),
-    }
-    return log, health
-
-
-def tracking_lines(m: dict) -> list[str]:
-    """The tracking figures of a results dict, one per line."""
-
-    def cm(v):
-        return "n/a" if v is None else f"{100.0 * v:.2f} cm"
-
-    return [
-        f"end-effector position error: peak after 20 s {cm(m['ee_pos_err_peak_after_20s_m'])}, "
-        f"RMS {cm(m['ee_pos_err_rms_m'])}",
-        f"end-effector orientation error RMS {m['ee_ori_err_rms_rad']:.4f} rad; "
-        f"thrust {m['thrust_min_n']:.2f}..{m['thrust_max_n']:.2f} N; "
-        f"saturated steps {m['saturated_steps']} of {m['control_steps']}",
-    ]
 
 
 # ----------------------------------------------------------------- launcher
@@ -632,7 +289,8 @@ class Launcher:
         done = [t for t, line in outcome.client_lines if line.startswith("mission complete")]
         if done:
             outcome.mission_wall_s = done[0] - t0
-        self._results(outcome)
+        ctrl = next((c for c in self.children if c.name == "controller"), None)
+        write_results(cfg, outcome, ctrl.lines if ctrl else [], self._say)
         self._merge_recording()
         return outcome
 
@@ -759,103 +417,6 @@ class Launcher:
                 if plant_code in _PLANT_FAULTS:
                     return plant, plant_code
         return failed, code
-
-    def _results(self, outcome: SitlOutcome) -> None:
-        """Write results.json from the records; after a failure, over what was flown."""
-        from bridge.robot_description import RobotDescription
-        from controller.model import RobotModel
-        from deploy.scenario import metrics
-        from mission.flight import parse_figures
-
-        cfg = self.config
-        complete = outcome.code == EXIT_OK
-        try:
-            log, health = merge_records(
-                cfg.out_dir / PLANT_RECORD,
-                cfg.out_dir / CONTROLLER_LOG,
-                RobotModel(RobotDescription.load()),
-                t_end_s=cfg.mission_window_s,
-            )
-        except (OSError, ValueError, KeyError) as exc:
-            if complete:
-                raise
-            self._say(f"no results.json: the records cannot be merged ({exc})")
-            return
-        if not log.t_s:
-            if complete and not cfg.gcs:
-                raise ValueError("the records of a complete run share no control step")
-            self._say("no results.json: nothing was flown")
-            return
-        m = metrics(log)
-        window, flown = cfg.mission_window_s, log.t_s[-1]
-        results = {
-            cfg.law: m,  # the layout of `amsitl reproduce`'s results.json, one law
-            "run": {
-                "complete": complete,
-                "exit_code": outcome.code,
-                "error": outcome.error,
-                "flown_s": log.t_s[-1],
-            },
-            "scenario": {
-                "seed": cfg.seed,
-                "duration_s": window if math.isfinite(window) else flown,
-            },
-            "health": health,
-            "sitl": {
-                "lockstep": "strict",
-                "speed_factor": cfg.speed_factor,
-                "instance": cfg.instance,
-                "wall_s": outcome.wall_s,
-            },
-        }
-        if cfg.gcs:
-            from deploy.sitl_gcs import missions_flown
-
-            results["run"]["stopped_by"] = outcome.stopped_by
-            ctrl = next((c for c in self.children if c.name == "controller"), None)
-            results["missions"] = missions_flown(ctrl.lines if ctrl else [])
-        if cfg.mission is not None:
-            figures = None
-            for _, line in outcome.client_lines:
-                if line.startswith("figures: "):
-                    figures = parse_figures(line.removeprefix("figures: "))
-            results["scenario"]["mission"] = list(cfg.mission)
-            results["mission"] = {
-                "figures_from_vehicle": None if figures is None else vars(figures),
-                "wall_s_to_completion": outcome.mission_wall_s,
-            }
-        (cfg.out_dir / "results.json").write_text(json.dumps(results, indent=2) + "\n")
-        if not complete:
-            self._say(
-                f"wrote {cfg.out_dir / 'results.json'} over the {log.t_s[-1]:.2f} s flown "
-                "before the failure (run.complete false)"
-            )
-            return
-        outcome.results, outcome.log = results, log
-        p = health["plant"]
-        pace = (
-            "the wall time includes the wait at the start gate"
-            if cfg.gcs
-            else f"{p['sim_wall_ratio']:.1f}x real time"
-        )
-        self._say(
-            f"{cfg.law}: {p['sim_time_s']:.2f} s simulated in {p['wall_s']:.2f} s "
-            f"({pace}), {p['frames']} frames, "
-            f"timeouts {p['timeouts']}, stale arm {p['stale_arm']}"
-        )
-        if cfg.gcs:
-            for k, flown in enumerate(results["missions"]):
-                end = flown["complete_sim_t_s"]
-                self._say(
-                    f"mission {k + 1}: {flown['kind']}, {flown['duration_s']:.1f} s, "
-                    + ("not completed" if end is None else f"completed at sim t={end:.3f} s")
-                )
-        if cfg.mission is not None:
-            self._say(f"mission complete {outcome.mission_wall_s:.1f} s after launch")
-        self._say("truth over the mission (plant record):")
-        for line in tracking_lines(m):
-            self._say(line)
-        self._say(f"wrote {cfg.out_dir / 'results.json'}")
 
 
 def run_sitl(config: SitlConfig) -> int:
