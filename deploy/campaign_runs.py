@@ -25,7 +25,8 @@ from typing import Any
 from bridge.robot_description import DEFAULT_PATH as ROBOT_PATH
 from controller.config import DEFAULT_PATH as GAINS_PATH
 from controller.config import ControllerConfig, GainsError
-from deploy.run_config import RunConfig, RunConfigError, entries, problem
+from deploy.run_config import RunConfig, RunConfigError, entries
+from deploy.run_meta import problem
 from deploy.scenario import Scenario
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -45,7 +45,7 @@ from deploy.campaign_runs import (
     SpecError,
     gain_default,
 )
-from deploy.run_config import is_number, typed
+from deploy.run_meta import is_number, typed
 
 DISTRIBUTIONS = ("uniform", "normal", "loguniform", "choice")
 

@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import argparse
 
-from deploy.run_config import Entry, RunConfig, RunConfigError, entries, load_run_config
+from deploy.run_config import RunConfig, entries, load_run_config
+from deploy.run_meta import Entry, RunConfigError
 
 _PREFIX = "run:"
 

@@ -253,7 +253,7 @@ class SitlConfig:
         """The controller's command line."""
         cmd = [self.python, "-m", "deploy.cli", "controller", "--instance", str(self.instance)]
         cmd += ["--law", self.law, *self._duration_args()]
-        if self.mission is None and not self.gcs:
+        if self.mode == "autostart":
             cmd += ["--autostart"]
         cmd += ["--connect-timeout", repr(self.connect_timeout_s)]
         # the plant's stall bound, for its joint states and its frames

@@ -29,7 +29,7 @@ from bridge.arm_messages import TorqueCmd, encode, joint_state_key, torque_cmd_k
 from bridge.robot_description import RobotDescription
 from bridge.zenoh_link import REJECT_REASONS, default_endpoint, open_session
 from controller.model import RobotModel
-from deploy.sitl import merge_records
+from deploy.sitl_results import merge_records
 from tests.support.polling import poll
 from tests.system import test_plant_node as base
 from tests.system.test_plant_node import REPO, FakeAutopilot, _free_instance

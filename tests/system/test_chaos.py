@@ -32,7 +32,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from deploy.sitl import CONTROLLER_LOG, PLANT_RECORD, free_instance
+from deploy.sitl import free_instance
+from deploy.sitl_config import CONTROLLER_LOG, PLANT_RECORD
 from tests.support.vehicle_rig import free_udp_ports
 from tests.system.test_sitl import Lines, Procs, _alive
 

@@ -8,7 +8,7 @@ paced at real time by ``--speed-factor 1`` so that a wall-clock delay is a
 simulated one, seed 0, truth record) and a controller (adaptive law,
 ``--autostart``: the paper's helix from t = 0, per-step log), injects at about
 1 s of simulated time, and measures the end-effector error from the truth
-(`deploy.sitl.merge_records`) against the same run before the failure:
+(`deploy.sitl_results.merge_records`) against the same run before the failure:
 
 ============================  ===================================================
 failure                       the behaviour asserted (figures printed at the end)
@@ -51,7 +51,8 @@ from controller.vehicle_glue import (
     motor_failures_after,
     plant_command,
 )
-from deploy.sitl import free_instance, merge_records
+from deploy.sitl import free_instance
+from deploy.sitl_results import merge_records
 from tests.support.vehicle_rig import free_udp_ports
 from tests.system.test_sitl import Lines, Procs
 

@@ -23,7 +23,8 @@ import time
 import pytest
 
 from deploy.scenario import metrics
-from deploy.sitl import free_instance, merge_records
+from deploy.sitl import free_instance
+from deploy.sitl_results import merge_records
 from mission.flight import parse_figures
 from tests.support.pty_console import PtyConsole
 from tests.support.vehicle_rig import free_udp_ports

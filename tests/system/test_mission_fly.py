@@ -44,7 +44,8 @@ from pymavlink.dialects.v20 import common as mavlink
 from bridge.mission_protocol import message_from_item
 from bridge.vehicle_state import Peer
 from deploy.scenario import metrics
-from deploy.sitl import free_instance, merge_records
+from deploy.sitl import free_instance
+from deploy.sitl_results import merge_records
 from mission.client import case_study_start_pose
 from mission.encoding import encode, from_mavsdk, to_mavsdk
 from mission.flight import parse_figures

@@ -9,7 +9,7 @@ import pytest
 
 from deploy.cli import main
 from deploy.reproduce import assess
-from deploy.scenario import Scenario, run_in_process
+from deploy.scenario import Scenario, metrics, run_in_process
 
 FIELDS_LAWS = ("adaptive", "model_based", "pid")
 FIELDS = {
@@ -141,3 +141,28 @@ def test_live_rerun_logging_changes_nothing_and_logs_every_step(tmp_path):
     rows = rows_per_entity(path)
     for key in ("ee_pos_err_m", "rotor_forces_n", "delta_hat_norm"):
         assert rows[f"/{scene.SCALAR_SERIES[key][0]}"] == len(plain["t_s"]) == 200, key
+
+
+def test_the_run_configuration_file_is_what_every_law_flies(tmp_path):
+    # README, "The run configuration": the example file, the command line winning over it
+    from pathlib import Path
+
+    from mission.client import case_study_start_pose
+    from mission.trajectory import HelixTrajectory
+
+    example = Path(__file__).resolve().parents[2] / "docs" / "run.example.toml"
+    out = tmp_path / "out"
+    argv = ["reproduce", "--run-config", str(example), "--out", str(out), "--seed", "4"]
+    assert main([*argv, "--no-rerun", "--jobs", "2"]) in (0, 1)  # 1: the paper's checks
+    doc = json.loads((out / "results.json").read_text())
+    assert doc["scenario"] == {
+        "seed": 4, "duration_s": None, "integrator": "implicit", "payload_kg": 0.25,
+        "payload_offset_m": [0.0, 0.0, 0.05], "helix.turns": 0.5, "helix.duration_s": 10.0,
+        "helix.hover_s": 2.0,
+    }  # fmt: skip
+    # the same run built by hand, bit for bit: the file's payload and helix, the option's seed
+    p0, R0 = case_study_start_pose()
+    helix = HelixTrajectory(p0_W_m=p0, R0_WE=R0, turns=0.5, duration_s=10.0, hover_s=2.0)
+    by_hand = Scenario(seed=4, payload_kg=0.25, payload_offset_m=(0.0, 0.0, 0.05), trajectory=helix)
+    m = metrics(run_in_process("pid", by_hand))
+    assert doc["pid"] == json.loads(json.dumps(m)) and m["control_steps"] == 2400  # 12 s

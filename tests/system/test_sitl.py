@@ -33,8 +33,10 @@ import numpy as np
 import pytest
 
 from controller.node import EXIT_PLANT_GONE
+from deploy.run_config import RunConfig
 from deploy.scenario import Scenario, metrics, run_in_process
-from deploy.sitl import Launcher, SitlConfig, free_instance
+from deploy.sitl import Launcher, free_instance
+from deploy.sitl_config import SitlConfig
 from tests.support.vehicle_rig import free_udp_ports
 
 REPO = Path(__file__).resolve().parents[2]
@@ -136,14 +138,12 @@ def _launch(tmp_path: Path, name: str, seed: int, **settings) -> tuple[dict, dic
 
     out = tmp_path / name
     config = SitlConfig(
-        duration_s=SIM_S,
+        run=RunConfig().with_values({"duration_s": SIM_S, "seed": seed, **settings}),
         out_dir=out,
-        seed=seed,
         instance=free_instance(),
         lockstep_timeout_s=10.0,  # a loaded CI machine must not turn a slow frame into a failure
-        mission=None,  # --no-mission: the controller --autostarts the helix at t = 0
+        mode="autostart",  # --no-mission: the controller --autostarts the helix at t = 0
         rerun="",
-        **settings,
     )
     sink = io.StringIO()
     outcome = Launcher(config, log=sink).launch()

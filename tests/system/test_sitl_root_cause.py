@@ -10,7 +10,9 @@ import time
 import pytest
 
 from deploy import sitl
-from deploy.sitl import Launcher, SitlConfig, SitlOutcome, start_child
+from deploy.run_config import RunConfig, RunConfigError
+from deploy.sitl import Launcher, SitlOutcome, start_child
+from deploy.sitl_config import SitlConfig
 
 
 def _child(name: str, lines: list[str], *, after_s: float, code: int, cwd):
@@ -24,7 +26,7 @@ def _child(name: str, lines: list[str], *, after_s: float, code: int, cwd):
 
 
 def _supervise(tmp_path, *, plant: tuple, controller: tuple) -> SitlOutcome:
-    launcher = Launcher(SitlConfig(out_dir=tmp_path, mission=None), log=io.StringIO())
+    launcher = Launcher(SitlConfig(out_dir=tmp_path, mode="autostart"), log=io.StringIO())
     (p_lines, p_after, p_code), (c_lines, c_after, c_code) = plant, controller
     launcher.children = [
         _child("plant", p_lines, after_s=p_after, code=p_code, cwd=tmp_path),
@@ -80,8 +82,9 @@ def test_the_plants_fault_codes_and_the_default_integrator_are_the_plants() -> N
     from plant.node import EXIT_CRASHED, EXIT_DIVERGED
 
     assert sitl._PLANT_FAULTS == {EXIT_DIVERGED: "physics diverged", EXIT_CRASHED: "crashed"}
-    assert SitlConfig().integrator == DEFAULT_INTEGRATOR
-    assert "--integrator" in (cmd := SitlConfig(integrator="RK4").plant_command())
+    assert SitlConfig().run.plant.integrator == DEFAULT_INTEGRATOR
+    rk4 = RunConfig().with_values({"integrator": "RK4"})
+    assert "--integrator" in (cmd := SitlConfig(run=rk4).plant_command())
     assert cmd[cmd.index("--integrator") + 1] == "RK4"
-    with pytest.raises(sitl.SitlConfigError, match="integrator must be one of"):
-        SitlConfig(integrator="rk4")
+    with pytest.raises(RunConfigError, match=r"plant\.integrator: must be one of implicit"):
+        RunConfig().with_values({"integrator": "rk4"})

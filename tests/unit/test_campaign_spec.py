@@ -177,3 +177,20 @@ def test_the_committed_specs_validate(name, count):
 
     c = load_spec(Path(__file__).resolve().parents[2] / "docs" / "campaigns" / name)
     assert len(c.runs) == count and c.factors == ("seed", "law", "payload_kg")
+
+
+def test_a_run_configuration_is_where_every_run_starts(tmp_path):
+    # amsitl campaign SPEC --run-config FILE: the file's settings, the spec's over them
+    from pathlib import Path
+
+    from deploy.run_config import load_run_config
+
+    example = Path(__file__).resolve().parents[2] / "docs" / "run.example.toml"
+    spec = _spec(tmp_path, "[factors]\nseed = [0, 1]\n")
+    c = load_spec(spec, base=load_run_config(example))
+    s = c.runs[1].settings
+    assert (s["seed"], s["payload_kg"], s["helix.turns"], s["helix.hover_s"]) == (1, 0.25, 0.5, 2.0)
+    traj = _build(tmp_path, c, 1)[1].trajectory
+    assert isinstance(traj, HelixTrajectory) and traj.total_duration_s == 12.0
+    plain = load_spec(spec)  # without it, the defaults: other settings, other keys
+    assert plain.runs[1].settings["payload_kg"] == 0.0 and plain.runs[1].key != c.runs[1].key

@@ -9,7 +9,8 @@ import pytest
 from bridge.robot_description import GRAVITY_M_S2, DescriptionError
 from controller.model import RobotModel
 from deploy.cli import main
-from deploy.sitl import SitlConfig, SitlConfigError
+from deploy.run_config import RunConfig, RunConfigError
+from deploy.sitl_config import SitlConfig
 from plant.mjcf import Payload, generate_mjcf
 from plant.node import PlantNode, PlantNodeConfig
 from plant.physics import Plant
@@ -71,11 +72,12 @@ def test_the_plant_process_and_sitl_take_it(desc, capsys):
     node = PlantNode(PlantNodeConfig(payload=Payload(0.1)), desc=desc)
     root = node.plant.model.body("vehicle").id
     assert node.plant.model.body_subtreemass[root] == pytest.approx(desc.total_mass_kg + 0.1)
-    cmd = SitlConfig(payload_kg=0.1, payload_offset_m=(0.0, 0.0, 0.05)).plant_command()
+    run = RunConfig().with_values({"payload_kg": 0.1, "payload_offset_m": (0.0, 0.0, 0.05)})
+    cmd = SitlConfig(run=run).plant_command()
     i = cmd.index("--payload-kg")
     assert cmd[i : i + 6] == ["--payload-kg", "0.1", "--payload-offset", "0.0", "0.0", "0.05"]
     assert "--payload-kg" not in SitlConfig().plant_command()
-    with pytest.raises(SitlConfigError, match="payload mass"):
-        SitlConfig(payload_kg=-1.0)
+    with pytest.raises(RunConfigError, match=r"plant\.payload_kg: must be >= 0"):
+        RunConfig().with_values({"payload_kg": -1.0})
     assert main(["plant", "--payload-kg", "-1"]) == 2
     assert "payload mass must be" in capsys.readouterr().err

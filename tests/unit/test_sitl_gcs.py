@@ -7,7 +7,8 @@ from pathlib import Path
 import pytest
 
 from deploy.cli import main
-from deploy.sitl import SitlConfig, SitlConfigError
+from deploy.run_config import RunConfig
+from deploy.sitl_config import SitlConfig, SitlConfigError
 from deploy.sitl_gcs import banner, missions_flown
 
 
@@ -16,7 +17,7 @@ def _value(cmd: list[str], flag: str) -> str | None:
 
 
 def test_gcs_mode_waits_for_the_operator_at_real_time_until_stopped() -> None:
-    cfg = SitlConfig(gcs=True, mission=None, out_dir=Path("x"))
+    cfg = SitlConfig(mode="gcs", out_dir=Path("x"))
     plant, ctrl = cfg.plant_command(), cfg.controller_command()
     assert cfg.speed_factor == 1.0 and _value(plant, "--speed-factor") == "1.0"
     assert _value(plant, "--start-timeout") == "0.0"  # no limit at the start gate
@@ -27,7 +28,8 @@ def test_gcs_mode_waits_for_the_operator_at_real_time_until_stopped() -> None:
 
 
 def test_gcs_mode_keeps_a_given_pace_port_and_duration() -> None:
-    cfg = SitlConfig(gcs=True, mission=None, speed_factor=4.0, gcs_port=24550, duration_s=30.0)
+    run = RunConfig().with_values({"duration_s": 30.0})
+    cfg = SitlConfig(run=run, mode="gcs", speed_factor=4.0, gcs_port=24550)
     plant, ctrl = cfg.plant_command(), cfg.controller_command()
     assert _value(plant, "--speed-factor") == "4.0" and _value(plant, "--duration") == "30.0"
     assert _value(ctrl, "--gcs-link") == "udpout:127.0.0.1:24550"
@@ -35,13 +37,15 @@ def test_gcs_mode_keeps_a_given_pace_port_and_duration() -> None:
 
 def test_the_other_modes_bound_the_plants_start_wait() -> None:
     assert _value(SitlConfig().plant_command(), "--start-timeout") == "60.0"
-    no_mission = SitlConfig(mission=None, lockstep_timeout_s=2.0).plant_command()
+    no_mission = SitlConfig(mode="autostart", lockstep_timeout_s=2.0).plant_command()
     assert _value(no_mission, "--start-timeout") == "2.0"  # --autostart answers at once
 
 
 def test_gcs_mode_has_no_mission_client() -> None:
+    turns = RunConfig().with_values({"helix.turns": 1.0})
     with pytest.raises(SitlConfigError, match="no mission client"):
-        SitlConfig(gcs=True, mission=("helix",))
+        SitlConfig(run=turns, mode="gcs")
+    assert SitlConfig(mode="gcs").mission_command() is None
 
 
 def test_the_cli_refuses_a_mission_with_gcs(capsys) -> None:

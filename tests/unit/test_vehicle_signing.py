@@ -338,7 +338,7 @@ def test_controller_signing_options_are_checked_and_reach_the_endpoint(tmp_path)
 
 
 def test_sitl_passes_signing_to_the_controller_and_proxies_a_required_api_link(tmp_path) -> None:
-    from deploy.sitl import SitlConfig, SitlConfigError
+    from deploy.sitl_config import SitlConfig, SitlConfigError
 
     key = tmp_path / "vehicle.key"
     key.write_text(bytes(range(1, 33)).hex())
