@@ -6,7 +6,7 @@ import argparse
 import sys
 
 
-def _mission_items(args: argparse.Namespace):
+def mission_items(args: argparse.Namespace):
     """The items of ``mission fly helix`` / ``mission fly FILE``; raises ValueError on bad input."""
     import math
 
@@ -43,7 +43,7 @@ def _cmd_mission(args: argparse.Namespace) -> int:
     from mission.client import EXIT_USAGE, FlyOptions, fly
 
     try:
-        items = _mission_items(args)
+        items = mission_items(args)
     except ValueError as exc:  # TrajectoryError, EncodingError, MissionFileError
         print(f"amsitl mission: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
@@ -62,7 +62,7 @@ def _cmd_mission_export(args: argparse.Namespace) -> int:
     from mission.export import write_waypoints
 
     try:
-        items = _mission_items(args)
+        items = mission_items(args)
         mission = decode(items)
         path = write_waypoints(items, args.out, station=args.station)
     except (ValueError, OSError) as exc:  # bad mission or file: nothing half-written matters

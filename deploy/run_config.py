@@ -17,7 +17,8 @@ and the checks, which every construction runs. A file::
     seed = 3
 
 A setting's name is its dotted path (``plant.payload_kg``); its campaign key drops the
-section (``payload_kg``, ``helix.turns``: `Entry.key`). Every error names the setting.
+section (``payload_kg``, ``helix.turns``: `deploy.run_meta.Entry.key`). Every error names
+the setting; the metadata and the one check of a value are `deploy.run_meta`.
 Only numpy-free modules are imported here (``amsitl --help`` builds its options from it);
 the defaults that live elsewhere are pinned equal by tests/unit/test_run_config.py.
 """

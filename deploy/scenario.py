@@ -149,7 +149,7 @@ class RunLog:
     ) -> None:
         """Append one control step: the controller's side and the plant's truth over it.
 
-        The in-process run and `deploy.sitl.merge_records` both build the log
+        The in-process run and `deploy.sitl_results.merge_records` both build the log
         with this, so the two logs are computed alike.
 
         Parameters

@@ -36,7 +36,7 @@ class SitlConfig:
         integrator, mission; ``scenario.duration_s`` only with ``mode`` autostart or gcs,
         None = the helix's 60 s, a mission lasting as long as it says). The processes
         take neither the in-process modelling switches nor the disturbance scalings:
-        they are refused (`deploy.run_config.Meta.commands`).
+        they are refused (`deploy.run_meta.Meta.commands`).
     mode : ``mission`` (default: the mission client flies ``run.mission``),
         ``autostart`` (``--no-mission``: no client, the controller ``--autostart``s the
         paper's helix) or ``gcs`` (``amsitl sitl --gcs``, `deploy.sitl_gcs`: no client,

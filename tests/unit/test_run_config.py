@@ -122,7 +122,9 @@ def test_a_bad_option_names_its_flag_and_key() -> None:
 def test_every_command_refuses_a_bad_file_and_starts_nothing(tmp_path, capsys, command) -> None:
     bad = _file(tmp_path, "[plant]\npayload_kg = -1.0\n")
     out = tmp_path / "out"
-    spec = _file(tmp_path, "[factors]\nseed = [0]\n", "spec.toml") if command == "campaign" else None
+    spec = (
+        _file(tmp_path, "[factors]\nseed = [0]\n", "spec.toml") if command == "campaign" else None
+    )
     argv = [command, *([str(spec)] if spec else []), "--run-config", str(bad), "--out", str(out)]
     assert main(argv) == 2
     err = capsys.readouterr().err
@@ -149,7 +151,7 @@ def test_a_command_refuses_the_settings_it_does_not_take(tmp_path) -> None:
 def test_the_mission_is_what_the_client_flies() -> None:
     # The helix settings as `amsitl mission fly helix` options, angles in degrees, and the
     # duration the launcher computes is the one of the items the client builds from them
-    from deploy.cli_mission import _mission_items
+    from deploy.cli_mission import mission_items
     from mission.encoding import decode
 
     run = RunConfig().with_values(
@@ -162,7 +164,7 @@ def test_the_mission_is_what_the_client_flies() -> None:
         "--yaw-change-deg", "22.5",
     )  # fmt: skip
     ns = _args("mission", "fly", *args)
-    assert decode(_mission_items(ns)).duration_s == run.mission.duration_s() == 16.5
+    assert decode(mission_items(ns)).duration_s == run.mission.duration_s() == 16.5
     assert RunConfig().mission.duration_s() == 60.0
     assert RunConfig().with_values({"waypoints": "w.csv"}).mission.client_args() == ("w.csv",)
 
