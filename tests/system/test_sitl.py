@@ -196,13 +196,16 @@ def test_sitl_with_a_payload_equals_the_in_process_run(tmp_path) -> None:
 
 
 def test_sitl_flies_a_short_helix_end_to_end_and_prints_its_figures(procs, tmp_path) -> None:
-    # Given the whole chain with a short helix (half a turn in 10 s, 2 s of hover)
+    # Given the whole chain with a short helix (half a turn in 10 s, 2 s of hover): the
+    # example run configuration's, its seed and payload overridden on the command line
+    # (tests/unit/test_run_config.py: --turns 0.5 --helix-duration 10 --hover 2 is the same)
     n = free_instance()
     (gcs_port,) = free_udp_ports(1, start=random.randrange(20000, 32000))
     t0 = time.monotonic()
     launcher = procs.start(
         "sitl", "--instance", str(n), "--gcs-port", str(gcs_port), "--out", str(tmp_path),
-        "--turns", "0.5", "--helix-duration", "10", "--hover", "2",
+        "--run-config", str(REPO / "docs" / "run.example.toml"), "--seed", "0",
+        "--payload-kg", "0",
         stdout=True,
     )  # fmt: skip
     lines = Lines(launcher)
@@ -226,7 +229,9 @@ def test_sitl_flies_a_short_helix_end_to_end_and_prints_its_figures(procs, tmp_p
     assert results["run"] == {
         "complete": True, "exit_code": 0, "error": None, "flown_s": pytest.approx(11.995)
     }  # fmt: skip
-    assert results["scenario"]["duration_s"] == 12.0
+    assert results["scenario"]["duration_s"] == 12.0 and results["scenario"]["seed"] == 0
+    assert results["scenario"]["mission"] == ["helix", "--turns", "0.5", "--duration", "10.0",
+                                              "--hover", "2.0"]  # fmt: skip
     assert results["adaptive"]["control_steps"] == 2400
     vehicle = results["mission"]["figures_from_vehicle"]
     truth = results["adaptive"]
