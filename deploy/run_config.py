@@ -50,10 +50,15 @@ def _law_names() -> tuple[str, ...]:
     return LAWS
 
 
-def _integrators() -> tuple[str, ...]:
-    from plant.mjcf import INTEGRATORS
+def _integrator_problem(name: str) -> str:
+    # The plant's own check and words (plant.mjcf.check_integrator), imported only to check.
+    from plant.mjcf import IntegratorError, check_integrator
 
-    return INTEGRATORS
+    try:
+        check_integrator(name)
+    except IntegratorError as exc:
+        return str(exc)
+    return ""
 
 
 def _ordered_window(v: list | tuple) -> str:
@@ -79,7 +84,7 @@ class PlantSettings:
     )  # fmt: skip
     integrator: str = setting(
         "implicit", "str", "MuJoCo's integrator (docs/assumptions.md, Integrator)",
-        choices=_integrators, flag="--integrator",
+        extra=_integrator_problem, flag="--integrator",
     )  # fmt: skip
     physics_rate_hz: float = setting(
         1000.0, "float", "physics rate", unit="Hz", low=0.0, strict=True, commands=IN_PROCESS

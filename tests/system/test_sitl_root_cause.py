@@ -86,5 +86,7 @@ def test_the_plants_fault_codes_and_the_default_integrator_are_the_plants() -> N
     rk4 = RunConfig().with_values({"integrator": "RK4"})
     assert "--integrator" in (cmd := SitlConfig(run=rk4).plant_command())
     assert cmd[cmd.index("--integrator") + 1] == "RK4"
-    with pytest.raises(RunConfigError, match=r"plant\.integrator: must be one of implicit"):
+    with pytest.raises(
+        RunConfigError, match=r"plant\.integrator: integrator must be one of implicit"
+    ):
         RunConfig().with_values({"integrator": "rk4"})

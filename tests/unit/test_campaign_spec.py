@@ -141,7 +141,7 @@ BAD = [
     ("[factors]\nseed = { range = [5, 5] }\n", r"factors\.seed: range \[5, 5\] makes no run"),
     ('[factors]\nlaw = ["lqr"]\n', r"factors\.law: must be one of adaptive, model_based, pid"),
     ("[factors]\npayload_kg = [-0.1]\n", r"factors\.payload_kg: must be >= 0"),
-    ('[factors]\nintegrator = ["RK5"]\n', r"factors\.integrator: must be one of implicit"),
+    ('[factors]\nintegrator = ["RK5"]\n', r"factors\.integrator: integrator must be one of implicit"),
     ("[campaign]\nduration = 2.0\n", r"campaign\.duration: unknown key \(did you mean 'duration_s'"),
     ("[factor]\nseed = [1]\n", r"factor: unknown table"),
     ("[factors]\n\"gains.adaptive.betta\" = [1.0]\n", r"factors\.gains\.adaptive\.betta: no such value"),

@@ -92,7 +92,7 @@ BAD = [
     ('[plant]\npayload_kg = "heavy"\n', r"plant\.payload_kg: expected a finite number, got 'heavy'"),
     ("[plant]\npayload_kg = -0.1\n", r"plant\.payload_kg: must be >= 0, got -0\.1"),
     ("[plant]\npayload_offset_m = [0.0, 0.1]\n", r"plant\.payload_offset_m: expected a list of 3"),
-    ('[plant]\nintegrator = "RK5"\n', r"plant\.integrator: must be one of implicit"),
+    ('[plant]\nintegrator = "RK5"\n', r"plant\.integrator: integrator must be one of implicit"),
     ('[controller]\nlaw = "lqr"\n', r"controller\.law: must be one of adaptive, model_based, pid"),
     ("[scenario]\nseed = 0.5\n", r"scenario\.seed: expected an integer, got 0\.5"),
     ("[scenario]\nduration_s = 0\n", r"scenario\.duration_s: must be > 0"),
