@@ -26,10 +26,8 @@ the defaults that live elsewhere are pinned equal by tests/unit/test_run_config.
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import functools
 import math
-import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -416,6 +414,8 @@ def entry(name: str) -> Entry:
 
 
 def _near(name: str) -> str:
+    import difflib
+
     near = difflib.get_close_matches(name, [e.name for e in entries()], n=1)
     return f" (did you mean {near[0]!r}?)" if near else ""
 
@@ -462,6 +462,8 @@ def from_dict(raw: dict, *, source: str = "run config", base_dir: Path | None = 
 
 def load_run_config(path: str | Path) -> RunConfig:
     """Read a run-configuration TOML file (module notes); RunConfigError naming the key."""
+    import tomllib
+
     path = Path(path)
     try:
         raw = tomllib.loads(path.read_text())
