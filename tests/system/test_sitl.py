@@ -33,8 +33,10 @@ import numpy as np
 import pytest
 
 from controller.plant_link import EXIT_PLANT_GONE
+from deploy.run_config import RunConfig
 from deploy.scenario import Scenario, metrics, run_in_process
-from deploy.sitl import Launcher, SitlConfig, free_instance
+from deploy.sitl import Launcher, free_instance
+from deploy.sitl_config import SitlConfig
 from tests.support.vehicle_rig import free_udp_ports
 
 REPO = Path(__file__).resolve().parents[2]
@@ -136,14 +138,12 @@ def _launch(tmp_path: Path, name: str, seed: int, **settings) -> tuple[dict, dic
 
     out = tmp_path / name
     config = SitlConfig(
-        duration_s=SIM_S,
+        run=RunConfig().with_values({"duration_s": SIM_S, "seed": seed, **settings}),
         out_dir=out,
-        seed=seed,
         instance=free_instance(),
         lockstep_timeout_s=10.0,  # a loaded CI machine must not turn a slow frame into a failure
-        mission=None,  # --no-mission: the controller --autostarts the helix at t = 0
+        mode="autostart",  # --no-mission: the controller --autostarts the helix at t = 0
         rerun="",
-        **settings,
     )
     sink = io.StringIO()
     outcome = Launcher(config, log=sink).launch()
@@ -196,13 +196,16 @@ def test_sitl_with_a_payload_equals_the_in_process_run(tmp_path) -> None:
 
 
 def test_sitl_flies_a_short_helix_end_to_end_and_prints_its_figures(procs, tmp_path) -> None:
-    # Given the whole chain with a short helix (half a turn in 10 s, 2 s of hover)
+    # Given the whole chain with a short helix (half a turn in 10 s, 2 s of hover): the
+    # example run configuration's, its seed and payload overridden on the command line
+    # (tests/unit/test_run_config.py: --turns 0.5 --helix-duration 10 --hover 2 is the same)
     n = free_instance()
     (gcs_port,) = free_udp_ports(1, start=random.randrange(20000, 32000))
     t0 = time.monotonic()
     launcher = procs.start(
         "sitl", "--instance", str(n), "--gcs-port", str(gcs_port), "--out", str(tmp_path),
-        "--turns", "0.5", "--helix-duration", "10", "--hover", "2",
+        "--run-config", str(REPO / "docs" / "run.example.toml"), "--seed", "0",
+        "--payload-kg", "0",
         stdout=True,
     )  # fmt: skip
     lines = Lines(launcher)
@@ -226,7 +229,9 @@ def test_sitl_flies_a_short_helix_end_to_end_and_prints_its_figures(procs, tmp_p
     assert results["run"] == {
         "complete": True, "exit_code": 0, "error": None, "flown_s": pytest.approx(11.995)
     }  # fmt: skip
-    assert results["scenario"]["duration_s"] == 12.0
+    assert results["scenario"]["duration_s"] == 12.0 and results["scenario"]["seed"] == 0
+    assert results["scenario"]["mission"] == ["helix", "--turns", "0.5", "--duration", "10.0",
+                                              "--hover", "2.0"]  # fmt: skip
     assert results["adaptive"]["control_steps"] == 2400
     vehicle = results["mission"]["figures_from_vehicle"]
     truth = results["adaptive"]
