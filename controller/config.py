@@ -1,4 +1,7 @@
-"""Typed controller configuration loaded from ``controller/gains.toml`` (Tables III-IV).
+"""Typed controller configuration (Tables III-IV): the gains and their validation.
+
+The laws import these types; reading a file is `controller.gains_file`'s (so that the laws
+and the control loop import no file I/O: the import-linter contract ``laws-no-files``).
 
 Every gain a vehicle parameter exposes says so in its field's metadata (`Param`:
 the PX4-style name, the unit, the bounds, a description); a nested section says
@@ -9,16 +12,12 @@ parameter table from these, so a gain is declared once, here.
 from __future__ import annotations
 
 import math
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
 from controller.clik import ClikGains
-
-DEFAULT_PATH = Path(__file__).with_name("gains.toml")
 
 #: Metadata keys of a field exposed as parameters (`Param`) or holding a section (`ParamGroup`).
 PARAM = "param"
@@ -238,12 +237,6 @@ class ControllerConfig:
     def dt_s(self) -> float:
         """Control period [s]."""
         return 1.0 / self.control_rate_hz
-
-    @classmethod
-    def load(cls, path: str | Path = DEFAULT_PATH) -> ControllerConfig:
-        """Read and validate a gains TOML file (see ``controller/gains.toml``)."""
-        with open(path, "rb") as f:
-            return cls.from_dict(tomllib.load(f), source=str(path))
 
     @classmethod
     def from_dict(cls, raw: dict, *, source: str = "gains") -> ControllerConfig:

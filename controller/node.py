@@ -61,7 +61,7 @@ from bridge.mavlink_stream import HilDecoder, HilEncoder
 from bridge.pose_feed import xi_from_pose_message
 from controller.autopilot.navigator import FlightPlan
 from controller.autopilot.pilot import VehicleSide
-from controller.config import ControllerConfig
+from controller.gains_file import load_gains
 from controller.loop import ControlLoop, LoopOutput, sim_time_s
 from controller.model import RobotModel
 from controller.plant_link import EXIT_OK, PlantLink
@@ -113,7 +113,7 @@ class ControllerNode(VehicleSide, PlantLink):
         self.config = config
         self.log = log or sys.stderr
         self.desc = desc or RobotDescription.load()
-        self.gains = ControllerConfig.load(config.gains_path)
+        self.gains = load_gains(config.gains_path)
         robot = RobotModel(self.desc)
         if trajectory is None:
             p0, R0 = robot.end_effector_pose(self.desc.initial_xi())

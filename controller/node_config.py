@@ -6,7 +6,7 @@ import math
 from dataclasses import dataclass
 
 from bridge.hil import BASE_PORT
-from controller.config import DEFAULT_PATH
+from controller.gains_file import DEFAULT_PATH
 from controller.laws import LAW_NAMES
 
 

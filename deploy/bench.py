@@ -11,6 +11,8 @@ from collections.abc import Callable
 
 import numpy as np
 
+from controller.gains_file import load_gains
+
 
 def time_call(fn: Callable[[], object], *, calls: int = 2000, warmup: int = 200) -> np.ndarray:
     """Per-call wall times [us] of ``fn`` over ``calls`` calls (after a warm-up)."""
@@ -68,13 +70,12 @@ def bench_controller(*, steps: int = 2000) -> list[tuple[str, np.ndarray]]:
     would make it two of three), the PID in six of ten (flight: seven).
     """
     from bridge.robot_description import RobotDescription
-    from controller.config import ControllerConfig
     from controller.laws import LAW_NAMES, make_law
     from controller.model import RobotModel
     from deploy.scenario import case_study_helix
 
     robot = RobotModel(RobotDescription.load())
-    config = ControllerConfig.load()
+    config = load_gains()
     xi0 = robot.desc.initial_xi()
     traj = case_study_helix(robot)
     rng = np.random.default_rng(0)

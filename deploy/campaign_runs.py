@@ -23,8 +23,8 @@ from pathlib import Path
 from typing import Any
 
 from bridge.robot_description import DEFAULT_PATH as ROBOT_PATH
-from controller.config import DEFAULT_PATH as GAINS_PATH
 from controller.config import ControllerConfig, GainsError
+from controller.gains_file import DEFAULT_PATH as GAINS_PATH
 from deploy.run_config import RunConfig, RunConfigError, entries
 from deploy.run_meta import problem
 from deploy.scenario import Scenario

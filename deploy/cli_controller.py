@@ -7,7 +7,8 @@ import sys
 
 
 def cmd_controller(args: argparse.Namespace) -> int:
-    from controller.config import DEFAULT_PATH, GainsError
+    from controller.config import GainsError
+    from controller.gains_file import DEFAULT_PATH
     from controller.node import run_controller
     from controller.node_config import ControllerConfigError, ControllerNodeConfig
 

@@ -18,7 +18,7 @@ import numpy as np
 import controller.loop
 from bridge.geometry import orientation_error, rotation_from_ypr, ypr_from_rotation
 from bridge.robot_description import RobotDescription
-from controller.config import ControllerConfig
+from controller.gains_file import load_gains
 from controller.loop import ControlLoop
 from controller.model import RobotModel
 from controller.tracking_errors import lowlevel_error_norms
@@ -274,7 +274,7 @@ def run_in_process(
     and the series end before the step that diverged (what was flown).
     """
     desc = desc or RobotDescription.load()
-    config = config or ControllerConfig.load()
+    config = config or load_gains()
     if scenario.control_rate_hz != config.control_rate_hz:
         raise ValueError(
             f"scenario control rate {scenario.control_rate_hz} Hz differs from the gains' "

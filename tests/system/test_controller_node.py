@@ -31,7 +31,7 @@ from bridge.mavlink_stream import HilDecoder, HilEncoder
 from bridge.pose_feed import pose_feed_message
 from bridge.robot_description import RobotDescription
 from bridge.zenoh_link import ArmLink, Role, default_endpoint
-from controller.config import ControllerConfig
+from controller.gains_file import load_gains
 from controller.loop import ControlLoop, float32_motor_channel
 from controller.plant_link import EXIT_NO_PLANT, EXIT_PLANT_GONE
 from deploy.scenario import PoseWire, case_study_helix
@@ -77,7 +77,7 @@ def test_the_pose_wire_rounds_only_the_vehicle_pose(desc) -> None:
 
 def test_the_loop_starts_on_its_first_finite_sample(robot) -> None:
     loop = ControlLoop(
-        "adaptive", robot=robot, config=ControllerConfig.load(), trajectory=case_study_helix(robot)
+        "adaptive", robot=robot, config=load_gains(), trajectory=case_study_helix(robot)
     )
     assert loop.step(0.0, np.full(12, math.nan)) is None
     assert not loop.started
@@ -95,7 +95,7 @@ def test_the_loop_reanchors_at_the_pose_after_a_tenth_of_a_second_without_it(
 ) -> None:
     # Given a loop flying (a hover: the estimate settles near rest)
     loop = ControlLoop(
-        "adaptive", robot=robot, config=ControllerConfig.load(), trajectory=case_study_helix(robot)
+        "adaptive", robot=robot, config=load_gains(), trajectory=case_study_helix(robot)
     )
     xi0 = robot.desc.initial_xi()
     for k in range(10):
@@ -125,7 +125,7 @@ def test_the_loop_reanchors_at_the_pose_after_a_tenth_of_a_second_without_it(
 def test_a_restarted_loop_is_not_a_return_from_an_outage(robot) -> None:
     # Given a loop that lost the pose for 0.15 s and is then restarted (re-armed by the node)
     loop = ControlLoop(
-        "adaptive", robot=robot, config=ControllerConfig.load(), trajectory=case_study_helix(robot)
+        "adaptive", robot=robot, config=load_gains(), trajectory=case_study_helix(robot)
     )
     xi0 = robot.desc.initial_xi()
     blind = xi0.copy()

@@ -69,7 +69,7 @@ from bridge.link_proxy import LinkProxy
 from bridge.vehicle_config import VehicleEndpointConfig
 from bridge.vehicle_state import HoldEvent, LandEvent
 from controller.autopilot.endpoint import make_vehicle_endpoint
-from controller.config import ControllerConfig
+from controller.gains_file import load_gains
 from mission.client import from_mavsdk, to_mavsdk
 from mission.encoding import encode
 from mission.trajectory import HelixTrajectory, PoseWaypointTrajectory
@@ -94,7 +94,7 @@ LOSSY_BOUND_S = 45.0
 def lossy(robot, desc) -> Iterator[tuple]:
     vehicle_port, client_port = free_udp_ports(2, start=14860)
     config = VehicleEndpointConfig(links=(f"udpout:127.0.0.1:{vehicle_port}",), link_roles=("api",))
-    endpoint = make_vehicle_endpoint(config, controller_config=ControllerConfig.load())
+    endpoint = make_vehicle_endpoint(config, controller_config=load_gains())
     p_e, R_e = robot.end_effector_pose(desc.initial_xi())
     fake = FakeController(endpoint=endpoint, p_WE_W_m=p_e, R_WE=R_e)
     proxy = LinkProxy(

@@ -41,7 +41,7 @@ from bridge.vehicle import VehicleEndpoint
 from bridge.vehicle_config import VehicleEndpointConfig
 from bridge.vehicle_state import HoldEvent, LandEvent, MissionStartEvent, ParamEvent, Peer
 from controller.autopilot.endpoint import make_vehicle_endpoint
-from controller.config import ControllerConfig
+from controller.gains_file import load_gains
 from controller.model import RobotModel
 from mission.client import from_mavsdk, to_mavsdk
 from mission.encoding import encode
@@ -88,7 +88,7 @@ def rig() -> Iterator[Rig]:
         mission_item_timeout_s=ITEM_TIMEOUT_S,
         mission_retries=2,
     )
-    endpoint = make_vehicle_endpoint(config, controller_config=ControllerConfig.load(), desc=desc)
+    endpoint = make_vehicle_endpoint(config, controller_config=load_gains(), desc=desc)
     # Link-loss defaults: the raw ground station below sends no HEARTBEAT, so its link
     # is never watched; MAVSDK's API link (1 s) is, and answering the endpoint's PING
     # probes keeps it alive through the flights (see the last test).

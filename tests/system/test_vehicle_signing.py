@@ -47,7 +47,7 @@ from bridge.vehicle import VehicleEndpoint
 from bridge.vehicle_config import VehicleEndpointConfig
 from bridge.vehicle_state import Peer
 from controller.autopilot.endpoint import make_vehicle_endpoint
-from controller.config import ControllerConfig
+from controller.gains_file import load_gains
 from mission.client import from_mavsdk, to_mavsdk
 from mission.encoding import encode
 from mission.trajectory import HelixTrajectory, PoseWaypointTrajectory
@@ -95,7 +95,7 @@ def rig(tmp_path_factory, robot, desc) -> Iterator[Rig]:
         signing_key_file=str(key_file),
         signing_warn_interval_s=1.0,
     )
-    endpoint = make_vehicle_endpoint(config, controller_config=ControllerConfig.load())
+    endpoint = make_vehicle_endpoint(config, controller_config=load_gains())
     p_e, R_e = robot.end_effector_pose(desc.initial_xi())
     fake = FakeController(endpoint=endpoint, p_WE_W_m=p_e, R_WE=R_e)
     gcs = None

@@ -9,7 +9,7 @@ from types import SimpleNamespace
 import numpy as np
 import pyarrow.parquet as pq
 
-from controller.config import ControllerConfig
+from controller.gains_file import load_gains
 from deploy.campaign import Progress, RowStore, run_row
 from deploy.campaign_report import columns, summary_markdown, worst_rows, write_tables
 from deploy.campaign_spec import Run
@@ -88,7 +88,7 @@ def test_tables_keep_every_bit(tmp_path):
 
 def test_a_run_that_raises_is_an_error_row_with_its_reason():
     run = Run(0, "k", {"law": "nonsense"})
-    row = run_row(run, "nonsense", Scenario(duration_s=0.1), ControllerConfig.load())
+    row = run_row(run, "nonsense", Scenario(duration_s=0.1), load_gains())
     assert row["outcome"] == "error" and row["key"] == "k"
     assert "nonsense" in row["outcome_reason"]
     assert row["wall_s"] >= 0.0

@@ -19,7 +19,8 @@ import pytest
 from bridge import geometry as co
 from controller.adaptive import lyapunov_q
 from controller.autopilot.parameters import apply_param
-from controller.config import DEFAULT_PATH, ControllerConfig, GainsError
+from controller.config import ControllerConfig, GainsError
+from controller.gains_file import DEFAULT_PATH, load_gains
 from controller.hierarchical_law import (
     body_torque_from_u_mu,
     force_from_thrust_and_attitude,
@@ -36,7 +37,7 @@ from plant.physics import Plant
 
 @pytest.fixture(scope="module")
 def config() -> ControllerConfig:
-    return ControllerConfig.load()
+    return load_gains()
 
 
 def make_trajectory(robot, xi0) -> HelixTrajectory:
@@ -105,14 +106,14 @@ def test_thrust_guard_of_remark_3_2(robot, config):
 
 
 def test_gains_file_errors_are_clear(tmp_path):
-    text = (ControllerConfig.load.__globals__["DEFAULT_PATH"]).read_text()
+    text = DEFAULT_PATH.read_text()
     bad = tmp_path / "gains.toml"
     bad.write_text(text.replace("beta = 5.0", "beta = nan"))
     with pytest.raises(GainsError, match="beta"):
-        ControllerConfig.load(bad)
+        load_gains(bad)
     bad.write_text(text.replace("K_pP = [12.0, 12.0, 12.0]", "K_pP = [12.0, 12.0]"))
     with pytest.raises(GainsError, match="K_pP"):
-        ControllerConfig.load(bad)
+        load_gains(bad)
 
 
 def test_law_and_model_agree_eq41(robot, desc, config):
@@ -344,7 +345,7 @@ def _value_at(config, path):
 def test_a_live_parameter_changes_the_running_law_and_setting_it_back_restores_it(
     robot, law, path, value
 ) -> None:
-    config = ControllerConfig.load()
+    config = load_gains()
     xi0 = robot.desc.initial_xi()
     xi1 = xi0 + np.r_[0.02, -0.01, 0.03, 0.0, 0.01, 0.0, 0.02, 0.0, 0.0, 0.0, 0.0, 0.0]
 

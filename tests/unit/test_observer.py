@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from controller.config import ControllerConfig
+from controller.gains_file import load_gains
 from controller.hierarchical_law import body_torque_from_u_mu, force_from_thrust_and_attitude
 from controller.observer import (
     FilteredDifferentiatorEstimator,
@@ -131,7 +131,7 @@ def test_non_finite_sample_is_skipped(robot):
 
 
 def test_make_estimator_follows_the_config(robot):
-    config = ControllerConfig.load()
+    config = load_gains()
     paper = dataclasses.replace(config, estimator="first_order")
     assert isinstance(make_estimator(paper, robot), FilteredDifferentiatorEstimator)
     obs = make_estimator(dataclasses.replace(config, estimator="observer"), robot)

@@ -40,7 +40,8 @@ def _args(*argv: str):
 
 
 def test_the_defaults_are_the_owners_and_build_the_papers_scenario() -> None:
-    from deploy.scenario import LAWS, Scenario
+    from controller.laws import LAW_NAMES
+    from deploy.scenario import Scenario
     from mission.trajectory import HelixTrajectory
     from plant.disturbances import AERO_ONSET_S
     from plant.mjcf import DEFAULT_INTEGRATOR
@@ -48,7 +49,7 @@ def test_the_defaults_are_the_owners_and_build_the_papers_scenario() -> None:
     run = RunConfig()
     assert run.plant.integrator == DEFAULT_INTEGRATOR
     assert run.plant.disturbance_start_s == AERO_ONSET_S
-    assert run.controller.law == LAWS[0]
+    assert run.controller.law == LAW_NAMES[0]
     assert run.scenario_of() == Scenario()  # what `amsitl reproduce` flew before
     assert run.mission.trajectory() is None  # the paper's helix
     # every helix setting is a HelixTrajectory parameter, and the client has a flag for it
@@ -152,7 +153,7 @@ def test_the_mission_is_what_the_client_flies() -> None:
     # The helix settings as `amsitl mission fly helix` options, angles in degrees, and the
     # duration the launcher computes is the one of the items the client builds from them
     from deploy.cli_mission import mission_items
-    from mission.encoding import decode
+    from mission.decoding import decode
 
     run = RunConfig().with_values(
         {"helix.turns": 0.5, "helix.duration_s": 10.0, "helix.t_start_s": 1.5,

@@ -32,7 +32,7 @@ from bridge.vehicle_state import (
 )
 from controller.autopilot.endpoint import vehicle_endpoint
 from controller.autopilot.parameters import vehicle_param_store
-from controller.config import ControllerConfig
+from controller.gains_file import load_gains
 from mission.validation import MissionLimits, mission_validator
 from tests.unit.test_vehicle_commander import MISSION, P_E, R_E
 
@@ -78,7 +78,7 @@ def rig() -> Iterator[tuple[VehicleEndpoint, Gcs, Clock]]:
     gcs, clock = Gcs(), Clock()
     endpoint = vehicle_endpoint(
         VehicleEndpointConfig(links=(f"udpout:127.0.0.1:{gcs.port}",)),
-        params=vehicle_param_store(ControllerConfig.load()),
+        params=vehicle_param_store(load_gains()),
         validator=mission_validator(limits=MissionLimits()),
         clock=clock,
     )
@@ -216,7 +216,7 @@ def two_link_rig(tmp_path=None, *, signing=()):
             signing=signing,
             signing_key_file=None if key_file is None else str(key_file),
         ),
-        params=vehicle_param_store(ControllerConfig.load()),
+        params=vehicle_param_store(load_gains()),
         validator=mission_validator(limits=MissionLimits()),
         clock=clock,
         wall_clock=lambda: WALL_S + clock.t,
@@ -379,7 +379,7 @@ def test_signing_config_is_checked(tmp_path) -> None:
             VehicleEndpointConfig(
                 links=links2, signing=("required", "off"), signing_key_file=str(bad)
             ),
-            params=vehicle_param_store(ControllerConfig.load()),
+            params=vehicle_param_store(load_gains()),
             validator=mission_validator(limits=MissionLimits()),
         )
     assert VehicleEndpointConfig.for_instance(2).names() == ("GCS", "API")

@@ -41,7 +41,7 @@ from bridge.mavlink_stream import HilDecoder, HilEncoder
 from bridge.vehicle_config import VehicleEndpointConfig
 from controller.autopilot.endpoint import vehicle_endpoint
 from controller.autopilot.parameters import vehicle_param_store
-from controller.config import ControllerConfig
+from controller.gains_file import load_gains
 from mission.validation import MissionLimits, mission_validator
 
 SCALE = int(os.environ.get("AMSITL_FUZZ_SCALE", "1"))
@@ -77,7 +77,7 @@ class Rig:
         self.clock = Clock()
         self.endpoint = vehicle_endpoint(
             VehicleEndpointConfig(links=(f"udpout:127.0.0.1:{self.sock.getsockname()[1]}",)),
-            params=vehicle_param_store(ControllerConfig.load()),
+            params=vehicle_param_store(load_gains()),
             validator=mission_validator(limits=MissionLimits()),
             clock=self.clock,
         )

@@ -16,11 +16,12 @@ from controller.autopilot.parameters import (
     vehicle_param_store,
 )
 from controller.config import ControllerConfig, Param, group, param
+from controller.gains_file import load_gains
 
 
 @pytest.fixture(scope="module")
 def config() -> ControllerConfig:
-    return ControllerConfig.load()
+    return load_gains()
 
 
 @pytest.fixture
