@@ -447,6 +447,7 @@ class AdaptiveTerm:
         q: Array,
         rho: float,
         enabled: bool = True,
+        prediction_gain: Array | None = None,
     ) -> None:
         if not isinstance(regressor, RbfRegressor):
             raise AdaptiveConfigError("regressor must be an RbfRegressor")
@@ -469,6 +470,14 @@ class AdaptiveTerm:
             raise AdaptiveConfigError("q must be symmetric")
         if float(np.min(np.linalg.eigvalsh(Q))) < -1e-12 * scale:
             raise AdaptiveConfigError("q must be positive semi-definite")
+        gp = np.zeros(n) if prediction_gain is None else np.array(prediction_gain, dtype=float)
+        if gp.shape != (n,) or not np.all(np.isfinite(gp)) or np.any(gp < 0.0):
+            raise AdaptiveConfigError(
+                f"prediction_gain must be {n} finite values >= 0, got {np.asarray(gp).tolist()}"
+            )
+        self._gp = gp
+        self._gp_dt = np.zeros(n)
+        self._has_prediction = bool(np.any(gp > 0.0))
         self._reg = regressor
         self._n = n
         self._nb = regressor.n_basis
@@ -523,6 +532,11 @@ class AdaptiveTerm:
         return _readonly_view(self._Q)
 
     @property
+    def prediction_gain(self) -> Array:
+        """(n_state,) diagonal of the prediction-error weight Gamma_p, read-only."""
+        return _readonly_view(self._gp)
+
+    @property
     def enabled(self) -> bool:
         """Whether update adapts and returns a compensation."""
         return self._enabled
@@ -573,7 +587,15 @@ class AdaptiveTerm:
             return np.zeros(self._n)
         return self._W @ self._reg.features(z)
 
-    def update(self, *, z: Array, xi_err: Array, xi_dot_err: Array, dt_s: float) -> Array:
+    def update(
+        self,
+        *,
+        z: Array,
+        xi_err: Array,
+        xi_dot_err: Array,
+        dt_s: float,
+        delta_meas: Array | None = None,
+    ) -> Array:
         """One Euler step of eq. (47)/(56); return delta_hat at the new estimate.
 
         Parameters
@@ -586,6 +608,11 @@ class AdaptiveTerm:
             ``dxi_r - dxi`` [m/s, rad/s].
         dt_s : float
             Control period [s], > 0.
+        delta_meas : (n_state,) float ndarray, optional
+            A measurement of delta [m/s^2, rad/s^2] (the observer's unmodelled
+            acceleration, negated).  With a non-zero :attr:`prediction_gain` the step
+            adds the composite term ``(1/beta) Lambda^T Gamma_p (delta_meas - Lambda
+            chi_hat)`` (module notes); ignored when None or not finite.
 
         Returns
         -------
@@ -610,7 +637,15 @@ class AdaptiveTerm:
                 k = dt_s / self._beta
                 self._scale.fill(k)
                 np.multiply(self._q22_diag, k, out=self._q22_dt)
+                np.multiply(self._gp, k, out=self._gp_dt)
                 self._cached_dt_s = dt_s
+            predicting = (
+                self._has_prediction
+                and delta_meas is not None
+                and math.isfinite(delta_meas.dot(delta_meas))
+            )
+            if predicting:  # prediction error delta_meas - Lambda chi_hat, pre-update estimate
+                pred_err = delta_meas - self._W.dot(phi)
             # gs = (dt / beta) B^T Q [e; de] = (dt / beta) (Q21 e + Q22 de)
             gs = self._g
             if self._diag_fast:
@@ -620,6 +655,8 @@ class AdaptiveTerm:
                 np.dot(self._Q22, xi_dot_err, out=self._g2)
                 np.add(gs, self._g2, out=gs)
                 np.multiply(gs, self._scale, out=gs)
+            if predicting:  # gs += (dt / beta) Gamma_p (delta_meas - Lambda chi_hat)
+                gs += self._gp_dt * pred_err
             # The unprojected step dt * y, y = (1/beta) Lambda^T g, is vec(outer(gs, phi)),
             # and dt * chi . y = gs . (W phi): the projection test needs no p-vector.
             status = UpdateStatus.UPDATED

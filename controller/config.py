@@ -96,6 +96,9 @@ class AdaptiveGains:
     rho: float
     # (12,) diagonal of the cross block Q12 = Q21 of Q (eq. 47, 52); 0 = Table III's Q.
     Q_cross: np.ndarray = field(default_factory=lambda: np.zeros(12))
+    # (12,) diagonal of the composite prediction-error weight Gamma_p (controller/adaptive.py);
+    # 0 = eq. (47) alone.
+    prediction_gain: np.ndarray = field(default_factory=lambda: np.zeros(12))
 
 
 @dataclass(frozen=True)
@@ -138,6 +141,9 @@ class ControllerConfig:
     model_based: ModelBasedGains
     adaptive: AdaptiveGains
     pid: PidGains
+    # The observer's pole magnitude on the joint coordinates [rad/s]; None = the same as
+    # the vehicle's (issue 14: the nominal arm model under an unmodelled payload).
+    observer_joint_bandwidth_rad_s: float | None = None
 
     @property
     def dt_s(self) -> float:
@@ -192,6 +198,11 @@ class ControllerConfig:
                 Q_cross=(
                     _diag(ad, "Q_cross", 12, allow_zero=True) if "Q_cross" in ad else np.zeros(12)
                 ),
+                prediction_gain=(
+                    _diag(ad, "prediction_gain", 12, allow_zero=True)
+                    if "prediction_gain" in ad
+                    else np.zeros(12)
+                ),
             )
             K_V = np.concatenate((model_based.K_pV, model_based.K_phiV, model_based.K_qV))
             qc, q22 = adaptive.Q_cross, adaptive.Q_velocity
@@ -236,6 +247,11 @@ class ControllerConfig:
                 control_rate_hz=_scalar(meas, "control_rate_hz"),
                 estimator=estimator,
                 observer_bandwidth_rad_s=_scalar(meas, "observer_bandwidth_rad_s"),
+                observer_joint_bandwidth_rad_s=(
+                    _scalar(meas, "observer_joint_bandwidth_rad_s")
+                    if "observer_joint_bandwidth_rad_s" in meas
+                    else None
+                ),
                 model_based=model_based,
                 adaptive=adaptive,
                 pid=pid_gains,

@@ -129,6 +129,7 @@ class _HierarchicalLaw:
         self.output = LawOutput()
         self._xi: np.ndarray | None = None
         self._xi_dot: np.ndarray | None = None
+        self._unmodelled_acc: np.ndarray | None = None
         self._ref = None
         self._started = False
         self._allocation_mode = config.model_based.allocation
@@ -137,9 +138,14 @@ class _HierarchicalLaw:
         self.wrench_shortfall = np.zeros(4)
 
     # ------------------------------------------------------------------ inputs
-    def set_state(self, xi: np.ndarray, xi_dot: np.ndarray) -> None:
-        """Measured configuration xi (12,) and its filtered rates (12,)."""
+    def set_state(
+        self, xi: np.ndarray, xi_dot: np.ndarray, unmodelled_acc: np.ndarray | None = None
+    ) -> None:
+        """Measured configuration xi (12,), its filtered rates (12,) and, if the estimator
+        has one, its unmodelled-acceleration estimate (12,) [m/s^2, rad/s^2] (issue 14:
+        the adaptive law's prediction error, `controller.adaptive`)."""
         self._xi, self._xi_dot = xi, xi_dot
+        self._unmodelled_acc = unmodelled_acc
 
     def set_reference(self, ref) -> None:
         """End-effector reference (a `mission.trajectory.EndEffectorReference`)."""
@@ -314,6 +320,7 @@ class ModelBasedLaw(_HierarchicalLaw):
             q=lyapunov_q(q22=a.Q_velocity, q12=a.Q_cross, K_P=self.K_P, K_V=self.K_V),
             rho=a.rho,
             enabled=adaptive,
+            prediction_gain=a.prediction_gain,
         )
         self._delta_hat = np.zeros(12)
         self._z = np.zeros(24)
@@ -367,7 +374,15 @@ class ModelBasedLaw(_HierarchicalLaw):
         if adapting:
             z = self._z
             z[:12], z[12:] = xi, xi_dot
-            delta_hat = adaptive.update(z=z, xi_err=err, xi_dot_err=err_dot, dt_s=dt_s)
+            # The observer's unmodelled acceleration is -delta (eq. 42 with u from eq. 22).
+            acc = self._unmodelled_acc
+            delta_hat = adaptive.update(
+                z=z,
+                xi_err=err,
+                xi_dot_err=err_dot,
+                dt_s=dt_s,
+                delta_meas=None if acc is None else -acc,
+            )
             self._delta_hat = delta_hat.copy()  # the update returns a view of its buffer
             out.chi_hat_norm = adaptive.chi_norm
         out.delta_hat_norm = math.sqrt(self._delta_hat.dot(self._delta_hat))

@@ -198,7 +198,7 @@ class ControlLoop:
             xi_hat, xi_dot = xi_meas, true_rates
         ref = self.trajectory.at(t_s)
         law = self.law
-        law.set_state(np.array(xi_hat), np.array(xi_dot))
+        law.set_state(np.array(xi_hat), np.array(xi_dot), self.estimator.unmodelled)
         law.set_reference(ref)
         status = law.update(self.dt_s)
         out = law.output

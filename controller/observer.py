@@ -76,14 +76,28 @@ class ModelObserver:
     robot : the model (M and g at the estimated configuration).
     dt_s : sampling period [s] (the control period).
     bandwidth_rad_s : pole magnitude omega of the error dynamics [rad/s].
+    joint_bandwidth_rad_s : omega of the six joint coordinates [rad/s]; None: the same.
+        The nominal arm model misses an unmodelled payload's inertia (several times
+        the wrist's own), so its predicted joint accelerations are that much too large;
+        a faster correction leans on the joint encoders (noise 5e-4 rad) instead.
     """
 
-    def __init__(self, robot: RobotModel, *, dt_s: float, bandwidth_rad_s: float) -> None:
-        if not (dt_s > 0 and bandwidth_rad_s > 0):
-            raise ValueError("dt_s and bandwidth_rad_s must be positive")
+    def __init__(
+        self,
+        robot: RobotModel,
+        *,
+        dt_s: float,
+        bandwidth_rad_s: float,
+        joint_bandwidth_rad_s: float | None = None,
+    ) -> None:
+        joint_bw = bandwidth_rad_s if joint_bandwidth_rad_s is None else joint_bandwidth_rad_s
+        if not (dt_s > 0 and bandwidth_rad_s > 0 and joint_bw > 0):
+            raise ValueError("dt_s and the bandwidths must be positive")
         self.robot = robot
         self.dt_s = float(dt_s)
-        self.gains = observer_gains(bandwidth_rad_s, dt_s)
+        # (3, 12): the correction gains L of each coordinate (columns), vehicle then joints.
+        self.gains = np.repeat(observer_gains(bandwidth_rad_s, dt_s)[:, None], 12, axis=1)
+        self.gains[:, 6:12] = observer_gains(joint_bw, dt_s)[:, None]
         self.xi = np.zeros(12)
         self.xi_dot = np.zeros(12)
         self.unmodelled = np.zeros(12)  # acceleration the model does not explain [m/s^2, rad/s^2]
@@ -146,6 +160,9 @@ class FilteredDifferentiatorEstimator:
     Same interface as `ModelObserver` (the input is ignored).
     """
 
+    #: No unmodelled-acceleration estimate (the `ModelObserver` attribute): the filter has no model.
+    unmodelled = None
+
     def __init__(self, *, tau_s: float, dt_s: float) -> None:
         self.dt_s = float(dt_s)
         self._filter = FirstOrderDifferentiator(
@@ -172,6 +189,9 @@ def make_estimator(config, robot: RobotModel):
     """The state estimator named by ``config.estimator`` (``first_order`` | ``observer``)."""
     if config.estimator == "observer":
         return ModelObserver(
-            robot, dt_s=config.dt_s, bandwidth_rad_s=config.observer_bandwidth_rad_s
+            robot,
+            dt_s=config.dt_s,
+            bandwidth_rad_s=config.observer_bandwidth_rad_s,
+            joint_bandwidth_rad_s=config.observer_joint_bandwidth_rad_s,
         )
     return FilteredDifferentiatorEstimator(tau_s=config.velocity_filter_tau_s, dt_s=config.dt_s)

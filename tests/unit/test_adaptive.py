@@ -407,3 +407,100 @@ def test_reset_rejects_an_estimate_outside_the_ball() -> None:
         term.reset(np.full(reg.n_params, 1.0))
     with pytest.raises(AdaptiveConfigError, match="shape"):
         term.reset(np.zeros(3))
+
+
+# ------------------------------------------------------- composite (prediction) term
+
+
+def test_prediction_term_one_step_hand_computed() -> None:
+    # Given a bias-only regressor, Q = 0 (no tracking term) and Gamma_p = 10 on row 0
+    gp = np.zeros(12)
+    gp[0] = 10.0
+    term = AdaptiveTerm(
+        regressor=_bias_only(), beta=5.0, q=np.zeros(24), rho=math.inf, prediction_gain=gp
+    )
+    delta_meas = np.zeros(12)
+    delta_meas[0] = 2.0
+    zeros = np.zeros(12)
+    # When one step of dt = 0.005 s is taken from chi_hat = 0
+    dh = term.update(
+        z=np.zeros(24), xi_err=zeros, xi_dot_err=zeros, dt_s=0.005, delta_meas=delta_meas
+    )
+    # Then chi_0 = (dt / beta) Gamma_p (delta_meas - 0) = 0.005 / 5 * 10 * 2 = 0.02
+    assert dh[0] == pytest.approx(0.02, rel=1e-12)
+    np.testing.assert_array_equal(dh[1:], 0.0)
+    # And the second step uses the prediction error 2 - 0.02: 0.02 + 0.01 * 1.98
+    dh = term.update(
+        z=np.zeros(24), xi_err=zeros, xi_dot_err=zeros, dt_s=0.005, delta_meas=delta_meas
+    )
+    assert dh[0] == pytest.approx(0.02 + 0.01 * 1.98, rel=1e-12)
+
+
+def test_prediction_term_converges_geometrically_to_the_measurement() -> None:
+    # Given Q = 0 and a constant measured delta: chi_k = delta (1 - (1 - dt Gamma_p / beta)^k)
+    gp = np.full(12, 40.0)
+    term = AdaptiveTerm(
+        regressor=_bias_only(), beta=5.0, q=np.zeros(24), rho=math.inf, prediction_gain=gp
+    )
+    delta = np.linspace(-3.0, 3.0, 12)
+    zeros = np.zeros(12)
+    for _ in range(100):
+        dh = term.update(z=np.zeros(24), xi_err=zeros, xi_dot_err=zeros, dt_s=0.005, delta_meas=delta)
+    np.testing.assert_allclose(dh, delta * (1.0 - (1.0 - 0.005 * 40.0 / 5.0) ** 100), rtol=1e-10)
+
+
+def test_prediction_term_without_a_measurement_is_eq_47() -> None:
+    # Given two terms alike but for Gamma_p, and no (or a non-finite) measurement
+    rng = np.random.default_rng(7)
+    Q = lyapunov_q(q22=np.asarray(PAPER_Q_DIAG[12:]), q12=np.full(12, 3.0), K_P=KP, K_V=KV)
+    plain = AdaptiveTerm(regressor=_regressor(), beta=5.0, q=Q, rho=math.inf)
+    comp = AdaptiveTerm(
+        regressor=_regressor(), beta=5.0, q=Q, rho=math.inf, prediction_gain=np.full(12, 9.0)
+    )
+    nan = np.full(12, np.nan)
+    for k in range(5):
+        z, e, de = rng.normal(size=24), rng.normal(size=12), rng.normal(size=12)
+        a = np.array(plain.update(z=z, xi_err=e, xi_dot_err=de, dt_s=DT_S))
+        meas = None if k % 2 else nan
+        b = np.array(comp.update(z=z, xi_err=e, xi_dot_err=de, dt_s=DT_S, delta_meas=meas))
+        np.testing.assert_array_equal(a, b)
+
+
+def test_composite_law_keeps_theorem_1_lyapunov_function_non_increasing() -> None:
+    # Given the error system (49) per coordinate, e'' = -K_V e' - K_P e + Lambda chi_tilde,
+    # Q from lyapunov_q (Q > 0, P_z > 0), a bias regressor and delta_meas = Lambda chi exact
+    kp, kv = np.array([12.0]), np.array([8.0])
+    q22, q12, beta, gp = np.array([25.0]), np.array([25.0]), 5.0, np.array([50.0])
+    Q = lyapunov_q(q22=q22, q12=q12, K_P=kp, K_V=kv)
+    reg = RbfRegressor(centres=np.zeros((0, 1)), width=1.0, include_bias=True, n_state=1)
+    term = AdaptiveTerm(regressor=reg, beta=beta, q=Q, rho=math.inf, prediction_gain=gp)
+    chi, dt = 1.5, 5e-4
+    xi, dxi = 0.0, 0.0  # xi_r = 0: xi_err = -xi
+    V_prev = math.inf
+    for _ in range(16000):  # 8 s
+        chi_hat = float(term.chi_hat[0])
+        z = np.array([-xi, -dxi])
+        # V of eq. (50), z = [xi_err, xi_dot_err]
+        V = 0.5 * z @ Q @ z + 0.5 * beta * (chi - chi_hat) ** 2
+        assert V <= V_prev + 1e-9
+        V_prev = V
+        term.update(
+            z=np.array([xi, dxi]),
+            xi_err=np.array([-xi]),
+            xi_dot_err=np.array([-dxi]),
+            dt_s=dt,
+            delta_meas=np.array([chi]),
+        )
+        # plant: ddxi = alpha - delta + delta_hat with alpha = -K_P xi - K_V dxi
+        ddxi = -kp[0] * xi - kv[0] * dxi - chi + chi_hat
+        dxi += dt * ddxi
+        xi += dt * dxi
+    # Then the estimate converges (the prediction term gives it directly) and the error too
+    assert float(term.chi_hat[0]) == pytest.approx(chi, abs=1e-6)
+    assert abs(xi) < 1e-6
+
+
+@pytest.mark.parametrize("gp", [np.full(12, -1.0), np.full(11, 1.0), np.full(12, np.nan)])
+def test_prediction_gain_config_errors(gp: np.ndarray) -> None:
+    with pytest.raises(AdaptiveConfigError, match="prediction_gain"):
+        AdaptiveTerm(regressor=_bias_only(), beta=5.0, q=PAPER_Q_DIAG, rho=1.0, prediction_gain=gp)
