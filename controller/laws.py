@@ -28,7 +28,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from bridge.geometry import ZETA_IDX, body_rate_matrix_inverse, rotation_from_ypr
-from controller.adaptive import AdaptiveTerm, RbfRegressor, grid_centres, lyapunov_q
+from controller.adaptive import AdaptiveTerm, lyapunov_q
+from controller.adaptive_regressor import RbfRegressor, grid_centres
 from controller.allocation import Allocation
 from controller.clik import Clik, arm_inverse, wrap_angle
 from controller.config import ControllerConfig

@@ -1,4 +1,4 @@
-"""Unit tests of controller/adaptive.py (paper eq. 44-47 and 56)."""
+"""Unit tests of controller/adaptive.py and adaptive_regressor.py (paper eq. 44-47 and 56)."""
 
 from __future__ import annotations
 
@@ -10,13 +10,15 @@ import pytest
 from controller.adaptive import (
     PAPER_BETA,
     PAPER_Q_DIAG,
-    AdaptiveConfigError,
     AdaptiveTerm,
-    RbfRegressor,
     UpdateStatus,
-    grid_centres,
     lyapunov_q,
     project,
+)
+from controller.adaptive_regressor import (
+    AdaptiveConfigError,
+    RbfRegressor,
+    grid_centres,
     random_centres,
 )
 
@@ -445,7 +447,9 @@ def test_prediction_term_converges_geometrically_to_the_measurement() -> None:
     delta = np.linspace(-3.0, 3.0, 12)
     zeros = np.zeros(12)
     for _ in range(100):
-        dh = term.update(z=np.zeros(24), xi_err=zeros, xi_dot_err=zeros, dt_s=0.005, delta_meas=delta)
+        dh = term.update(
+            z=np.zeros(24), xi_err=zeros, xi_dot_err=zeros, dt_s=0.005, delta_meas=delta
+        )
     np.testing.assert_allclose(dh, delta * (1.0 - (1.0 - 0.005 * 40.0 / 5.0) ** 100), rtol=1e-10)
 
 

@@ -163,3 +163,28 @@ def test_the_filter_reanchors_at_rest(robot):
     est.reanchor(xi0 + 0.5)
     xi, xi_dot = est.update(xi0 + 0.5)
     assert np.array_equal(xi, xi0 + 0.5) and np.array_equal(xi_dot, np.zeros(12))
+
+
+def test_joint_bandwidth_sets_the_joint_columns_only(robot):
+    """Issue 14: the joints' poles at exp(-omega_q dt), the vehicle's unchanged."""
+    obs = ModelObserver(robot, dt_s=DT, bandwidth_rad_s=15.0, joint_bandwidth_rad_s=40.0)
+    assert obs.gains.shape == (3, 12)
+    for i in range(6):
+        np.testing.assert_array_equal(obs.gains[:, i], observer_gains(15.0, DT))
+        np.testing.assert_array_equal(obs.gains[:, 6 + i], observer_gains(40.0, DT))
+    # One sample 1 mrad off on joint 1 and on x, from rest at the model's hover:
+    xi0 = robot.desc.initial_xi()
+    obs.reset(xi0, robot.gravity(xi0))
+    xi = xi0.copy()
+    xi[0] += 1e-3
+    xi[6] += 1e-3
+    _, xi_dot = obs.update(xi)
+    # the rate corrections are L_1 times the innovation (the prediction from rest is xi0)
+    assert xi_dot[0] == pytest.approx(observer_gains(15.0, DT)[1] * 1e-3, rel=1e-9)
+    assert xi_dot[6] == pytest.approx(observer_gains(40.0, DT)[1] * 1e-3, rel=1e-9)
+    default = ModelObserver(robot, dt_s=DT, bandwidth_rad_s=15.0)
+    np.testing.assert_array_equal(
+        default.gains, np.repeat(observer_gains(15.0, DT)[:, None], 12, 1)
+    )
+    with pytest.raises(ValueError):
+        ModelObserver(robot, dt_s=DT, bandwidth_rad_s=15.0, joint_bandwidth_rad_s=0.0)
