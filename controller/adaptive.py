@@ -35,6 +35,20 @@ gives ``chi_hat = (Q22 / beta) (xi_err - xi_err(0))``, i.e. extra stiffness, and
 constant disturbance leaves the steady error ``delta / (K_P + Q22 / beta)``
 instead of zero (tests/unit/test_adaptive.py shows both this and the
 convergence obtained with a ``Q`` solving the Lyapunov equation (52)).
+
+Composite adaptation (not in the paper)
+---------------------------------------
+With a measurement ``delta_meas`` of delta (the model observer's unmodelled
+acceleration, negated: with u from eq. 22 its prediction is ``alpha + delta_hat`` and
+the truth ``alpha - delta + delta_hat``, eq. 42), the update may add a prediction-error
+term, the composite law of Slotine and Li:
+
+    dchi_hat/dt = (1/beta) Lambda^T (B^T Q z + Gamma_p (delta_meas - Lambda chi_hat))
+
+``Gamma_p = diag(prediction_gain) >= 0``.  If ``delta_meas = Lambda chi`` the derivative
+of eq. (50) becomes ``-z^T P_z z - chi_tilde^T Lambda^T Gamma_p Lambda chi_tilde <= 0``:
+Theorem 1's argument holds unchanged (Q > 0 still required), the estimate converges
+faster, and ``Gamma_p = 0`` is eq. (47) exactly.
 """
 
 from __future__ import annotations

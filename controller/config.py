@@ -141,9 +141,9 @@ class ControllerConfig:
     model_based: ModelBasedGains
     adaptive: AdaptiveGains
     pid: PidGains
-    # The observer's pole magnitude on the joint coordinates [rad/s]; None = the same as
-    # the vehicle's (issue 14: the nominal arm model under an unmodelled payload).
-    observer_joint_bandwidth_rad_s: float | None = None
+    # (6,) the observer's pole magnitudes on the joint coordinates [rad/s]; None = the
+    # vehicle's (issue 14: the nominal arm model under an unmodelled payload).
+    observer_joint_bandwidth_rad_s: np.ndarray | None = None
 
     @property
     def dt_s(self) -> float:
@@ -248,7 +248,7 @@ class ControllerConfig:
                 estimator=estimator,
                 observer_bandwidth_rad_s=_scalar(meas, "observer_bandwidth_rad_s"),
                 observer_joint_bandwidth_rad_s=(
-                    _scalar(meas, "observer_joint_bandwidth_rad_s")
+                    _diag(meas, "observer_joint_bandwidth_rad_s", 6)
                     if "observer_joint_bandwidth_rad_s" in meas
                     else None
                 ),

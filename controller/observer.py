@@ -76,10 +76,10 @@ class ModelObserver:
     robot : the model (M and g at the estimated configuration).
     dt_s : sampling period [s] (the control period).
     bandwidth_rad_s : pole magnitude omega of the error dynamics [rad/s].
-    joint_bandwidth_rad_s : omega of the six joint coordinates [rad/s]; None: the same.
-        The nominal arm model misses an unmodelled payload's inertia (several times
-        the wrist's own), so its predicted joint accelerations are that much too large;
-        a faster correction leans on the joint encoders (noise 5e-4 rad) instead.
+    joint_bandwidth_rad_s : (6,) omega of each joint coordinate [rad/s]; None: omega.
+        The nominal arm model misses an unmodelled payload's inertia (on the wrist
+        several times its own), so its predicted joint accelerations are that much too
+        large; a faster correction leans on the joint encoders (noise 5e-4 rad) instead.
     """
 
     def __init__(
@@ -88,16 +88,19 @@ class ModelObserver:
         *,
         dt_s: float,
         bandwidth_rad_s: float,
-        joint_bandwidth_rad_s: float | None = None,
+        joint_bandwidth_rad_s=None,
     ) -> None:
-        joint_bw = bandwidth_rad_s if joint_bandwidth_rad_s is None else joint_bandwidth_rad_s
-        if not (dt_s > 0 and bandwidth_rad_s > 0 and joint_bw > 0):
+        joint_bw = np.full(6, bandwidth_rad_s, dtype=float)
+        if joint_bandwidth_rad_s is not None:
+            joint_bw[:] = joint_bandwidth_rad_s
+        if not (dt_s > 0 and bandwidth_rad_s > 0 and np.all(joint_bw > 0)):
             raise ValueError("dt_s and the bandwidths must be positive")
         self.robot = robot
         self.dt_s = float(dt_s)
         # (3, 12): the correction gains L of each coordinate (columns), vehicle then joints.
         self.gains = np.repeat(observer_gains(bandwidth_rad_s, dt_s)[:, None], 12, axis=1)
-        self.gains[:, 6:12] = observer_gains(joint_bw, dt_s)[:, None]
+        for j, w in enumerate(joint_bw):
+            self.gains[:, 6 + j] = observer_gains(float(w), dt_s)
         self.xi = np.zeros(12)
         self.xi_dot = np.zeros(12)
         self.unmodelled = np.zeros(12)  # acceleration the model does not explain [m/s^2, rad/s^2]

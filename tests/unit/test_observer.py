@@ -166,12 +166,13 @@ def test_the_filter_reanchors_at_rest(robot):
 
 
 def test_joint_bandwidth_sets_the_joint_columns_only(robot):
-    """Issue 14: the joints' poles at exp(-omega_q dt), the vehicle's unchanged."""
-    obs = ModelObserver(robot, dt_s=DT, bandwidth_rad_s=15.0, joint_bandwidth_rad_s=40.0)
+    """Issue 14: each joint's poles at exp(-omega_j dt), the vehicle's unchanged."""
+    joint_bw = [40.0, 15.0, 15.0, 60.0, 60.0, 60.0]
+    obs = ModelObserver(robot, dt_s=DT, bandwidth_rad_s=15.0, joint_bandwidth_rad_s=joint_bw)
     assert obs.gains.shape == (3, 12)
     for i in range(6):
         np.testing.assert_array_equal(obs.gains[:, i], observer_gains(15.0, DT))
-        np.testing.assert_array_equal(obs.gains[:, 6 + i], observer_gains(40.0, DT))
+        np.testing.assert_array_equal(obs.gains[:, 6 + i], observer_gains(joint_bw[i], DT))
     # One sample 1 mrad off on joint 1 and on x, from rest at the model's hover:
     xi0 = robot.desc.initial_xi()
     obs.reset(xi0, robot.gravity(xi0))
@@ -187,4 +188,4 @@ def test_joint_bandwidth_sets_the_joint_columns_only(robot):
         default.gains, np.repeat(observer_gains(15.0, DT)[:, None], 12, 1)
     )
     with pytest.raises(ValueError):
-        ModelObserver(robot, dt_s=DT, bandwidth_rad_s=15.0, joint_bandwidth_rad_s=0.0)
+        ModelObserver(robot, dt_s=DT, bandwidth_rad_s=15.0, joint_bandwidth_rad_s=[1.0] * 5 + [0.0])
