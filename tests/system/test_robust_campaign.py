@@ -51,6 +51,8 @@ def test_short_campaign_no_divergence_and_adaptive_at_most_model_based():
 @pytest.mark.parametrize(
     ("name", "count"),
     [
+        ("adaptive_payload.toml", 160),
+        ("adaptive_short.toml", 18),
         ("pid_baseline.toml", 20),
         ("posture.toml", 40),
         ("posture60.toml", 20),
