@@ -361,9 +361,18 @@ def refresh_law(law, config: ControllerConfig) -> None:
             q = lyapunov_q(q22=a.Q_velocity, q12=a.Q_cross, K_P=law.K_P, K_V=law.K_V)
         except AdaptiveConfigError:  # e.g. a K_V lowered below Q_cross / Q_velocity: keep Q
             q = np.array(old.q)
-        if (a.beta, a.rho) != (old.beta, old.rho) or not np.array_equal(old.q, q):
+        if (
+            (a.beta, a.rho) != (old.beta, old.rho)
+            or not np.array_equal(old.q, q)
+            or not np.array_equal(old.prediction_gain, a.prediction_gain)
+        ):
             new = AdaptiveTerm(
-                regressor=old.regressor, beta=a.beta, q=q, rho=a.rho, enabled=old.enabled
+                regressor=old.regressor,
+                beta=a.beta,
+                q=q,
+                rho=a.rho,
+                enabled=old.enabled,
+                prediction_gain=a.prediction_gain,
             )
             chi = np.array(old.chi_hat)
             norm = float(np.linalg.norm(chi))
