@@ -180,6 +180,9 @@ class AdaptiveGains:
         default_factory=lambda: np.zeros(12),
         metadata=param("QC_{}", "", "cross block Q12 of Q (eq. 47, 52)", _TWELVE, allow_zero=True),
     )
+    # (12,) diagonal of the composite prediction-error weight Gamma_p (controller/adaptive.py);
+    # 0 = eq. (47) alone.
+    prediction_gain: np.ndarray = field(default_factory=lambda: np.zeros(12))
 
 
 @dataclass(frozen=True)
@@ -232,6 +235,9 @@ class ControllerConfig:
     model_based: ModelBasedGains = field(metadata=group("MB"))
     adaptive: AdaptiveGains = field(metadata=group("AD"))
     pid: PidGains = field(metadata=group("PID"))
+    # (6,) the observer's pole magnitudes on the joint coordinates [rad/s]; None = the
+    # vehicle's (issue 14: the nominal arm model under an unmodelled payload).
+    observer_joint_bandwidth_rad_s: np.ndarray | None = None
 
     @property
     def dt_s(self) -> float:
@@ -280,6 +286,11 @@ class ControllerConfig:
                 Q_cross=(
                     _diag(ad, "Q_cross", 12, allow_zero=True) if "Q_cross" in ad else np.zeros(12)
                 ),
+                prediction_gain=(
+                    _diag(ad, "prediction_gain", 12, allow_zero=True)
+                    if "prediction_gain" in ad
+                    else np.zeros(12)
+                ),
             )
             K_V = np.concatenate((model_based.K_pV, model_based.K_phiV, model_based.K_qV))
             qc, q22 = adaptive.Q_cross, adaptive.Q_velocity
@@ -324,6 +335,11 @@ class ControllerConfig:
                 control_rate_hz=_scalar(meas, "control_rate_hz"),
                 estimator=estimator,
                 observer_bandwidth_rad_s=_scalar(meas, "observer_bandwidth_rad_s"),
+                observer_joint_bandwidth_rad_s=(
+                    _diag(meas, "observer_joint_bandwidth_rad_s", 6)
+                    if "observer_joint_bandwidth_rad_s" in meas
+                    else None
+                ),
                 model_based=model_based,
                 adaptive=adaptive,
                 pid=pid_gains,

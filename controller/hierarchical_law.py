@@ -87,6 +87,7 @@ class HierarchicalLaw:
         self.output = LawOutput()
         self._xi: np.ndarray | None = None
         self._xi_dot: np.ndarray | None = None
+        self._unmodelled_acc: np.ndarray | None = None
         self._ref = None
         self._started = False
         self._allocation_mode = config.model_based.allocation
@@ -95,9 +96,14 @@ class HierarchicalLaw:
         self.wrench_shortfall = np.zeros(4)
 
     # ------------------------------------------------------------------ inputs
-    def set_state(self, xi: np.ndarray, xi_dot: np.ndarray) -> None:
-        """Measured configuration xi (12,) and its filtered rates (12,)."""
+    def set_state(
+        self, xi: np.ndarray, xi_dot: np.ndarray, unmodelled_acc: np.ndarray | None = None
+    ) -> None:
+        """Measured configuration xi (12,), its filtered rates (12,) and, if the estimator
+        has one, its unmodelled-acceleration estimate (12,) [m/s^2, rad/s^2] (issue 14:
+        the adaptive law's prediction error, `controller.adaptive`)."""
         self._xi, self._xi_dot = xi, xi_dot
+        self._unmodelled_acc = unmodelled_acc
 
     def set_reference(self, ref: EndEffectorReference) -> None:
         """End-effector reference of this step (e.g. a `mission.trajectory` sample)."""

@@ -111,8 +111,9 @@ class Law(Protocol):
     output: LawOutput
     allocation: Allocation
 
-    def set_state(self, xi: Array, xi_dot: Array) -> None:
-        """Estimated configuration xi (12,) and its rates dxi (12,)."""
+    def set_state(self, xi: Array, xi_dot: Array, unmodelled_acc: Array | None = None) -> None:
+        """Estimated configuration xi (12,), its rates dxi (12,) and, when the estimator has
+        one, its unmodelled-acceleration estimate (12,) [m/s^2, rad/s^2]."""
         ...
 
     def set_reference(self, ref: EndEffectorReference) -> None:
@@ -138,7 +139,16 @@ class Law(Protocol):
 
 
 class Estimator(Protocol):
-    """The state estimate the law runs on: xi and dxi from pose samples (and the input)."""
+    """The state estimate the law runs on: xi and dxi from pose samples (and the input).
+
+    Attributes
+    ----------
+    unmodelled : the acceleration (12,) [m/s^2, rad/s^2] the estimator's model does not
+        explain after the last update (the observer's third state), or None when it has no
+        model (the paper's filter); the adaptive law's composite term reads it.
+    """
+
+    unmodelled: Array | None
 
     def reset(self, xi0: Array, u0: Array) -> None:
         """Start at rest at xi0 (12,) with the generalised input u0 (12,) applied."""

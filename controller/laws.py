@@ -22,13 +22,8 @@ import math
 import numpy as np
 
 from bridge.geometry import ZETA_IDX, body_rate_matrix_inverse, rotation_from_ypr
-from controller.adaptive import (
-    AdaptiveConfigError,
-    AdaptiveTerm,
-    RbfRegressor,
-    grid_centres,
-    lyapunov_q,
-)
+from controller.adaptive import AdaptiveConfigError, AdaptiveTerm, lyapunov_q
+from controller.adaptive_regressor import RbfRegressor, grid_centres
 from controller.clik import wrap_angle
 from controller.config import AdaptiveGains, ControllerConfig, ModelBasedGains
 from controller.filters import FirstOrderDifferentiator, LowPass
@@ -101,6 +96,7 @@ class ModelBasedLaw(HierarchicalLaw):
             q=lyapunov_q(q22=a.Q_velocity, q12=a.Q_cross, K_P=self.K_P, K_V=self.K_V),
             rho=a.rho,
             enabled=adaptive,
+            prediction_gain=a.prediction_gain,
         )
         self._delta_hat = np.zeros(12)
         self._z = np.zeros(24)
@@ -123,16 +119,25 @@ class ModelBasedLaw(HierarchicalLaw):
         self._retune_adaptive(config.adaptive)
 
     def _retune_adaptive(self, a: AdaptiveGains) -> None:
-        """A new adaptive term with a's beta, rho and the current Q, chi_hat carried over."""
+        """A new adaptive term with a's beta, rho, prediction gain and the current Q, chi_hat kept."""
         old = self.adaptive
         try:
             q = lyapunov_q(q22=a.Q_velocity, q12=a.Q_cross, K_P=self.K_P, K_V=self.K_V)
         except AdaptiveConfigError:  # keep the Q the term was proven with
             q = np.array(old.q)
-        if (a.beta, a.rho) == (old.beta, old.rho) and np.array_equal(old.q, q):
+        if (
+            (a.beta, a.rho) == (old.beta, old.rho)
+            and np.array_equal(old.q, q)
+            and np.array_equal(old.prediction_gain, a.prediction_gain)
+        ):
             return
         new = AdaptiveTerm(
-            regressor=old.regressor, beta=a.beta, q=q, rho=a.rho, enabled=old.enabled
+            regressor=old.regressor,
+            beta=a.beta,
+            q=q,
+            rho=a.rho,
+            enabled=old.enabled,
+            prediction_gain=a.prediction_gain,
         )
         chi = np.array(old.chi_hat)
         norm = float(np.linalg.norm(chi))
@@ -188,7 +193,15 @@ class ModelBasedLaw(HierarchicalLaw):
         if adapting:
             z = self._z
             z[:12], z[12:] = xi, xi_dot
-            delta_hat = adaptive.update(z=z, xi_err=err, xi_dot_err=err_dot, dt_s=dt_s)
+            # The observer's unmodelled acceleration is -delta (eq. 42 with u from eq. 22).
+            acc = self._unmodelled_acc
+            delta_hat = adaptive.update(
+                z=z,
+                xi_err=err,
+                xi_dot_err=err_dot,
+                dt_s=dt_s,
+                delta_meas=None if acc is None else -acc,
+            )
             self._delta_hat = delta_hat.copy()  # the update returns a view of its buffer
             out.chi_hat_norm = adaptive.chi_norm
         out.delta_hat_norm = math.sqrt(self._delta_hat.dot(self._delta_hat))

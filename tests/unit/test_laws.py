@@ -319,8 +319,12 @@ def test_law_names_are_what_make_law_builds(robot, config):
 @pytest.mark.parametrize("estimator", ["first_order", "observer"])
 def test_every_estimator_is_an_estimator(robot, config, estimator):
     est = make_estimator(dataclasses.replace(config, estimator=estimator), robot)
-    assert _members(Estimator) == {"reset", "reanchor", "set_input", "update", "reported_state"}
-    assert all(callable(getattr(est, m)) for m in _members(Estimator))
+    methods = {"reset", "reanchor", "set_input", "update", "reported_state"}
+    assert _members(Estimator) == methods | {"unmodelled"}
+    assert all(callable(getattr(est, m)) for m in methods)
+    # the unmodelled acceleration: the observer's third state, none for the paper's filter
+    expected_unmodelled = (12,) if estimator == "observer" else None
+    assert getattr(est.unmodelled, "shape", None) == expected_unmodelled
 
 
 # ------------------------------------------------------------------ gain setters
