@@ -1,13 +1,28 @@
-"""Shared fixtures: the robot description and both engines' models (built once per session)."""
+"""Shared fixtures (the robot description and both engines' models, built once per session)
+and the test tiers: every test is marked by the folder it lives in (pyproject's markers)."""
 
 from __future__ import annotations
 
-import numpy as np
+from pathlib import Path
+
 import pytest
 
 from bridge.robot_description import RobotDescription
 from controller.allocation import Allocation
 from controller.model import RobotModel
+
+TESTS = Path(__file__).resolve().parent
+#: The folders of tests/ that hold tests, each its tier's marker (`pytest -m unit`, ...).
+TIERS = ("unit", "library", "system")
+
+
+@pytest.hookimpl(tryfirst=True)  # before ``-m`` deselects by marker
+def pytest_collection_modifyitems(config, items) -> None:
+    for item in items:
+        tier = item.path.resolve().relative_to(TESTS).parts[0]
+        if tier not in TIERS:
+            raise pytest.UsageError(f"{item.nodeid}: a test lives in one of tests/{TIERS}")
+        item.add_marker(tier)
 
 
 @pytest.fixture(scope="session")
@@ -30,15 +45,3 @@ def mj_model(desc):
 @pytest.fixture(scope="session")
 def allocation(desc) -> Allocation:
     return Allocation(desc)
-
-
-def random_state(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """A random configuration xi (|pitch| < 1.2 rad, clear of T's singularity) and rates."""
-    xi = np.concatenate(
-        (
-            rng.uniform(-2.0, 2.0, 3),
-            [rng.uniform(-np.pi, np.pi), rng.uniform(-1.2, 1.2), rng.uniform(-np.pi, np.pi)],
-            rng.uniform(-2.0, 2.0, 6),
-        )
-    )
-    return xi, rng.normal(scale=1.0, size=12)

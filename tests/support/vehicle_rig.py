@@ -9,7 +9,6 @@ helper's wait is bounded and a timeout is an explicit test failure.
 from __future__ import annotations
 
 import math
-import socket
 import threading
 import time
 from collections.abc import Callable
@@ -45,22 +44,6 @@ def mavsdk_ground_station(url: str, *, timeout_s: float = MAVSDK_TIMEOUT_S):
     fn(core._handle, timeout_s)
     core.add_any_connection(url)
     return core
-
-
-def free_udp_ports(n: int, start: int = 14640) -> list[int]:
-    """``n`` free loopback UDP ports from ``start`` up."""
-    ports: list[int] = []
-    port = start
-    while len(ports) < n and port < start + 400:
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-            try:
-                s.bind(("127.0.0.1", port))
-                ports.append(port)
-            except OSError:
-                pass
-        port += 1
-    assert len(ports) == n, f"no {n} free UDP ports in {start}..{start + 399}"
-    return ports
 
 
 @dataclass

@@ -18,15 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
+from bridge.zenoh_link import free_local_port
+
 #: The browser window [px]: the per-panel regions of `tests.support.viewer_layout` are for it.
 WINDOW_PX = (1280, 800)
-
-
-def free_port() -> int:
-    """A free TCP port on 127.0.0.1, below the ephemeral range."""
-    from bridge.zenoh_link import free_local_port
-
-    return free_local_port()
 
 
 def rgb_of(png: bytes) -> np.ndarray:
@@ -57,7 +52,7 @@ def screenshot_when_drawn(
     """
     from websockets.sync import client as websockets  # a test dependency (pyproject)
 
-    port = free_port()
+    port = free_local_port()
     w, h = WINDOW_PX
     browser = subprocess.Popen(
         ["chromium", "--headless=new", "--no-sandbox", f"--remote-debugging-port={port}",
@@ -115,7 +110,7 @@ def screenshot_of_file(
     """
     from tests.support.viewer_layout import empty_panels, panel_boxes
 
-    web, grpc = free_port(), free_port()
+    web, grpc = free_local_port(), free_local_port()
     server = subprocess.Popen(
         [sys.executable, "-m", "rerun", "--serve-web", "--web-viewer-port", str(web),
          "--port", str(grpc), str(path)],

@@ -1,7 +1,7 @@
 """What a clumsy or hostile local Zenoh peer can do to a running plant (issue 12, section 3).
 
 Real ``amsitl plant`` (and, for the start, ``amsitl controller``) processes on
-127.0.0.1, the fake autopilot of `tests.system.test_plant_node`, and an
+127.0.0.1, the fake autopilot of `tests.support.plant_rig`, and an
 intruder: a Zenoh session in this process that connects to the plant's
 listener with no credentials (the default configuration has no access
 control; `tests.system.test_zenoh_security` shows what the shipped
@@ -29,12 +29,10 @@ from bridge.arm_messages import TorqueCmd, encode, joint_state_key, torque_cmd_k
 from bridge.robot_description import RobotDescription
 from bridge.zenoh_link import REJECT_REASONS, default_endpoint, open_session
 from controller.model import RobotModel
-from deploy.sitl import merge_records
+from deploy.sitl import free_instance, merge_records
+from tests.support.plant_rig import FakeAutopilot
 from tests.support.polling import poll
-from tests.system import test_plant_node as base
-from tests.system.test_plant_node import REPO, FakeAutopilot, _free_instance
-
-start_plant, peers, hover = base.start_plant, base.peers, base.hover
+from tests.support.processes import REPO
 
 FRAME_US = 5000
 U64_MAX = (1 << 64) - 1
@@ -154,7 +152,7 @@ def test_a_stray_subscriber_joining_first_does_not_make_the_run_fail_at_t0(
     this machine (a race; `test_zenoh_link` pins the cause deterministically).
     The records' counters are merged as ``amsitl sitl`` merges them.
     """
-    n = _free_instance()
+    n = free_instance()
     py, cwd = sys.executable, REPO
     common = ["--instance", str(n), "--duration", "0.5"]
     procs: list[subprocess.Popen] = []

@@ -33,8 +33,8 @@ import numpy as np
 import pytest
 
 from deploy.sitl import CONTROLLER_LOG, PLANT_RECORD, free_instance
-from tests.support.vehicle_rig import free_udp_ports
-from tests.system.test_sitl import Lines, Procs, _alive
+from tests.support.ports import free_udp_ports, random_port_base
+from tests.support.processes import Lines, alive
 
 SEED = 20240611
 _rng = random.Random(SEED)
@@ -56,15 +56,6 @@ def _print_table() -> Iterator[None]:
             print("  " + row)
 
 
-@pytest.fixture
-def procs() -> Iterator[Procs]:
-    p = Procs()
-    try:
-        yield p
-    finally:
-        p.cleanup()
-
-
 def _readable(path: Path) -> int | None:
     """Rows in an .npz record (its ``t_us``), or None when there is no file."""
     if not path.exists():
@@ -77,7 +68,7 @@ def _readable(path: Path) -> int | None:
 def test_a_sigkilled_process_stops_the_run_cleanly(procs, tmp_path, victim, kind, delay_s):
     # Given an `amsitl sitl` run
     n = free_instance()
-    (gcs_port,) = free_udp_ports(1, start=random.randrange(20000, 32000))
+    (gcs_port,) = free_udp_ports(1, start=random_port_base())
     args = ["sitl", "--instance", str(n), "--gcs-port", str(gcs_port), "--out", str(tmp_path)]
     args += ["--no-rerun"]
     if kind is None:
@@ -121,10 +112,10 @@ def test_a_sigkilled_process_stops_the_run_cleanly(procs, tmp_path, victim, kind
                      r"\(killed by SIGKILL\)", text), text  # fmt: skip
     # and no process of the run is left (each PID checked)
     deadline = time.monotonic() + 5.0
-    while any(_alive(p) for p in pids.values()) and time.monotonic() < deadline:
+    while any(alive(p) for p in pids.values()) and time.monotonic() < deadline:
         time.sleep(0.05)
-    assert not [name for name, p in pids.items() if _alive(p)], text
-    assert not _alive(launcher.pid)
+    assert not [name for name, p in pids.items() if alive(p)], text
+    assert not alive(launcher.pid)
     # and what was written so far is readable
     ctrl_rows = _readable(tmp_path / CONTROLLER_LOG)
     plant_rows = _readable(tmp_path / PLANT_RECORD)
@@ -168,7 +159,7 @@ def test_a_stalled_process_is_reported_by_the_other_within_the_lockstep_timeout(
 ):
     # Given a flying `amsitl sitl --no-mission` run (lockstep timeout 1 s)
     n = free_instance()
-    (gcs_port,) = free_udp_ports(1, start=random.randrange(20000, 32000))
+    (gcs_port,) = free_udp_ports(1, start=random_port_base())
     launcher = procs.start(
         "sitl", "--instance", str(n), "--gcs-port", str(gcs_port), "--out", str(tmp_path),
         "--no-rerun", "--no-mission", "--duration", "30",
@@ -192,9 +183,9 @@ def test_a_stalled_process_is_reported_by_the_other_within_the_lockstep_timeout(
     assert re.search(rf"error: the {witness} \(pid {pids[witness]}\) exited with code", text)
     # and the stopped victim is gone too (the launcher's SIGKILL reaches a stopped process)
     deadline = time.monotonic() + 5.0
-    while any(_alive(p) for p in pids.values()) and time.monotonic() < deadline:
+    while any(alive(p) for p in pids.values()) and time.monotonic() < deadline:
         time.sleep(0.05)
-    assert not [name for name, p in pids.items() if _alive(p)], text
+    assert not [name for name, p in pids.items() if alive(p)], text
     run = json.loads((tmp_path / "results.json").read_text())["run"]
     assert run["complete"] is False and run["flown_s"] > 0.0, run
     TABLE.append(

@@ -377,7 +377,8 @@ def test_the_start_gate_holds_frame_0_until_armed_and_told_to_fly(run) -> None:
     # Given a controller (gate on, the default) with its GCS link on a port we listen on
     from pymavlink import mavutil
 
-    from tests.support.vehicle_rig import free_udp_ports, gcs_recv
+    from tests.support.ports import free_udp_ports
+    from tests.support.vehicle_rig import gcs_recv
 
     (port,) = free_udp_ports(1, start=random.randrange(20000, 32000))
     gcs = mavutil.mavlink_connection(
@@ -414,7 +415,8 @@ def test_sys_failure_en_gates_injection_at_run_time(run) -> None:
     # Given a flying controller (autostart) with its GCS link on a port we listen on
     from pymavlink import mavutil
 
-    from tests.support.vehicle_rig import free_udp_ports, gcs_recv
+    from tests.support.ports import free_udp_ports
+    from tests.support.vehicle_rig import gcs_recv
 
     (port,) = free_udp_ports(1, start=random.randrange(20000, 32000))
     gcs = mavutil.mavlink_connection(

@@ -52,8 +52,8 @@ from controller.vehicle_glue import (
     plant_command,
 )
 from deploy.sitl import free_instance, merge_records
-from tests.support.vehicle_rig import free_udp_ports
-from tests.system.test_sitl import Lines, Procs
+from tests.support.ports import free_udp_ports
+from tests.support.processes import Lines, Procs
 
 MOTOR, SERVO, VIO = 101, 102, 6
 OK, OFF, STUCK = 0, 1, 2
@@ -69,15 +69,6 @@ def _print_figures() -> Iterator[None]:
         print("\nfailure injection, measured (truth, end-effector position error):")
         for name, text in FIGURES:
             print(f"  {name}: {text}")
-
-
-@pytest.fixture
-def procs() -> Iterator[Procs]:
-    p = Procs()
-    try:
-        yield p
-    finally:
-        p.cleanup()
 
 
 @pytest.fixture(scope="module")

@@ -25,10 +25,9 @@ import pytest
 from deploy.scenario import metrics
 from deploy.sitl import free_instance, merge_records
 from mission.flight import parse_figures
+from tests.support.ports import free_udp_ports, random_port_base
+from tests.support.processes import MAVPROXY, REPO, Lines
 from tests.support.pty_console import PtyConsole
-from tests.support.vehicle_rig import free_udp_ports
-from tests.system.test_mission_fly import MAVPROXY, _random_port
-from tests.system.test_sitl import REPO, Lines, procs  # noqa: F401  (fixture)
 
 HELIX = ("--turns", "0.25", "--duration", "4", "--hover", "1")
 MISSION_S = 5.0
@@ -43,10 +42,10 @@ def _export(path) -> str:
     return out.stdout
 
 
-def test_an_operator_flies_the_exported_helix_from_mavproxy(procs, tmp_path) -> None:  # noqa: F811
+def test_an_operator_flies_the_exported_helix_from_mavproxy(procs, tmp_path) -> None:
     # Given the reference: `amsitl sitl` flying the same helix with its own mission client
     ref_n, n = free_instance(), free_instance()
-    ref_gcs, gcs_port = free_udp_ports(2, start=_random_port())
+    ref_gcs, gcs_port = free_udp_ports(2, start=random_port_base())
     sitl_helix = ["--turns", HELIX[1], "--helix-duration", HELIX[3], "--hover", HELIX[5]]
     reference = procs.start(
         "sitl", "--instance", str(ref_n), "--gcs-port", str(ref_gcs), "--no-rerun",
@@ -130,10 +129,10 @@ def test_an_operator_flies_the_exported_helix_from_mavproxy(procs, tmp_path) -> 
     assert re.search(r"Loaded 5 waypoints", text)
 
 
-def test_a_hand_started_plant_waits_for_a_gated_controller(procs) -> None:  # noqa: F811
+def test_a_hand_started_plant_waits_for_a_gated_controller(procs) -> None:
     # Given `amsitl plant` with its defaults and a controller holding frame 0 at its gate
     n = free_instance()
-    (gcs_port,) = free_udp_ports(1, start=_random_port())
+    (gcs_port,) = free_udp_ports(1, start=random_port_base())
     plant = procs.start("plant", "--instance", str(n), "--health-period", "0.5")
     plant_lines = Lines(plant)
     controller = procs.start(

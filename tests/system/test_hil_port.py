@@ -2,9 +2,10 @@
 
 Each attack of issue 12 section 2, reproduced against the plant, with the figure
 the fix is pinned by: the simulated clock's advance while 25 strangers connect,
-and the time a client trickling garbage holds the only slot. The fake autopilot,
-the plant fixture and the health parsing are `tests.system.test_plant_node`'s;
-every loop is bounded and every process is killed by PID in a fixture's finally.
+and the time a client trickling garbage holds the only slot. The fake autopilot
+and the health parsing are `tests.support.plant_rig`'s, the plant fixture is in
+`tests/system/conftest.py`; every loop is bounded and every process is killed by
+PID in a fixture's finally.
 """
 
 from __future__ import annotations
@@ -16,11 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tests.system import test_plant_node as base
-from tests.system.test_plant_node import FakeAutopilot, _health_values
-
-# The plant-node tests' fixtures, shared (pytest finds them as module attributes).
-start_plant, peers, hover = base.start_plant, base.peers, base.hover
+from tests.support.plant_rig import FakeAutopilot, health_values
 
 INTRUDERS = 25
 INTRUDER_GAP_S = 0.1
@@ -72,9 +69,9 @@ def test_25_strangers_connecting_cost_the_paced_clock_nothing(start_plant, peers
     )
     assert gap_s < 0.5, (gap_s, err)
     # and every stranger was refused and counted, the peer never lost its slot
-    assert _health_values(err, "refused")[-1] == INTRUDERS, err
-    assert _health_values(err, "connections")[-1] == 1
-    assert _health_values(err, "timeouts")[-1] == 0
+    assert health_values(err, "refused")[-1] == INTRUDERS, err
+    assert health_values(err, "connections")[-1] == 1
+    assert health_values(err, "timeouts")[-1] == 0
 
 
 def test_a_trickling_client_loses_the_slot_and_its_garbage_stays_counted(
@@ -121,11 +118,11 @@ def test_a_trickling_client_loses_the_slot_and_its_garbage_stays_counted(
     assert np.all(np.diff(peer.sensor_times) == 5000)
     err = plant.stderr()
     assert "sent no valid MAVLink frame within 1.0 s" in err, err
-    assert _health_values(err, "silent_dropped")[-1] == 1
-    assert _health_values(err, "connections")[-1] == 2
+    assert health_values(err, "silent_dropped")[-1] == 1
+    assert health_values(err, "connections")[-1] == 2
     # and the garbage of the first connection is still counted after the second one,
     # in the health line and in the record's health (results.json's health.plant)
-    garbage = _health_values(err, "garbage")[-1]
+    garbage = health_values(err, "garbage")[-1]
     assert garbage >= sent - 1, (garbage, sent)  # the byte racing the close may be unread
     with np.load(record) as f:
         import json

@@ -19,7 +19,6 @@ import contextlib
 import json
 import math
 import os
-import random
 import re
 import signal
 import subprocess
@@ -49,19 +48,17 @@ from mission.client import case_study_start_pose
 from mission.encoding import encode, from_mavsdk, to_mavsdk
 from mission.flight import parse_figures
 from mission.trajectory import HelixTrajectory, PoseWaypointTrajectory
+from tests.support.ports import free_udp_ports, random_port_base
+from tests.support.processes import MAVPROXY, REPO, Lines
 from tests.support.vehicle_rig import (
-    free_udp_ports,
     gcs_drain,
     gcs_recv,
     statustext,
     wait_until,
 )
-from tests.system.test_sitl import Lines
 
-REPO = Path(__file__).resolve().parents[2]
 TIMEOUT_S = 10.0
 MISSION_S = 60.0  # the paper's helix: 55 s of motion, 5 s of hover
-MAVPROXY = Path(sys.executable).with_name("mavproxy.py")  # a test dependency (pyproject)
 REFERENCE = """
 import json
 import numpy as np
@@ -88,12 +85,6 @@ sc.ControlLoop = Loop
 m = sc.metrics(sc.run_in_process("adaptive", sc.Scenario(seed=0)))
 print(json.dumps({"truth": m, "estimate": figures_text(Loop.acc.figures())}))
 """
-
-
-def _random_port() -> int:
-    # Another run of this suite may be on the machine: a random range keeps the two apart
-    # (a port is only seen as taken once its receiver binds it, some bind late).
-    return random.randrange(20000, 32000)
 
 
 def same_items(a, b) -> bool:
@@ -147,7 +138,7 @@ class Rig:
 def rig(tmp_path_factory) -> Iterator[Rig]:
     out = tmp_path_factory.mktemp("mission_fly")
     n = free_instance()
-    gcs_port, api_port, mavproxy_port, client_port = free_udp_ports(4, start=_random_port())
+    gcs_port, api_port, mavproxy_port, client_port = free_udp_ports(4, start=random_port_base())
     record = out / "plant_record.npz"
     duration = repr(MISSION_S + 0.5)
     procs: list[subprocess.Popen] = []
@@ -416,8 +407,8 @@ def test_the_paper_helix_flies_and_agrees_with_the_in_process_run(rig, record_pr
 def test_arming_without_a_state_is_refused_and_the_client_says_why() -> None:
     # Given a controller whose plant never comes (so it has no state), and the client
     n = free_instance()
-    (api_port,) = free_udp_ports(1, start=_random_port())
-    gcs_port = free_udp_ports(1, start=_random_port())[0]
+    (api_port,) = free_udp_ports(1, start=random_port_base())
+    gcs_port = free_udp_ports(1, start=random_port_base())[0]
     controller = _cli(
         "controller", "--instance", str(n), "--connect-timeout", "60",
         "--api-link", f"udpout:127.0.0.1:{api_port}", "--gcs-link", f"udpout:127.0.0.1:{gcs_port}",

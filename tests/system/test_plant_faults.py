@@ -1,7 +1,7 @@
 """System tests of the plant's faults: failure injection, physics guards, a fuzzed stream.
 
 A real ``amsitl plant`` process on 127.0.0.1 and the fake autopilot of
-`tests.system.test_plant_node`, extended to send MAV_CMD_INJECT_FAILURE
+`tests.support.plant_rig`, extended to send MAV_CMD_INJECT_FAILURE
 (COMMAND_LONG to system 1, component 200) in front of its answer to a chosen
 frame, so the failure applies from that frame's controls on (strict lockstep:
 deterministic), and to read the plant's COMMAND_ACKs. Effects are checked on
@@ -28,17 +28,9 @@ from pymavlink.dialects.v20 import common as mavlink
 from bridge.arm_messages import TorqueCmd
 from bridge.hil import HilEncoder, encode_hil_actuator_controls
 from bridge.robot_description import RobotDescription
-from tests.system import test_plant_node as base
-from tests.system.test_plant_node import (
-    REPO,
-    FakeAutopilot,
-    PlantProcess,
-    _free_instance,
-    _health_values,
-)
-
-# The plant-node tests' fixtures, shared (pytest finds them as module attributes).
-start_plant, peers, hover = base.start_plant, base.peers, base.hover
+from deploy.sitl import free_instance
+from tests.support.plant_rig import FakeAutopilot, PlantProcess, health_values
+from tests.support.processes import REPO
 
 FRAME_US = 5000
 T_FAIL_US = 100_000  # failures are injected in front of the answer to this frame
@@ -297,7 +289,7 @@ def start_sabotaged_plant(tmp_path) -> Iterator:
     started: list[PlantProcess] = []
 
     def start(*args: str) -> PlantProcess:
-        n = _free_instance()
+        n = free_instance()
         proc = subprocess.Popen(
             [sys.executable, "-c", _SABOTAGE, "plant", "--instance", str(n), *args],
             cwd=tmp_path,  # MuJoCo writes MUJOCO_LOG.TXT into the working directory
@@ -444,5 +436,5 @@ def test_a_fuzzed_stream_then_a_valid_run_completes(start_plant, peers, hover, t
     assert all(result == 2 for _, result in peer.acks)
     err = plant.stderr()
     for key in ("bad_crc", "unknown_id", "garbage"):
-        assert _health_values(err, key)[-1] > 0, key
+        assert health_values(err, key)[-1] > 0, key
     print(f"fuzzed bytes sent to the plant: {sent[0]} in 100 frames")

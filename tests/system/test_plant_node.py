@@ -11,224 +11,18 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import signal
-import socket
-import subprocess
-import sys
 import time
-from collections.abc import Iterator
-from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from bridge.arm_messages import TorqueCmd
 from bridge.hil import (
-    HilDecoder,
     HilEncoder,
-    decode_hil_state_quaternion,
-    encode_hil_actuator_controls,
 )
 from bridge.robot_description import RobotDescription
-from bridge.zenoh_link import ArmLink, Role, default_endpoint
-
-REPO = Path(__file__).resolve().parents[2]
-DEADLINE_S = 30.0
-
-
-@dataclass(frozen=True)
-class Hover:
-    """The controls that balance gravity at the initial pose."""
-
-    motors: np.ndarray  # (8,) in [0, 1]
-    tau_nm: np.ndarray  # (6,)
-
-
-@pytest.fixture(scope="module")
-def hover() -> Hover:
-    from plant.mjcf import load_model
-
-    desc = RobotDescription.load()
-    ctrl = load_model(desc).key("hover").ctrl
-    return Hover(motors=np.sqrt(ctrl[:8] / desc.max_rotor_force_n), tau_nm=ctrl[8:14].copy())
-
-
-def _free_instance() -> int:
-    """An instance N whose TCP 4560+N and Zenoh 7447+N ports are both free now."""
-    rng = np.random.default_rng()
-    for _ in range(200):
-        n = int(rng.integers(100, 2000))
-        try:
-            for port in (4560 + n, 7447 + n):
-                with socket.socket() as s:
-                    s.bind(("127.0.0.1", port))
-        except OSError:
-            continue
-        return n
-    raise RuntimeError("no free instance")
-
-
-@dataclass
-class PlantProcess:
-    """A running ``amsitl plant`` and its instance."""
-
-    proc: subprocess.Popen
-    instance: int
-
-    @property
-    def port(self) -> int:
-        return 4560 + self.instance
-
-    @property
-    def zenoh(self) -> str:
-        return default_endpoint(self.instance)
-
-    def stderr(self) -> str:
-        self.stop()
-        return self.proc.stderr.read().decode(errors="replace")
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(5.0)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5.0)
-
-
-@pytest.fixture
-def start_plant() -> Iterator:
-    started: list[PlantProcess] = []
-
-    def start(*args: str) -> PlantProcess:
-        n = _free_instance()
-        cmd = [sys.executable, "-m", "deploy.cli", "plant", "--instance", str(n), *args]
-        proc = subprocess.Popen(
-            cmd,
-            cwd=REPO,
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE,
-            env={**os.environ, "PYTHONUNBUFFERED": "1"},
-        )
-        started.append(PlantProcess(proc, n))
-        return started[-1]
-
-    try:
-        yield start
-    finally:
-        for p in started:
-            if p.proc.poll() is None:
-                os.kill(p.proc.pid, signal.SIGKILL)
-                p.proc.wait(5.0)
-
-
-@dataclass
-class FakeAutopilot:
-    """A PX4-like peer: TCP client with retry, HIL codec, the controller end of the arm link."""
-
-    plant: PlantProcess
-    hover: Hover
-    arm: bool = True
-    torques_until_us: float = math.inf  # stop sending arm torques after this frame time
-    sock: socket.socket = None  # type: ignore[assignment]
-    link: ArmLink | None = None
-    decoder: HilDecoder = field(default_factory=HilDecoder)
-    encoder: HilEncoder = field(default_factory=lambda: HilEncoder(component_id=1))
-    sensor_times: list[int] = field(default_factory=list)
-    truth_z_m: list[float] = field(default_factory=list)
-    counts: dict[str, int] = field(default_factory=dict)
-    _tau_seq: int = 0
-
-    def connect(self, timeout_s: float = 15.0) -> None:
-        deadline = time.monotonic() + timeout_s
-        while True:
-            try:
-                self.sock = socket.create_connection(("127.0.0.1", self.plant.port), timeout=1.0)
-                break
-            except OSError:
-                assert time.monotonic() < deadline, "plant never listened"
-                assert self.plant.proc.poll() is None, "plant died before listening"
-                time.sleep(0.05)
-        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        # PX4 greets with a HEARTBEAT and SET_MESSAGE_INTERVAL; neither needs a reply
-        greet = [
-            mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3),
-            mavlink.MAVLink_command_long_message(1, 200, 511, 0, 115, 5000, 0, 0, 0, 0, 0),
-        ]
-        self.sock.sendall(b"".join(self.encoder.pack(m) for m in greet))
-        if self.arm:
-            self.link = ArmLink.open(
-                instance=self.plant.instance, role=Role.CONTROLLER, connect=[self.plant.zenoh]
-            )
-            assert self.link.wait_ready(10.0), "plant never subscribed to torque_cmd"
-
-    def close(self) -> None:
-        if self.sock is not None:
-            self.sock.close()
-        if self.link is not None:
-            self.link.close()
-
-    def read(self, timeout_s: float = 1.0) -> list:
-        """Messages that arrived within ``timeout_s`` (one recv), counted by type."""
-        self.sock.settimeout(timeout_s)
-        try:
-            data = self.sock.recv(65536)
-        except TimeoutError:
-            return []
-        if not data:
-            raise ConnectionError("plant closed the connection")
-        msgs = self.decoder.feed(data)
-        for m in msgs:
-            self.counts[m.get_type()] = self.counts.get(m.get_type(), 0) + 1
-            if m.get_type() == "HIL_SENSOR":
-                self.sensor_times.append(int(m.time_usec))
-            elif m.get_type() == "HIL_STATE_QUATERNION":
-                self.truth_z_m.append(float(decode_hil_state_quaternion(m)[1].p_WB_W_m[2]))
-        return msgs
-
-    def answer(self, t_us: int, *, extra: bytes = b"") -> None:
-        """HIL_ACTUATOR_CONTROLS (armed, lockstep) and the arm torques answering ``t_us``."""
-        msg = encode_hil_actuator_controls(time_usec=t_us, motors=self.hover.motors, armed=True)
-        self.sock.sendall(extra + self.encoder.pack(msg))
-        if self.link is not None and t_us <= self.torques_until_us:
-            self.link.send(TorqueCmd(seq=self._tau_seq, t_us=t_us, tau_arm_nm=self.hover.tau_nm))
-            self._tau_seq += 1
-
-    def run(self, *, frames: int, answer_from_us: int = 0, extra=None) -> None:
-        """Read and answer ``frames`` HIL_SENSOR frames (bounded by DEADLINE_S)."""
-        deadline = time.monotonic() + DEADLINE_S
-        target = len(self.sensor_times) + frames
-        while len(self.sensor_times) < target:
-            assert time.monotonic() < deadline, f"only {len(self.sensor_times)} frames"
-            before = len(self.sensor_times)
-            self.read()
-            for t in self.sensor_times[before:]:
-                if t >= answer_from_us:
-                    self.answer(t, extra=extra(t) if extra else b"")
-
-
-@pytest.fixture
-def peers() -> Iterator[list[FakeAutopilot]]:
-    made: list[FakeAutopilot] = []
-    try:
-        yield made
-    finally:
-        for p in made:
-            p.close()
-
-
-def _health_values(stderr: str, key: str) -> list[float]:
-    out = []
-    for line in stderr.splitlines():
-        for tok in line.split():
-            if tok.startswith(key + "="):
-                out.append(float(tok.split("=")[1].rstrip("xs")))
-    return out
-
+from tests.support.plant_rig import FakeAutopilot, Hover, health_values
 
 # ------------------------------------------------------------------- strict
 
@@ -253,8 +47,8 @@ def test_strict_frames_flow_and_the_vehicle_hovers(start_plant, peers, hover) ->
     assert np.max(np.abs(z - z[0])) < 0.05, np.max(np.abs(z - z[0]))
     err = plant.stderr()
     assert "timeouts=0" in err.splitlines()[-1] or "final health" in err
-    assert _health_values(err, "brakes")[-1] == 0
-    assert _health_values(err, "crashed")[-1] == 0 and "diverged" not in err
+    assert health_values(err, "brakes")[-1] == 0
+    assert health_values(err, "crashed")[-1] == 0 and "diverged" not in err
 
 
 def test_strict_survives_garbage_unknown_ids_and_bad_crc(start_plant, peers, hover) -> None:
@@ -276,9 +70,9 @@ def test_strict_survives_garbage_unknown_ids_and_bad_crc(start_plant, peers, hov
     peer.run(frames=200, extra=extra)
     assert np.all(np.diff(peer.sensor_times) == 5000)
     err = plant.stderr()
-    assert _health_values(err, "bad_crc")[-1] > 0
-    assert _health_values(err, "unknown_id")[-1] > 0
-    assert _health_values(err, "garbage")[-1] > 0
+    assert health_values(err, "bad_crc")[-1] > 0
+    assert health_values(err, "unknown_id")[-1] > 0
+    assert health_values(err, "garbage")[-1] > 0
 
 
 def test_strict_timeout_when_the_peer_stops(start_plant, peers, hover) -> None:
@@ -308,7 +102,7 @@ def test_strict_plant_measures_its_ratio(start_plant, peers, hover) -> None:
     assert plant.proc.wait(timeout=10.0) == 0
     err = plant.proc.stderr.read().decode()
     assert "duration reached" in err
-    ratio = _health_values(err, "ratio")[-1]
+    ratio = health_values(err, "ratio")[-1]
     print(f"strict sim/wall ratio against the fake peer: {ratio:.1f}x")
     assert ratio > 1.0
 
@@ -338,10 +132,10 @@ def test_px4_silent_peer_does_not_deadlock_and_no_brake(start_plant, peers, hove
     peer.run(frames=200)
     err = plant.stderr()
     # Then the brake never fired, nothing timed out, and the vehicle never touched the floor
-    assert _health_values(err, "brakes")[-1] == 0
-    assert _health_values(err, "timeouts")[-1] == 0
-    assert _health_values(err, "crashed")[-1] == 0 and "diverged" not in err
-    ratio = _health_values(err, "ratio")[-1]
+    assert health_values(err, "brakes")[-1] == 0
+    assert health_values(err, "timeouts")[-1] == 0
+    assert health_values(err, "crashed")[-1] == 0 and "diverged" not in err
+    ratio = health_values(err, "ratio")[-1]
     assert 0.7 < ratio < 1.3, ratio
 
 
@@ -362,7 +156,7 @@ def test_px4_accepts_a_reconnect(start_plant, peers, hover) -> None:
     assert second.sensor_times[-1] > first.sensor_times[-1]
     assert not math.isnan(second.truth_z_m[-1])
     err = plant.stderr()
-    assert _health_values(err, "connections")[-1] == 2
+    assert health_values(err, "connections")[-1] == 2
 
 
 # ------------------------------------------------------------ arm and signals
@@ -386,7 +180,7 @@ def test_stale_arm_torques_trigger_the_watchdog(start_plant, peers, hover) -> No
     peer.run(frames=200)
     # Then one stale episode is counted and the vehicle still flies (hold keeps the arm)
     err = plant.stderr()
-    assert _health_values(err, "stale_arm")[-1] == 1
+    assert health_values(err, "stale_arm")[-1] == 1
     z = np.array(peer.truth_z_m)
     assert np.max(np.abs(z - z[0])) < 0.1
 

@@ -16,17 +16,13 @@ loopback with scouting off (`bridge.zenoh_link`).
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import random
 import re
 import signal
-import subprocess
-import sys
 import threading
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -35,96 +31,10 @@ import pytest
 from controller.node import EXIT_PLANT_GONE
 from deploy.scenario import Scenario, metrics, run_in_process
 from deploy.sitl import Launcher, SitlConfig, free_instance
-from tests.support.vehicle_rig import free_udp_ports
+from tests.support.ports import free_udp_ports
+from tests.support.processes import Lines, alive
 
-REPO = Path(__file__).resolve().parents[2]
 SIM_S = 2.5  # simulated seconds of the equivalence runs
-
-
-def _alive(pid: int) -> bool:
-    """True while ``pid`` exists and is not a zombie."""
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().split(") ")[-1].split()[0] != "Z"
-    except FileNotFoundError:
-        return False
-
-
-def _kill_group(pid: int) -> None:
-    for kill in (os.killpg, os.kill):
-        with contextlib.suppress(ProcessLookupError, PermissionError):
-            kill(pid, signal.SIGKILL)
-
-
-class Procs:
-    """Processes started by a test, killed by PID / process group in a finally."""
-
-    def __init__(self) -> None:
-        self.started: list[subprocess.Popen] = []
-        self.pids: list[int] = []  # grandchildren the launcher reported
-
-    def start(self, *args: str, stdout: bool = False) -> subprocess.Popen:
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "deploy.cli", *args],
-            cwd=REPO,
-            stdin=subprocess.DEVNULL,
-            stdout=subprocess.PIPE if stdout else subprocess.DEVNULL,
-            stderr=subprocess.PIPE,
-            env={**os.environ, "PYTHONUNBUFFERED": "1"},
-            start_new_session=True,
-        )
-        self.started.append(proc)
-        return proc
-
-    def cleanup(self) -> None:
-        for pid in self.pids:
-            _kill_group(pid)
-        for proc in self.started:
-            if proc.poll() is None:
-                _kill_group(proc.pid)
-            proc.wait(5.0)
-
-
-@pytest.fixture
-def procs() -> Iterator[Procs]:
-    p = Procs()
-    try:
-        yield p
-    finally:
-        p.cleanup()
-
-
-class Lines:
-    """A background reader of a process's stderr, with a bounded wait for a pattern."""
-
-    def __init__(self, proc: subprocess.Popen) -> None:
-        self.lines: list[str] = []
-        self._cond = threading.Condition()
-        threading.Thread(target=self._read, args=(proc,), daemon=True).start()
-
-    def _read(self, proc: subprocess.Popen) -> None:
-        for raw in proc.stderr:
-            with self._cond:
-                self.lines.append(raw.decode(errors="replace").rstrip("\n"))
-                self._cond.notify_all()
-
-    def wait_for(self, pattern: str, timeout_s: float = 30.0, *, start: int = 0) -> re.Match:
-        deadline = time.monotonic() + timeout_s
-        rx = re.compile(pattern)
-        with self._cond:
-            while True:
-                for line in self.lines[start:]:
-                    if m := rx.search(line):
-                        return m
-                remaining = deadline - time.monotonic()
-                assert remaining > 0, f"no {pattern!r} within {timeout_s} s:\n" + "\n".join(
-                    self.lines[-20:]
-                )
-                self._cond.wait(remaining)
-
-    def text(self) -> str:
-        with self._cond:
-            return "\n".join(self.lines)
 
 
 # --------------------------------------------------------------- equivalence
@@ -148,7 +58,7 @@ def _launch(tmp_path: Path, name: str, seed: int, **settings) -> tuple[dict, dic
     sink = io.StringIO()
     outcome = Launcher(config, log=sink).launch()
     assert outcome.code == 0, sink.getvalue()
-    assert not any(_alive(pid) for pid in outcome.pids)
+    assert not any(alive(pid) for pid in outcome.pids)
     assert json.loads((out / "results.json").read_text()) == json.loads(json.dumps(outcome.results))
     return outcome.results, outcome.log.arrays()
 
@@ -234,7 +144,7 @@ def test_sitl_flies_a_short_helix_end_to_end_and_prints_its_figures(procs, tmp_p
     assert results["mission"]["wall_s_to_completion"] < wall_s
     # and the children are gone, and the Rerun recording was written: one file, the
     # processes' shares merged into it
-    assert not any(_alive(pid) for pid in procs.pids)
+    assert not any(alive(pid) for pid in procs.pids)
     assert sorted(p.name for p in tmp_path.glob("*.rrd")) == ["run.rrd"]
     # with one sample per simulated frame from each process (Rerun's own reader)
     from bridge import rerun_scene as scene
@@ -272,7 +182,7 @@ def test_killing_the_controller_stops_the_launcher_with_no_orphan(procs, tmp_pat
     assert code != 0
     assert re.search(r"the controller \(pid \d+\) exited with code -9", lines.text()), lines.text()
     # and neither child is left behind
-    assert not _alive(plant_pid) and not _alive(ctrl_pid)
+    assert not alive(plant_pid) and not alive(ctrl_pid)
     # and results.json, if the records hold a flown step, says the run is incomplete
     if (tmp_path / "results.json").exists():
         run = json.loads((tmp_path / "results.json").read_text())["run"]
@@ -296,7 +206,7 @@ def test_ctrl_c_stops_the_launcher_and_both_children(procs, tmp_path) -> None:
     # Then it exits 128 + SIGINT within a few seconds, and its children are gone
     assert launcher.wait(timeout=10.0) == 128 + signal.SIGINT
     assert "SIGINT: stopping the plant and the controller" in lines.text()
-    assert not any(_alive(pid) for pid in pids)
+    assert not any(alive(pid) for pid in pids)
 
 
 def _health(lines: Lines, key: str) -> list[int]:

@@ -71,10 +71,10 @@ from bridge.vehicle_state import HoldEvent, LandEvent
 from controller.config import ControllerConfig
 from mission.encoding import encode, from_mavsdk, to_mavsdk
 from mission.trajectory import HelixTrajectory, PoseWaypointTrajectory
+from tests.support.ports import free_udp_ports
 from tests.support.vehicle_rig import (
     TIMEOUT_S,
     FakeController,
-    free_udp_ports,
     mavsdk_ground_station,
     wait_until,
 )

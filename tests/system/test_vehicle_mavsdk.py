@@ -42,10 +42,10 @@ from controller.config import ControllerConfig
 from controller.model import RobotModel
 from mission.encoding import MissionItem, encode, from_mavsdk, to_mavsdk
 from mission.trajectory import HelixTrajectory, PoseWaypointTrajectory
+from tests.support.ports import free_udp_ports
 from tests.support.vehicle_rig import (
     TIMEOUT_S,
     FakeController,
-    free_udp_ports,
     gcs_drain,
     gcs_recv,
     mavsdk_ground_station,

@@ -48,10 +48,10 @@ from bridge.vehicle_state import Peer
 from controller.config import ControllerConfig
 from mission.encoding import encode, from_mavsdk, to_mavsdk
 from mission.trajectory import HelixTrajectory, PoseWaypointTrajectory
+from tests.support.ports import free_udp_ports
 from tests.support.vehicle_rig import (
     TIMEOUT_S,
     FakeController,
-    free_udp_ports,
     gcs_collect,
     gcs_drain,
     gcs_recv,
@@ -381,24 +381,13 @@ def test_mavsdk_flies_the_mission_on_a_required_link_through_the_signing_proxy(
 # ------------------------------------------------- the main job, signed end to end
 
 
-@pytest.fixture
-def procs() -> Iterator:
-    from tests.system.test_sitl import Procs
-
-    p = Procs()
-    try:
-        yield p
-    finally:
-        p.cleanup()
-
-
 def test_sitl_flies_the_mission_with_the_api_link_required_through_the_proxy(
     procs, tmp_path
 ) -> None:
     # Given the whole chain (`amsitl sitl`) with the API link required: MAVSDK, the
     # mission client, cannot sign, so the launcher re-signs it through its proxy
     from deploy.sitl import free_instance
-    from tests.system.test_sitl import Lines
+    from tests.support.processes import Lines
 
     key_file = tmp_path / "vehicle.key"
     key_file.write_text(KEY.hex() + "\n")

@@ -17,7 +17,7 @@ from controller.clik import (
     null_space_projector_dot,
     null_space_projector_dot_times,
 )
-from tests.conftest import random_state
+from tests.support.states import random_state
 
 
 def test_orientation_error_is_the_half_angle_towards_the_target():

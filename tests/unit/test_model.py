@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from bridge import geometry as co
-from tests.conftest import random_state
+from tests.support.states import random_state
 
 STATES = [random_state(np.random.default_rng(100 + k)) for k in range(24)]
 

@@ -19,7 +19,7 @@ from controller.observer import (
 )
 from plant.disturbances import DisturbanceConfig
 from plant.physics import MeasurementNoise, Plant
-from tests.conftest import random_state
+from tests.support.states import random_state
 
 DT = 0.005
 

@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from bridge.geometry import rotation_from_ypr
 from bridge.vehicle_commander import ARM_FORCE_MAGIC, Commander
 from bridge.vehicle_modes import FlightMode, base_mode, custom_mode, mode_from_custom
 from bridge.vehicle_state import (
@@ -27,47 +26,17 @@ from bridge.vehicle_state import (
     Note,
     Outgoing,
     TakeoffEvent,
-    VehicleState,
 )
-from mission.encoding import decode, encode
-from mission.trajectory import PoseWaypointTrajectory
-
-NAN7 = (math.nan,) * 7
-P_E = np.array([0.2, 0.0, 1.5])
-R_E = rotation_from_ypr([3.0, 0.0, -3.0])
-SETTINGS = {
-    "MIS_TAKEOFF_ALT": 2.5,
-    "MIS_MIN_ALT": 0.3,
-    "MIS_START_TOL": 0.1,
-    "MIS_START_ATOL": 0.35,
-}
-ORIGIN_ALT_M = 488.0
-MISSION = decode(
-    encode(
-        PoseWaypointTrajectory(
-            [(0.0, P_E, [3.0, 0.0, -3.0]), (2.0, P_E + np.array([0.2, 0, 0]), [3.0, 0.0, -3.0])]
-        )
-    )
+from tests.support.commander import (
+    MISSION,
+    NAN7,
+    ORIGIN_ALT_M,
+    P_E,
+    SETTINGS,
+    arm,
+    params,
+    state,
 )
-
-
-def params(*p: float) -> tuple[float, ...]:
-    """Command params 1..7, NaN where not given (as MAVSDK sends unused ones)."""
-    return (*p, *NAN7[len(p) :])
-
-
-def state(**overrides) -> VehicleState:
-    fields = dict(
-        valid=True,
-        p_WB_W_m=np.array([0.0, 0.0, 2.0]),
-        R_WB=np.eye(3),
-        v_WB_W_m_s=np.zeros(3),
-        omega_B_rad_s=np.zeros(3),
-        p_WE_W_m=P_E,
-        R_WE=R_E,
-    )
-    fields.update(overrides)
-    return VehicleState(**fields)
 
 
 @pytest.fixture
@@ -75,12 +44,6 @@ def cmd() -> Commander:
     c = Commander(setting=SETTINGS.__getitem__, origin_alt_msl_m=ORIGIN_ALT_M, state_timeout_s=0.5)
     c.on_state(state(), 0.0)
     return c
-
-
-def arm(c: Commander, now: float = 0.1, force: bool = False) -> int:
-    return c.command(
-        mavlink.MAV_CMD_COMPONENT_ARM_DISARM, params(1, ARM_FORCE_MAGIC if force else 0), now
-    ).result
 
 
 def set_mode(c: Commander, mode: FlightMode, now: float = 0.1):

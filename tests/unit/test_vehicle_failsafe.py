@@ -22,7 +22,7 @@ from bridge.vehicle_state import (
     MissionState,
     Note,
 )
-from tests.unit.test_vehicle_commander import MISSION, ORIGIN_ALT_M, SETTINGS, arm, params, state
+from tests.support.commander import MISSION, ORIGIN_ALT_M, SETTINGS, arm, params, state
 
 GCS, API = 0, 1
 FAILSAFE = {"COM_DL_LOSS_T": 10.0, "COM_OF_LOSS_T": 1.0, "COM_FAIL_ACT_T": 5.0}

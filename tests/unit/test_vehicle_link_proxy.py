@@ -5,7 +5,7 @@ from __future__ import annotations
 from pymavlink.dialects.v20 import common as mavlink
 
 from bridge.link_proxy import LinkProxy, content_key, message_id
-from tests.support.vehicle_rig import free_udp_ports
+from tests.support.ports import free_udp_ports
 
 
 def frames(msg: mavlink.MAVLink_message, n: int) -> list[bytes]:

@@ -37,7 +37,7 @@ from bridge.vehicle_state import (
 )
 from controller.config import ControllerConfig
 from mission.validation import MissionLimits, mission_validator
-from tests.unit.test_vehicle_commander import MISSION, P_E, R_E
+from tests.support.commander import MISSION, P_E, R_E
 
 
 class Clock:
