@@ -29,14 +29,13 @@ from bridge.arm_messages import TorqueCmd
 from bridge.hil import HilEncoder, encode_hil_actuator_controls
 from bridge.robot_description import RobotDescription
 from deploy.sitl import free_instance
+from tests.support.failure_codes import GARBAGE, GPS, GYRO, MOTOR, OFF, OK, SERVO, SLOW, STUCK, VIO
 from tests.support.plant_rig import FakeAutopilot, PlantProcess, health_values
 from tests.support.processes import REPO
 
 FRAME_US = 5000
 T_FAIL_US = 100_000  # failures are injected in front of the answer to this frame
 T_OK_US = 300_000  # ... and restored here
-MOTOR, SERVO, GYRO, GPS, VIO = 101, 102, 0, 4, 6
-OFF, STUCK, GARBAGE, OK, SLOW = 1, 2, 3, 0, 5
 
 
 def _inject(unit: int, kind: int, instance: int = 0, *, p1: float | None = None) -> bytes:

@@ -2,11 +2,6 @@
 
 from __future__ import annotations
 
-import shutil
-import signal
-import subprocess
-import sys
-import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -15,7 +10,7 @@ from rerun.chunk import RrdReader
 
 from bridge import rerun_scene as scene
 from bridge.geometry import quat_wxyz_from_rotation, rotation_from_ypr
-from bridge.rerun_log import RunRecorder, new_recording_id
+from bridge.rerun_log import RunRecorder
 from bridge.rerun_sink import (
     DEFAULT_CONNECT_URL,
     RerunSinkError,
@@ -24,32 +19,9 @@ from bridge.rerun_sink import (
     web_viewer_address,
 )
 from tests.support.rerun_rows import rows_per_entity
+from tests.support.rerun_steps import DT_S, synthetic_step
 
 N_STEPS = 400
-DT_S = 0.005
-
-
-# ----------------------------------------------------------------------- helpers
-def synthetic_step(k: int, xi0: np.ndarray) -> dict:
-    """A plausible control step at t = k * DT_S: a slow drift plus every series."""
-    t = k * DT_S
-    xi = xi0 + 0.1 * np.sin(t + np.arange(12))
-    return dict(
-        t_s=t,
-        xi=xi,
-        p_e_d=np.array([np.cos(t), np.sin(t), 1.5]),
-        rotor_forces_n=np.full(8, 6.4) + 0.1 * np.sin(t + np.arange(8)),
-        joint_torques_nm=0.2 * np.cos(t + np.arange(6)),
-        disturbance_n=np.array([5.8 * np.sin(t), 5.8 * np.cos(t), 1.6, 0.1, 0.1, 0.1]),
-        ee_pos_err_m=0.01 * t,
-        ee_ori_err_rad=0.02,
-        vehicle_pos_err_m=0.03,
-        vehicle_att_err_rad=0.04,
-        joint_err_rad=0.05,
-        delta_hat_norm=float(k),
-        status=0,
-        saturated=k % 2 == 0,
-    )
 
 
 @pytest.fixture(scope="module")
@@ -273,90 +245,9 @@ def test_a_failing_sink_is_counted_and_never_raised(tmp_path: Path, monkeypatch)
         rec.close()
 
 
-@pytest.mark.filterwarnings("ignore:RRD file has no footer")
-def test_a_killed_process_leaves_what_it_flushed(tmp_path: Path) -> None:
-    path = tmp_path / "killed.rrd"
-    script = textwrap.dedent(
-        f"""
-        import os, signal, time
-        from bridge.rerun_log import RunRecorder
-        rec = RunRecorder(sink="save={path}", recording_id="k", flush_every=50)
-        for k in range(120):
-            rec.log_step(t_s=k * 0.005, ee_pos_err_m=0.1)
-        time.sleep(0.3)  # Rerun's writer thread: its batches are due within ~10 ms
-        os.kill(os.getpid(), signal.SIGKILL)
-        """
-    )
-    proc = subprocess.run(
-        [sys.executable, "-c", script], cwd=Path(__file__).parents[2], timeout=60, check=False
-    )
-    assert proc.returncode == -signal.SIGKILL
-    assert rows_per_entity(path)["/plots/ee_error/position_m"] == 100  # two flushes of 50
-
-
-@pytest.mark.filterwarnings("ignore:RRD file has no footer")
-def test_an_exit_without_close_still_writes_the_last_block(tmp_path: Path) -> None:
-    path = tmp_path / "exit.rrd"
-    script = textwrap.dedent(
-        f"""
-        from bridge.rerun_log import RunRecorder
-        rec = RunRecorder(sink="save={path}", recording_id="e")
-        for k in range(120):
-            rec.log_step(t_s=k * 0.005, ee_pos_err_m=0.1)
-        """
-    )
-    subprocess.run(
-        [sys.executable, "-c", script], cwd=Path(__file__).parents[2], timeout=60, check=True
-    )
-    assert rows_per_entity(path)["/plots/ee_error/position_m"] == 120
-
-
-def test_log_run_writes_a_real_in_process_run(tmp_path: Path, desc) -> None:
-    from deploy.scenario import Scenario, run_in_process
-
-    log = run_in_process("adaptive", Scenario(seed=0, duration_s=1.0), desc=desc)
-    before = log.arrays()
-    path = tmp_path / "real.rrd"
-    with RunRecorder(
-        sink=f"save={path}", recording_id=new_recording_id(), desc=desc, strict=True
-    ) as rec:
-        rec.log_run(log)
-    rows = rows_per_entity(path)
-    assert rows["/plots/ee_error/position_m"] == len(log.t_s) == 200
-    assert rows["/plots/thrust_n"] == len(log.t_s)
-    assert rows["/world/ee_trail"] == len(log.t_s) // 4
-    assert rows["/world/vehicle"] == len(log.t_s) // 4  # the RunLog keeps the true xi
-    after = log.arrays()
-    assert all(np.array_equal(before[k], after[k]) for k in before)
-
-
 def test_recorder_arguments_are_checked() -> None:
     with pytest.raises(ValueError, match="decimation_3d"):
         RunRecorder(sink="save=x.rrd", recording_id="x", decimation_3d=0)
     with pytest.raises(RerunSinkError):
         RunRecorder(sink="bogus", recording_id="x")
     assert not Path("x.rrd").exists()  # checked before anything is opened
-
-
-# ----------------------------------------------------------------------- web viewer
-@pytest.mark.skipif(
-    shutil.which("chromium") is None,
-    reason="no headless Chromium here (.ci/run installs Debian's chromium)",
-)
-def test_the_web_viewer_draws_the_scene(tmp_path: Path, desc) -> None:
-    from tests.support.web_viewer import colourful_fraction, free_port, screenshot_when_drawn
-
-    web_port, grpc_port = free_port(), free_port()
-    rec = RunRecorder(sink=f"web={web_port}:{grpc_port}", recording_id="web", desc=desc)
-    try:
-        xi0 = desc.initial_xi()
-        for k in range(N_STEPS):
-            rec.log_step(**synthetic_step(k, xi0))
-        rec.flush()
-        assert rec.address is not None
-        png = screenshot_when_drawn(rec.address, profile=tmp_path, timeout_s=60)
-        (tmp_path / "viewer.png").write_bytes(png)
-        frac = colourful_fraction(png)
-        assert frac > 0.02, f"viewer looks blank ({frac:.1%} coloured), see {tmp_path}/viewer.png"
-    finally:
-        rec.close()

@@ -208,18 +208,6 @@ def test_the_view_check_names_each_empty_view(tmp_path: Path) -> None:
         assert name in empty, name
 
 
-def test_reproduce_recordings_fill_every_view_of_their_blueprint(tmp_path: Path, desc) -> None:
-    from deploy.reproduce import write_recordings
-    from deploy.scenario import Scenario, run_in_process
-    from tests.support.rerun_views import assert_every_view_has_data
-
-    log = run_in_process("adaptive", Scenario(seed=0, duration_s=0.5), desc=desc)
-    (path,) = write_recordings({"adaptive": log.arrays()}, tmp_path, seed=0)
-    views = assert_every_view_has_data(path)
-    assert len(views) == 10  # Figs 3-8 and the adaptive norm: no vehicle in-process
-    assert all(v.kind != "TextLog" for v in views)
-
-
 def test_frames_without_steps_flush_their_samples_too(tmp_path: Path) -> None:
     # Given a process that only ticks (disarmed: no control steps), 10 steps a block
     path = tmp_path / "ticks.rrd"
