@@ -40,6 +40,26 @@ def kill_group(pid: int) -> None:
             kill(pid, signal.SIGKILL)
 
 
+def start_cli(*args: str, stdout=subprocess.DEVNULL) -> subprocess.Popen:
+    """``python -m deploy.cli *args`` from `REPO` in its own session, stderr piped, unbuffered."""
+    return subprocess.Popen(
+        [sys.executable, "-m", "deploy.cli", *args],
+        cwd=REPO,
+        stdin=subprocess.DEVNULL,
+        stdout=stdout,
+        stderr=subprocess.PIPE,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        start_new_session=True,
+    )
+
+
+def stop(proc: subprocess.Popen) -> None:
+    """SIGKILL ``proc``'s process group if it still runs, and reap it."""
+    if proc.poll() is None:
+        kill_group(proc.pid)
+    proc.wait(5.0)
+
+
 class Procs:
     """Processes started by a test, killed by PID / process group in a finally."""
 
@@ -48,15 +68,7 @@ class Procs:
         self.pids: list[int] = []  # grandchildren the launcher reported
 
     def start(self, *args: str, stdout: bool = False) -> subprocess.Popen:
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "deploy.cli", *args],
-            cwd=REPO,
-            stdin=subprocess.DEVNULL,
-            stdout=subprocess.PIPE if stdout else subprocess.DEVNULL,
-            stderr=subprocess.PIPE,
-            env={**os.environ, "PYTHONUNBUFFERED": "1"},
-            start_new_session=True,
-        )
+        proc = start_cli(*args, stdout=subprocess.PIPE if stdout else subprocess.DEVNULL)
         self.started.append(proc)
         return proc
 
@@ -64,9 +76,7 @@ class Procs:
         for pid in self.pids:
             kill_group(pid)
         for proc in self.started:
-            if proc.poll() is None:
-                kill_group(proc.pid)
-            proc.wait(5.0)
+            stop(proc)
 
 
 class Lines:

@@ -21,6 +21,7 @@ from bridge.vehicle import VehicleEndpoint
 from bridge.vehicle_state import ArmEvent, HoldEvent, LandEvent, MissionStartEvent, VehicleState
 
 TIMEOUT_S = 10.0
+MISSION_S = 60.0  # the paper's helix: 55 s of motion, 5 s of hover
 #: MAVSDK's message timeout in these tests [s]; its default is 0.5 s (module notes).
 MAVSDK_TIMEOUT_S = 1.0
 

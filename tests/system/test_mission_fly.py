@@ -1,47 +1,46 @@
-"""The mission layer through the real processes: plant + controller, MAVSDK, MAVProxy, the CLI.
+"""The vehicle through its clients: MAVSDK, a raw ground station, MAVProxy, the CLI.
 
-One rig for the module: ``amsitl plant`` (strict lockstep, seed 0, truth record)
-and ``amsitl controller`` (adaptive law, vehicle endpoint on four UDP links:
-a raw pymavlink ground station, this process's MAVSDK, MAVProxy and the
-``amsitl mission fly`` client). The controller's start gate holds the plant
-at t = 0 while the tests probe it, so the paper's helix flown by the last test
-starts with the plant's clock, and the in-process run of the same law and seed
-(started at once in a subprocess, in parallel) is its reference.
+Two rigs (`tests/system/conftest.py`), each shared by the module's tests that name it;
+they run in file order, one rig after the other:
 
-Tests run in file order and share the rig; each one restores what it changes
-(a parameter set is set back) so that the final flight is the reference run.
-Every process is killed by PID in the fixture's finally; every wait is bounded.
+* ``endpoint``: the vehicle endpoint (`bridge.vehicle`) in its own thread on two UDP
+  links, driven by a fake controller that publishes a vehicle state at 50 Hz, applies
+  the endpoint's events and runs the mission clock 20 times faster than wall time (no
+  physics). MAVSDK (mavsdk 4.1.0, its C++ core in this process: no mavsdk_server to
+  leak) is on the API link, ``udpin://127.0.0.1:<port>``; a raw pymavlink ground
+  station on the GCS link, for what MAVSDK cannot send (an unknown command, an upload
+  stopped half-way) and to read STATUSTEXT.
+* ``processes``: ``amsitl plant`` (strict lockstep, seed 0, truth record) and ``amsitl
+  controller`` (adaptive law, vehicle endpoint on four UDP links: the raw ground
+  station, MAVSDK, MAVProxy and the ``amsitl mission fly`` client). The controller's
+  start gate holds the plant at t = 0 while the tests probe it, so the paper's helix
+  flown by its last test starts with the plant's clock, and the in-process run of the
+  same law and seed (started at once in a subprocess, in parallel) is its reference.
+
+What both must do alike is one test run on both rigs. Each test brings the vehicle
+into the state it needs and restores what it changes (a parameter set is set back),
+so that the processes' final flight is the reference run. Every process is killed by
+PID in a finally; every wait is bounded.
 """
 
 from __future__ import annotations
 
-import contextlib
 import json
 import math
-import os
 import re
-import signal
 import subprocess
-import sys
-import threading
 import time
-from collections.abc import Iterator
-from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import pytest
-from mavsdk import ComponentType, Configuration, Mavsdk, log_subscribe, log_unsubscribe
-from mavsdk.plugins.action import Action
-from mavsdk.plugins.mission_raw import MissionRaw, MissionRawError
-from mavsdk.plugins.param import Param, ParamError, ParamResult
+from mavsdk.plugins.action import ActionError, ActionResult
+from mavsdk.plugins.mission_raw import MissionRawError
+from mavsdk.plugins.param import ParamError, ParamResult
 from mavsdk.plugins.telemetry import FlightMode as MavsdkFlightMode
-from mavsdk.plugins.telemetry import Telemetry
-from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
 from bridge.mission_protocol import message_from_item
-from bridge.vehicle_state import Peer
+from bridge.vehicle_state import HoldEvent, LandEvent, MissionStartEvent, ParamEvent, Peer
 from deploy.scenario import metrics
 from deploy.sitl import free_instance, merge_records
 from mission.client import case_study_start_pose
@@ -49,184 +48,31 @@ from mission.encoding import encode, from_mavsdk, to_mavsdk
 from mission.flight import parse_figures
 from mission.trajectory import HelixTrajectory, PoseWaypointTrajectory
 from tests.support.ports import free_udp_ports, random_port_base
-from tests.support.processes import MAVPROXY, REPO, Lines
-from tests.support.vehicle_rig import (
-    gcs_drain,
-    gcs_recv,
-    statustext,
-    wait_until,
-)
+from tests.support.processes import MAVPROXY, REPO, Lines, start_cli, stop
+from tests.support.vehicle_rig import MISSION_S, gcs_drain, gcs_recv, statustext, wait_until
 
-TIMEOUT_S = 10.0
-MISSION_S = 60.0  # the paper's helix: 55 s of motion, 5 s of hover
-REFERENCE = """
-import json
-import numpy as np
-import deploy.scenario as sc
-from bridge.geometry import orientation_error
-from controller.model import RobotModel
-from mission.flight import TrackingAccumulator, figures_text
-
-class Loop(sc.ControlLoop):
-    # The vehicle's figures come from the estimate: the same accumulation, in-process.
-    acc = TrackingAccumulator()
-
-    def step(self, t_s, xi_meas, **kw):
-        out = super().step(t_s, xi_meas, **kw)
-        if out is not None and t_s < 60.0:
-            if not hasattr(self, "tel"):
-                self.tel = RobotModel(self.robot.desc)
-            p, R = self.tel.end_effector_pose(self.estimator.xi)
-            e_o = float(np.linalg.norm(orientation_error(R, out.ref.R_WE)))
-            self.acc.add(t_s, float(np.linalg.norm(out.ref.p_W_m - p)), e_o)
-        return out
-
-sc.ControlLoop = Loop
-m = sc.metrics(sc.run_in_process("adaptive", sc.Scenario(seed=0)))
-print(json.dumps({"truth": m, "estimate": figures_text(Loop.acc.figures())}))
-"""
+BOTH = pytest.mark.parametrize("rig", ["endpoint", "processes"], indirect=True)
+ENDPOINT = pytest.mark.parametrize("rig", ["endpoint"], indirect=True)
+PROCESSES = pytest.mark.parametrize("rig", ["processes"], indirect=True)
 
 
 def same_items(a, b) -> bool:
     return len(a) == len(b) and all(x.same_as(y) for x, y in zip(a, b, strict=True))
 
 
-def _cli(*args: str, stdout=subprocess.DEVNULL) -> subprocess.Popen:
-    return subprocess.Popen(
-        [sys.executable, "-m", "deploy.cli", *args],
-        cwd=REPO,
-        stdin=subprocess.DEVNULL,
-        stdout=stdout,
-        stderr=subprocess.PIPE,
-        env={**os.environ, "PYTHONUNBUFFERED": "1"},
-        start_new_session=True,
-    )
+def ensure_disarmed(rig) -> None:
+    """Disarm the endpoint rig's vehicle if armed."""
+    if rig.endpoint.status().armed:
+        rig.action.kill()  # forced disarm (the fake vehicle hovers: a plain disarm is refused)
+    assert wait_until(lambda: not rig.fake.armed)
 
 
-def _heartbeats(gcs: mavutil.mavfile, stop: threading.Event) -> None:
-    while not stop.wait(0.5):
-        gcs.mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+# ------------------------------------------------------------------- at rest, disarmed
 
 
-def _kill(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait(5.0)
-
-
-@dataclass
-class Rig:
-    plant: subprocess.Popen
-    controller: subprocess.Popen
-    controller_lines: Lines
-    plant_lines: Lines
-    reference: subprocess.Popen
-    gcs: mavutil.mavfile
-    mission: MissionRaw
-    action: Action
-    param: Param
-    telemetry: Telemetry
-    texts: list[str]
-    helix_items: tuple
-    mavproxy_port: int
-    client_port: int
-    record: Path
-
-
-@pytest.fixture(scope="module")
-def rig(tmp_path_factory) -> Iterator[Rig]:
-    out = tmp_path_factory.mktemp("mission_fly")
-    n = free_instance()
-    gcs_port, api_port, mavproxy_port, client_port = free_udp_ports(4, start=random_port_base())
-    record = out / "plant_record.npz"
-    duration = repr(MISSION_S + 0.5)
-    procs: list[subprocess.Popen] = []
-    # The reference runs beside the rig (the lockstep pair keeps about one core busy).
-    reference = subprocess.Popen(
-        [sys.executable, "-c", REFERENCE],
-        cwd=REPO,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.DEVNULL,
-        start_new_session=True,
-    )
-    procs.append(reference)
-    plant = _cli(
-        "plant", "--instance", str(n), "--timeout", "120", "--duration", duration,
-        "--seed", "0", "--record", str(record),
-    )  # fmt: skip
-    procs.append(plant)
-    controller = _cli(
-        "controller", "--instance", str(n), "--duration", duration,
-        "--gcs-link", f"udpout:127.0.0.1:{gcs_port}",
-        "--api-link", f"udpout:127.0.0.1:{api_port}",
-        "--extra-link", f"udpout:127.0.0.1:{mavproxy_port}",
-        "--extra-link", f"udpout:127.0.0.1:{client_port}",
-        "--log", str(out / "controller_log.npz"),
-    )  # fmt: skip
-    procs.append(controller)
-    lines = Lines(controller)
-    plant_lines = Lines(plant)
-    log_subscribe(lambda *_: True)  # keep MAVSDK's console output out of the test log
-    gcs = core = beats = None
-    try:
-        lines.wait_for("holding the plant at its first frame", timeout_s=30.0)
-        gcs = mavutil.mavlink_connection(
-            f"udpin:127.0.0.1:{gcs_port}", source_system=255, source_component=190, dialect="common"
-        )
-        assert gcs.wait_heartbeat(timeout=TIMEOUT_S) is not None
-        # A ground station sends its heartbeat: a silent one is a lost GCS link, and losing
-        # it mid-mission is the vehicle's HOLD-then-LAND failsafe (COM_DL_LOSS_T).
-        beating = threading.Event()
-        beats = threading.Thread(target=_heartbeats, args=(gcs, beating), daemon=True)
-        beats.start()
-        core = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
-        core.add_any_connection(f"udpin://127.0.0.1:{api_port}")
-        system = core.first_autopilot(TIMEOUT_S)
-        assert system is not None, "MAVSDK found no autopilot"
-        p0, R0 = case_study_start_pose()
-        # The API link's loss time is PX4's 1 s; with other suites on the same 2 cores a 1 s
-        # stall of this process is no lost link, and would land the vehicle mid-helix.
-        param = Param(system)
-        param.set_param_float("COM_OF_LOSS_T", 5.0)
-        texts: list[str] = []
-        telemetry = Telemetry(system)
-        telemetry.subscribe_status_text(lambda st, _ud=None: texts.append(st.text))
-        yield Rig(
-            plant=plant,
-            controller=controller,
-            controller_lines=lines,
-            plant_lines=plant_lines,
-            reference=reference,
-            gcs=gcs,
-            mission=MissionRaw(system),
-            action=Action(system),
-            param=param,
-            telemetry=telemetry,
-            texts=texts,
-            helix_items=encode(HelixTrajectory(p0_W_m=p0, R0_WE=R0)),
-            mavproxy_port=mavproxy_port,
-            client_port=client_port,
-            record=record,
-        )
-    finally:
-        if beats is not None:
-            beating.set()
-            beats.join(2.0)
-        if core is not None:
-            core.destroy()
-        log_unsubscribe()
-        if gcs is not None:
-            gcs.close()
-        for p in procs:
-            _kill(p)
-
-
-# ------------------------------------------------------------------- at the gate
-
-
+@BOTH
 def test_the_vehicle_waits_in_hold_with_a_valid_state(rig) -> None:
-    # The plant is held at t = 0 by the start gate; the vehicle reports a state there.
+    # (processes: the plant is held at t = 0 by the start gate; the vehicle reports a state there)
     assert wait_until(lambda: rig.telemetry.flight_mode() == MavsdkFlightMode.HOLD)
     assert wait_until(lambda: rig.telemetry.health().is_armable)
     assert rig.telemetry.armed() is False
@@ -234,36 +80,77 @@ def test_the_vehicle_waits_in_hold_with_a_valid_state(rig) -> None:
     assert (hb.type, hb.autopilot) == (mavlink.MAV_TYPE_OCTOROTOR, mavlink.MAV_AUTOPILOT_PX4)
 
 
+@ENDPOINT
+def test_mavsdk_and_the_ground_station_see_the_fake_vehicles_telemetry(rig) -> None:
+    assert wait_until(lambda: abs(rig.telemetry.position().absolute_altitude_m - 490.0) < 0.01)
+    err = gcs_recv(rig.gcs, "NAMED_VALUE_FLOAT", lambda m: m.name == "EE_EPOS")
+    assert err.value == pytest.approx(math.sqrt(0.004**2 + 0.002**2 + 0.001**2), rel=1e-6)
+
+
+@ENDPOINT
+def test_arming_is_refused_without_a_valid_state(rig) -> None:
+    ensure_disarmed(rig)
+    rig.fake.valid = False
+    try:
+        time.sleep(0.1)
+        gcs_drain(rig.gcs)
+        with pytest.raises(ActionError) as info:
+            rig.action.arm()
+        assert info.value.result == ActionResult.COMMAND_DENIED
+        assert "state estimate not valid" in statustext(rig.gcs, "arming refused")
+        assert not rig.endpoint.status().armed
+    finally:
+        rig.fake.valid = True
+
+
+@BOTH
 def test_start_with_no_mission_is_refused(rig) -> None:
+    rig.mission.clear_mission()
+    assert wait_until(lambda: rig.stored() == ())
     gcs_drain(rig.gcs)
-    with pytest.raises(MissionRawError):
+    with pytest.raises(MissionRawError):  # MAVSDK reports the DENIED ack as ERROR
         rig.mission.start_mission()
     assert statustext(rig.gcs, "mission refused") == "mission refused: no mission uploaded"
 
 
+@BOTH
 def test_unknown_command_is_unsupported(rig) -> None:
     rig.gcs.mav.command_long_send(1, 1, 31999, 0, 0, 0, 0, 0, 0, 0, 0)
     ack = gcs_recv(rig.gcs, "COMMAND_ACK", lambda m: m.command == 31999)
     assert ack.result == mavlink.MAV_RESULT_UNSUPPORTED
 
 
+@BOTH
 @pytest.mark.parametrize("value", [math.nan, 1e9])
 def test_bad_parameter_is_refused_and_the_law_keeps_its_gain(rig, value) -> None:
     gcs_drain(rig.gcs)
-    mark = len(rig.controller_lines.lines)
+    mark = len(rig.law_log())
     with pytest.raises(ParamError) as info:
         rig.param.set_param_float("MB_KPP_X", value)
     assert info.value.result == ParamResult.VALUE_OUT_OF_RANGE
     assert "MB_KPP_X" in statustext(rig.gcs, "refused")
     assert rig.param.get_param_float("MB_KPP_X") == 12.0
-    assert "parameter MB_KPP_X" not in "\n".join(rig.controller_lines.lines[mark:])
+    assert "MB_KPP_X" not in "\n".join(rig.law_log()[mark:])
 
 
+@ENDPOINT
+def test_good_parameter_reaches_the_controller(rig) -> None:
+    try:
+        rig.param.set_param_float("MB_KPP_X", 13.5)
+        assert rig.param.get_param_float("MB_KPP_X") == 13.5
+        assert wait_until(
+            lambda: ParamEvent("MB_KPP_X", 13.5, ("model_based", "K_pP", 0)) in rig.fake.events
+        )
+    finally:
+        rig.param.set_param_float("MB_KPP_X", 12.0)
+
+
+@PROCESSES
 def test_the_client_shows_the_vehicles_reason_for_an_out_of_workspace_helix(rig) -> None:
     # Given a helix whose start is 1.5 m below the end-effector (its path crosses the ground)
     p0, _ = case_study_start_pose()
     low = p0 - np.array([0.0, 0.0, 1.5])
-    client = _cli(
+    client = start_cli(
         "mission", "fly", "helix", "--start", *(f"{v:.6f}" for v in low), "--no-progress",
         "--connect", f"udpin://127.0.0.1:{rig.client_port}",
     )  # fmt: skip
@@ -271,7 +158,7 @@ def test_the_client_shows_the_vehicles_reason_for_an_out_of_workspace_helix(rig)
         code = client.wait(timeout=30.0)
         err = client.stderr.read().decode()
     finally:
-        _kill(client)
+        stop(client)
     # Then it exits 4 with the vehicle's reason, and nothing was stored
     assert code == 4, err
     assert "refused the mission upload" in err and "leaves the workspace" in err, err
@@ -281,12 +168,53 @@ def test_the_client_shows_the_vehicles_reason_for_an_out_of_workspace_helix(rig)
 # ---------------------------------------------------------------- the paper's helix
 
 
+# ---------------------------------------------------------------- the paper's helix
+
+
+@BOTH
 def test_the_paper_helix_uploads_and_downloads_identical(rig) -> None:
     rig.mission.upload_mission(to_mavsdk(rig.helix_items))
     assert same_items(from_mavsdk(rig.mission.download_mission()), rig.helix_items)
+
+
+@PROCESSES
+def test_the_controller_accepts_the_uploaded_helix(rig) -> None:
     rig.controller_lines.wait_for("mission accepted: helix, 5 items, 60.0 s")
 
 
+@ENDPOINT
+def test_the_uploaded_helix_flies_and_a_new_upload_is_refused_meanwhile(rig) -> None:
+    ensure_disarmed(rig)
+    progress: list[tuple[int, int]] = []
+    rig.mission.subscribe_mission_progress(
+        lambda p, _ud=None: progress.append((p.current, p.total))
+    )
+    rig.action.arm()
+    assert wait_until(lambda: rig.telemetry.armed())
+    rig.mission.start_mission()
+    assert wait_until(lambda: rig.telemetry.flight_mode() == MavsdkFlightMode.MISSION)
+    # While it flies, a new upload is refused (raw GCS: MAVSDK would reset its progress
+    # total to the refused mission's count) and the stored mission stays.
+    rig.gcs.mav.mission_count_send(1, 1, 3, 0)
+    ack = gcs_recv(rig.gcs, "MISSION_ACK")
+    assert ack.type == mavlink.MAV_MISSION_DENIED
+    assert wait_until(lambda: (5, 5) in progress), progress
+    assert [c for c, _ in progress] == sorted(c for c, _ in progress)  # never backwards
+    assert same_items(rig.stored(), rig.helix_items)
+
+
+@ENDPOINT
+def test_out_of_workspace_helix_is_refused_and_the_mission_kept(rig) -> None:
+    p_e, R_e = rig.fake.p_WE_W_m, rig.fake.R_WE
+    low = encode(HelixTrajectory(p0_W_m=p_e - np.array([0.0, 0.0, 1.5]), R0_WE=R_e))
+    gcs_drain(rig.gcs)
+    with pytest.raises(MissionRawError):
+        rig.mission.upload_mission(to_mavsdk(low))
+    assert "leaves the workspace" in statustext(rig.gcs, "mission rejected")
+    assert same_items(from_mavsdk(rig.mission.download_mission()), rig.helix_items)
+
+
+@PROCESSES
 def test_mavproxy_sees_the_vehicle_sets_a_live_parameter_and_lists_the_mission(rig) -> None:
     # Given MAVProxy, a real ground station, headless with its commands on stdin
     script = [
@@ -313,7 +241,7 @@ def test_mavproxy_sees_the_vehicle_sets_a_live_parameter_and_lists_the_mission(r
         proc.stdin.close()
         text = proc.stdout.read().decode(errors="replace") if proc.wait(10.0) is not None else ""
     finally:
-        _kill(proc)
+        stop(proc)
     # Then it saw the heartbeat and the PX4 mode (AUTO.LOITER, our HOLD) and every parameter
     assert "Detected vehicle 1:1" in text, text
     assert "Mode LOITER" in text, text
@@ -328,9 +256,10 @@ def test_mavproxy_sees_the_vehicle_sets_a_live_parameter_and_lists_the_mission(r
     assert "31005" in text, text
 
 
+@BOTH
 def test_an_upload_stopped_half_way_keeps_the_helix(rig) -> None:
     # Given another mission (only its first two items will be sent)
-    p0, _ = case_study_start_pose()
+    p0 = rig.p0_WE_W_m
     other = encode(PoseWaypointTrajectory([(1.0 * k, p0, [0.0, 0.0, 0.0]) for k in range(5)]))
     gcs = rig.gcs
     gcs_drain(gcs)
@@ -338,12 +267,57 @@ def test_an_upload_stopped_half_way_keeps_the_helix(rig) -> None:
     for k in (0, 1):
         gcs_recv(gcs, "MISSION_REQUEST_INT", lambda m, k=k: m.seq == k)
         gcs.mav.send(message_from_item(other[k], Peer(0, 1, 1)))
-    # The ground station goes silent: the vehicle re-requests (1 s, 5 times), then gives up.
-    ack = gcs_recv(gcs, "MISSION_ACK", timeout_s=10.0)
+    # The ground station goes silent: the vehicle re-requests, then gives up.
+    ack = gcs_recv(gcs, "MISSION_ACK", timeout_s=rig.cancel_timeout_s)
     assert ack.type == mavlink.MAV_MISSION_OPERATION_CANCELLED
     assert same_items(from_mavsdk(rig.mission.download_mission()), rig.helix_items)
 
 
+@ENDPOINT
+def test_the_intact_mission_flies_again_from_its_start(rig) -> None:
+    # Given the helix kept through the upload stopped half-way above
+    n_starts = sum(isinstance(e, MissionStartEvent) for e in rig.fake.events)
+    rig.mission.start_mission()
+    assert wait_until(
+        lambda: sum(isinstance(e, MissionStartEvent) for e in rig.fake.events) == n_starts + 1
+    )
+    assert wait_until(lambda: rig.endpoint.commander.reached == len(rig.helix_items))
+
+
+@ENDPOINT
+def test_500_waypoint_mission_upload_time(rig, record_property) -> None:
+    ensure_disarmed(rig)
+    p_e = rig.fake.p_WE_W_m
+    ypr = np.array([math.pi, -0.0292, -math.pi])
+    waypoints = [
+        (0.5 * k, p_e + 0.1 * np.array([math.cos(k / 20), math.sin(k / 20), k / 500]), ypr)
+        for k in range(500)
+    ]
+    items = encode(PoseWaypointTrajectory(waypoints))
+    t0 = time.monotonic()
+    rig.mission.upload_mission(to_mavsdk(items))
+    upload_s = time.monotonic() - t0
+    t0 = time.monotonic()
+    back = from_mavsdk(rig.mission.download_mission())
+    download_s = time.monotonic() - t0
+    record_property("upload_501_items_s", round(upload_s, 3))
+    record_property("download_501_items_s", round(download_s, 3))
+    print(f"501-item mission: upload {upload_s:.2f} s, download {download_s:.2f} s")
+    assert same_items(back, items)
+    assert upload_s < 20.0
+    assert rig.endpoint.commander.mission is not None
+    assert len(rig.endpoint.commander.mission.items) == 501
+
+
+@ENDPOINT
+def test_the_api_link_never_counted_as_lost(rig) -> None:
+    # MAVSDK heartbeats at 1 Hz only; its answers to the endpoint's PING probes kept
+    # the 1 s loss time (COM_OF_LOSS_T) from firing during every flight above.
+    assert rig.endpoint.status().links_lost == ()
+    assert not [e for e in rig.fake.events if isinstance(e, HoldEvent | LandEvent) and e.reason]
+
+
+@PROCESSES
 def test_the_paper_helix_flies_and_agrees_with_the_in_process_run(rig, record_property) -> None:
     # Given the helix stored (intact after the cancelled upload), at the gate
     mark = len(rig.texts)
@@ -409,14 +383,14 @@ def test_arming_without_a_state_is_refused_and_the_client_says_why() -> None:
     n = free_instance()
     (api_port,) = free_udp_ports(1, start=random_port_base())
     gcs_port = free_udp_ports(1, start=random_port_base())[0]
-    controller = _cli(
+    controller = start_cli(
         "controller", "--instance", str(n), "--connect-timeout", "60",
         "--api-link", f"udpout:127.0.0.1:{api_port}", "--gcs-link", f"udpout:127.0.0.1:{gcs_port}",
     )  # fmt: skip
     client = None
     try:
         Lines(controller).wait_for("vehicle endpoint", timeout_s=30.0)
-        client = _cli(
+        client = start_cli(
             "mission", "fly", "helix", "--turns", "0.5", "--duration", "10", "--no-progress",
             "--connect-timeout", "3", "--connect", f"udpin://127.0.0.1:{api_port}",
         )  # fmt: skip
@@ -425,7 +399,7 @@ def test_arming_without_a_state_is_refused_and_the_client_says_why() -> None:
     finally:
         for p in (client, controller):
             if p is not None:
-                _kill(p)
+                stop(p)
     # Then the upload passes, the arming is refused (exit 4) with the vehicle's reason
     assert code == 4, err
     assert "downloaded back identical" in err, err

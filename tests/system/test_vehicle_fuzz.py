@@ -1,7 +1,7 @@
 """Fuzzing the vehicle endpoint's receive path (`bridge.vehicle`), property-based (hypothesis).
 
 The endpoint is driven by hand (``step(now)`` with a fake clock, no thread) on
-one loopback UDP link, as in ``tests/unit/test_vehicle_endpoint.py``: the
+one loopback UDP link, as in ``tests/system/test_vehicle_endpoint.py``: the
 bytes go through the real socket, `bridge.hil.HilDecoder` framing and the
 dispatch. Inputs, each in one or more datagrams:
 
