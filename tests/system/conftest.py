@@ -9,13 +9,16 @@
   ``"endpoint"``, the vehicle endpoint in a thread driven by a fake controller (no
   physics, the mission clock 20 times faster than wall time), or ``"processes"``,
   ``amsitl plant`` and ``amsitl controller`` at the controller's start gate. A module
-  shares each rig: its tests run in file order, one rig after the other.
+  shares each rig: its tests run in file order, one rig after the other;
+* ``zdir``, ``foreign``: the shipped Zenoh security files beside the secrets they name,
+  and another trust domain's secrets (`tests.support.zenoh_arm`).
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -48,6 +51,7 @@ from tests.support.plant_rig import FakeAutopilot, Hover, PlantProcess
 from tests.support.ports import free_udp_ports, random_port_base
 from tests.support.processes import REPO, Lines, Procs, start_cli, stop
 from tests.support.vehicle_rig import MISSION_S, TIMEOUT_S, FakeController, mavsdk_ground_station
+from tests.support.zenoh_arm import SHIPPED, make_secrets
 
 
 @pytest.fixture
@@ -372,3 +376,24 @@ def rig(request, tmp_path_factory) -> Iterator[ClientRig]:
         raise pytest.UsageError(f"{request.node.name}: parametrize rig with endpoint/processes")
     with rig_cm as made:
         yield made
+
+
+# ------------------------------------------------ the shipped Zenoh security files
+
+
+@pytest.fixture(scope="session")
+def zdir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The shipped configurations, unchanged, with their ``secrets/`` generated."""
+    d = tmp_path_factory.mktemp("zenoh")
+    for f in SHIPPED.glob("*.json5"):
+        shutil.copy(f, d)
+    make_secrets(d / "secrets")
+    return d
+
+
+@pytest.fixture(scope="session")
+def foreign(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Secrets of another trust domain: same role names, another CA."""
+    d = tmp_path_factory.mktemp("foreign")
+    make_secrets(d)
+    return d
