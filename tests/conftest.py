@@ -16,6 +16,18 @@ TESTS = Path(__file__).resolve().parent
 TIERS = ("unit", "library", "system")
 
 
+def pytest_ignore_collect(collection_path: Path, config) -> bool | None:
+    """With ``-m`` naming one tier alone, the other tiers' folders are not even imported.
+
+    They hold none of its tests (the marker is the folder), and importing them (MAVSDK,
+    Zenoh, Ray, ...) is most of what collecting them costs: ``pytest -m unit`` stays fast.
+    """
+    tier = config.getoption("markexpr")
+    if tier in TIERS and collection_path.parent == TESTS and collection_path.name in TIERS:
+        return collection_path.name != tier or None
+    return None
+
+
 @pytest.hookimpl(tryfirst=True)  # before ``-m`` deselects by marker
 def pytest_collection_modifyitems(config, items) -> None:
     for item in items:

@@ -150,7 +150,6 @@ print(json.dumps({"truth": m, "estimate": figures_text(Loop.acc.figures())}))
 class ClientRig:
     """A vehicle's clients: a raw ground station and MAVSDK's plugins; the helix it flies."""
 
-    kind: ClassVar[str]
     #: How long the vehicle takes to give up an upload its ground station left half-way [s].
     cancel_timeout_s: ClassVar[float]
     gcs: mavutil.mavfile
@@ -174,7 +173,6 @@ class ClientRig:
 class EndpointRig(ClientRig):
     """The vehicle endpoint in a thread, the fake controller and MAVSDK's warnings."""
 
-    kind: ClassVar[str] = "endpoint"
     cancel_timeout_s: ClassVar[float] = 5 * ITEM_TIMEOUT_S + 2.0
     endpoint: VehicleEndpoint
     fake: FakeController
@@ -191,7 +189,6 @@ class EndpointRig(ClientRig):
 class ProcessRig(ClientRig):
     """``amsitl plant`` and ``amsitl controller``, their stderr, the reference run."""
 
-    kind: ClassVar[str] = "processes"
     cancel_timeout_s: ClassVar[float] = 10.0  # the controller re-requests after 1 s, 5 times
     plant: subprocess.Popen
     controller: subprocess.Popen
