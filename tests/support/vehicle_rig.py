@@ -9,7 +9,6 @@ helper's wait is bounded and a timeout is an explicit test failure.
 from __future__ import annotations
 
 import math
-import socket
 import threading
 import time
 from collections.abc import Callable
@@ -22,6 +21,7 @@ from bridge.vehicle import VehicleEndpoint
 from bridge.vehicle_state import ArmEvent, HoldEvent, LandEvent, MissionStartEvent, VehicleState
 
 TIMEOUT_S = 10.0
+MISSION_S = 60.0  # the paper's helix: 55 s of motion, 5 s of hover
 #: MAVSDK's message timeout in these tests [s]; its default is 0.5 s (module notes).
 MAVSDK_TIMEOUT_S = 1.0
 
@@ -45,22 +45,6 @@ def mavsdk_ground_station(url: str, *, timeout_s: float = MAVSDK_TIMEOUT_S):
     fn(core._handle, timeout_s)
     core.add_any_connection(url)
     return core
-
-
-def free_udp_ports(n: int, start: int = 14640) -> list[int]:
-    """``n`` free loopback UDP ports from ``start`` up."""
-    ports: list[int] = []
-    port = start
-    while len(ports) < n and port < start + 400:
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-            try:
-                s.bind(("127.0.0.1", port))
-                ports.append(port)
-            except OSError:
-                pass
-        port += 1
-    assert len(ports) == n, f"no {n} free UDP ports in {start}..{start + 399}"
-    return ports
 
 
 @dataclass

@@ -73,10 +73,10 @@ from controller.gains_file import load_gains
 from mission.client import from_mavsdk, to_mavsdk
 from mission.encoding import encode
 from mission.trajectory import HelixTrajectory, PoseWaypointTrajectory
+from tests.support.ports import free_udp_ports
 from tests.support.vehicle_rig import (
     TIMEOUT_S,
     FakeController,
-    free_udp_ports,
     mavsdk_ground_station,
     wait_until,
 )

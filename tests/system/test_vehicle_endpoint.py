@@ -34,7 +34,7 @@ from controller.autopilot.endpoint import vehicle_endpoint
 from controller.autopilot.parameters import vehicle_param_store
 from controller.gains_file import load_gains
 from mission.validation import MissionLimits, mission_validator
-from tests.unit.test_vehicle_commander import MISSION, P_E, R_E
+from tests.support.commander import MISSION, P_E, R_E
 
 
 class Clock:

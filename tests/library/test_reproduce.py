@@ -147,7 +147,7 @@ def test_the_run_configuration_file_is_what_every_law_flies(tmp_path):
     # README, "The run configuration": the example file, the command line winning over it
     from pathlib import Path
 
-    from mission.client import case_study_start_pose
+    from deploy.scenario import case_study_start_pose
     from mission.trajectory import HelixTrajectory
 
     example = Path(__file__).resolve().parents[2] / "docs" / "run.example.toml"
