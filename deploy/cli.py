@@ -38,7 +38,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 def _cmd_reproduce(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from deploy.reproduce import default_jobs, reproduce
+    from controller.config import GainsError
+    from deploy.reproduce import ProfileError, SeedsError, default_jobs, parse_seeds, reproduce
     from plant.mjcf import IntegratorError
 
     jobs = args.jobs or default_jobs()
@@ -50,8 +51,10 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
             jobs=jobs,
             rerun=not args.no_rerun,
             **_integrator(args),
+            profile=args.profile,
+            seeds=None if args.seeds is None else parse_seeds(args.seeds),
         )
-    except IntegratorError as exc:
+    except (IntegratorError, ProfileError, GainsError, SeedsError) as exc:
         print(f"amsitl reproduce: error: {exc}", file=sys.stderr)
         return 2
 
@@ -683,6 +686,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     rep.add_argument("--out", required=True, help="output directory")
     rep.add_argument("--seed", type=int, default=0, help="noise seed")
+    rep.add_argument(
+        "--seeds", default=None, metavar="0-9|0,3,5",
+        help="several noise seeds: the first one's report plus per-law median/max (replaces --seed)",
+    )  # fmt: skip
+    rep.add_argument(
+        "--profile", default="default",
+        help="gains: default (controller/gains.toml) or controller/profiles/<NAME>.toml, e.g. paper",
+    )  # fmt: skip
     rep.add_argument(
         "--duration", type=float, default=None, help="simulated seconds (default: the helix, 60)"
     )

@@ -4,6 +4,11 @@ Runs the adaptive law, the same law without adaptation and the PID on the same
 scenario and noise seed (in-process, deterministic), and writes into the output
 directory the PNG equivalents of Figs. 3-8, ``results.json`` and ``results.md``
 with the paper's reported figures beside ours and the issue's acceptance checks.
+
+A profile is the gains file the laws fly (`profile_path`): ``default`` is
+``controller/gains.toml``, ``paper`` the paper's law as printed
+(``controller/profiles/paper.toml``). With several seeds the report is the first
+seed's, plus per-law statistics over the seeds (`seed_statistics`).
 """
 
 from __future__ import annotations
@@ -16,6 +21,10 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
+from controller.config import DEFAULT_PATH as DEFAULT_GAINS_PATH
+from controller.config import ControllerConfig
 from deploy.scenario import LAWS, Scenario, metrics, run_in_process
 from plant.mjcf import DEFAULT_INTEGRATOR
 
@@ -28,6 +37,52 @@ PAPER = {
 }
 ADAPTIVE_PEAK_BOUND_M = 0.015  # the issue's acceptance bound on the adaptive peak after 20 s
 DIVERGED_EE_ERROR_M = 0.5  # an end-effector error beyond this is a lost run, not a tracking figure
+PROFILES_DIR = DEFAULT_GAINS_PATH.parent / "profiles"
+DEFAULT_PROFILE = "default"
+
+
+class ProfileError(ValueError):
+    """A profile name with no gains file."""
+
+
+class SeedsError(ValueError):
+    """A ``--seeds`` text that is no list of seeds."""
+
+
+def profiles() -> list[str]:
+    """The profile names: ``default`` and each ``controller/profiles/<name>.toml``."""
+    return [DEFAULT_PROFILE, *sorted(p.stem for p in PROFILES_DIR.glob("*.toml"))]
+
+
+def profile_path(name: str) -> Path:
+    """The gains file of profile ``name``; `ProfileError` (naming the known ones) if none."""
+    if name == DEFAULT_PROFILE:
+        return DEFAULT_GAINS_PATH
+    path = PROFILES_DIR / f"{name}.toml"
+    if "/" in name or "\\" in name or not path.is_file():
+        raise ProfileError(f"no profile {name!r}; profiles are {', '.join(profiles())}")
+    return path
+
+
+def parse_seeds(text: str) -> tuple[int, ...]:
+    """``"0-9"`` (inclusive), ``"0,3,5"`` or a mix (``"0-3,7"``) -> the seeds, in order, once each.
+
+    Raises `SeedsError` (its message says what is wrong) on anything else.
+    """
+    seeds: list[int] = []
+    for part in text.split(","):
+        lo, dash, hi = part.strip().partition("-")
+        try:
+            a = int(lo)
+            b = int(hi) if dash else a
+        except ValueError:
+            raise SeedsError(
+                f"seeds {text!r}: {part.strip()!r} is not N or N-M (non-negative integers)"
+            ) from None
+        if a < 0 or b < a:
+            raise SeedsError(f"seeds {text!r}: {part.strip()!r} is an empty range")
+        seeds += [k for k in range(a, b + 1) if k not in seeds]
+    return tuple(seeds)
 
 
 @dataclass(frozen=True)
@@ -39,29 +94,63 @@ class Check:
     detail: str
 
 
-def _run_one(args: tuple[str, Scenario]) -> tuple[str, dict, dict]:
-    law, scenario = args
+def lost_at(t_s: np.ndarray, ee_pos_err_m: np.ndarray) -> float | None:
+    """First time [s] the end-effector error exceeds `DIVERGED_EE_ERROR_M`; None if never.
+
+    A run the physics guard lets finish can still be lost (the vehicle tumbled onto
+    the floor, where its state stays bounded): this says when.
+    """
+    over = np.flatnonzero(np.asarray(ee_pos_err_m) > DIVERGED_EE_ERROR_M)
+    return float(t_s[over[0]]) if over.size else None
+
+
+def _run_one(args: tuple[str, Scenario, str, bool]) -> tuple[str, int, dict, dict | None]:
+    law, scenario, gains_path, keep_log = args
     t0 = time.perf_counter()
-    log = run_in_process(law, scenario)
+    log = run_in_process(law, scenario, config=ControllerConfig.load(gains_path))
     wall = time.perf_counter() - t0
     m = metrics(log)
+    arrays = log.arrays()
+    m["lost_t_s"] = lost_at(arrays["t_s"], arrays["ee_pos_err_m"])
     m["wall_time_s"] = wall
-    return law, m, log.arrays()
+    return law, scenario.seed, m, arrays if keep_log else None
 
 
-def run_laws(scenario: Scenario, laws=LAWS, *, jobs: int = 1) -> tuple[dict, dict]:
-    """Run each law on ``scenario``; returns ({law: metrics}, {law: log arrays}).
+def run_laws(
+    scenario: Scenario,
+    laws=LAWS,
+    *,
+    jobs: int = 1,
+    gains_path: Path = DEFAULT_GAINS_PATH,
+    seeds: tuple[int, ...] | None = None,
+) -> tuple[dict, dict, dict]:
+    """Run each law on ``scenario`` and on its copy for each other seed of ``seeds``.
 
+    Returns ({law: metrics}, {law: log arrays}) of ``scenario``'s seed and
+    {seed: {law: metrics}} of every seed (``seeds`` None: ``scenario``'s only).
     Runs are independent, so ``jobs`` > 1 runs them in parallel processes with
-    bit-identical results.
+    bit-identical results; only ``scenario``'s logs are kept.
     """
-    work = [(law, scenario) for law in laws]
+    from dataclasses import replace
+
+    seeds = (scenario.seed,) if seeds is None else tuple(seeds)
+    if scenario.seed not in seeds:
+        seeds = (scenario.seed, *seeds)
+    work = [
+        (law, replace(scenario, seed=s), str(gains_path), s == scenario.seed)
+        for s in seeds
+        for law in laws
+    ]
     if jobs > 1:
         with ProcessPoolExecutor(max_workers=jobs) as pool:
             done = list(pool.map(_run_one, work))
     else:
         done = [_run_one(w) for w in work]
-    return {law: m for law, m, _ in done}, {law: a for law, _, a in done}
+    per_seed: dict[int, dict] = {s: {} for s in seeds}
+    for law, s, m, _ in done:
+        per_seed[s][law] = m
+    logs = {law: a for law, s, _, a in done if s == scenario.seed}
+    return per_seed[scenario.seed], logs, per_seed
 
 
 def diverged(r: dict) -> str | None:
@@ -72,12 +161,111 @@ def diverged(r: dict) -> str | None:
     return f"{outcome['kind']} at t = {outcome['t_s']:.3f} s: {outcome['reason']}"
 
 
-def _flies(r: dict) -> tuple[bool, str]:
+def fate(r: dict) -> str:
+    """How the run of metrics ``r`` ended, in words: finished, diverged or lost, and when."""
     lost = diverged(r)
     if lost is not None:
-        return False, f"physics {lost} (figures over the {r['flown_s']:.2f} s flown)"
+        return f"physics {lost} (figures over the {r['flown_s']:.2f} s flown)"
+    t_lost = r.get("lost_t_s")
+    if t_lost is not None:
+        return (
+            f"lost at t = {t_lost:.3f} s (ee error beyond {_cm(DIVERGED_EE_ERROR_M)}; the physics "
+            f"held, flown to {r['flown_s']:.2f} s, ee max {_cm(r['ee_pos_err_max_m'])})"
+        )
+    return f"finished ({r['flown_s']:.2f} s, ee max {_cm(r['ee_pos_err_max_m'])})"
+
+
+def _flies(r: dict) -> tuple[bool, str]:
+    if diverged(r) is not None or r.get("lost_t_s") is not None:
+        return False, fate(r)
     peak = r["ee_pos_err_max_m"]
     return peak is not None and peak < DIVERGED_EE_ERROR_M, f"max {_cm(peak)}"
+
+
+def finished(r: dict) -> bool:
+    """The run flew the task to the end: no physics divergence, never lost."""
+    return diverged(r) is None and r.get("lost_t_s") is None and r["ee_pos_err_max_m"] is not None
+
+
+def seed_statistics(per_seed: dict[int, dict]) -> dict:
+    """Per law over the seeds: runs, finished, diverged, lost; median and max of the
+    peak after 20 s and of the RMS over the finished runs (None if none finished).
+
+    ``per_seed``: {seed: {law: metrics}} (`run_laws`). Diverged and lost runs are
+    counted, not averaged: their figures are those of a lost vehicle.
+    """
+    laws = list(next(iter(per_seed.values())))
+    out = {}
+    for law in laws:
+        rs = [per_seed[s][law] for s in per_seed]
+        ok = [r for r in rs if finished(r)]
+
+        def stat(key, ok=ok):
+            v = [r[key] for r in ok if r[key] is not None]
+            return (
+                {"median": float(np.median(v)), "max": float(np.max(v))}
+                if v
+                else {"median": None, "max": None}
+            )
+
+        out[law] = {
+            "seeds": list(per_seed),
+            "runs": len(rs),
+            "finished": len(ok),
+            "diverged": sum(diverged(r) is not None for r in rs),
+            "lost": sum(diverged(r) is None and r.get("lost_t_s") is not None for r in rs),
+            "ee_pos_err_peak_after_20s_m": stat("ee_pos_err_peak_after_20s_m"),
+            "ee_pos_err_rms_m": stat("ee_pos_err_rms_m"),
+            "per_seed": {
+                str(s): {
+                    "finished": finished(per_seed[s][law]),
+                    "fate": fate(per_seed[s][law]),
+                    "lost_t_s": per_seed[s][law].get("lost_t_s"),
+                    "ee_pos_err_peak_after_20s_m": per_seed[s][law]["ee_pos_err_peak_after_20s_m"],
+                    "ee_pos_err_rms_m": per_seed[s][law]["ee_pos_err_rms_m"],
+                }
+                for s in per_seed
+            },
+        }
+    return out
+
+
+def seeds_markdown(stats: dict) -> str:
+    """The over-the-seeds section of ``results.md`` (`seed_statistics`)."""
+    laws = list(stats)
+    seeds = next(iter(stats.values()))["seeds"]
+    lines = [
+        f"## Over seeds {', '.join(map(str, seeds))}",
+        "",
+        "Median / max over the runs that finished (neither diverged nor lost: ee error "
+        f"beyond {_cm(DIVERGED_EE_ERROR_M)}); diverged and lost runs are counted.",
+        "",
+        "| figure | " + " | ".join(laws) + " |",
+        "|---|" + "---|" * len(laws),
+    ]
+    for name, key in (
+        ("ee position error peak after 20 s [cm]", "ee_pos_err_peak_after_20s_m"),
+        ("ee position error RMS [cm]", "ee_pos_err_rms_m"),
+    ):
+        cells = [
+            f"{_num(stats[law][key]['median'], 100)} / {_num(stats[law][key]['max'], 100)}"
+            for law in laws
+        ]
+        lines.append(f"| {name}, median / max | " + " | ".join(cells) + " |")
+    for name in ("runs", "finished", "diverged", "lost"):
+        lines.append(f"| {name} | " + " | ".join(str(stats[law][name]) for law in laws) + " |")
+    lines += ["", "| seed | " + " | ".join(laws) + " |", "|---|" + "---|" * len(laws)]
+    for s in seeds:
+        cells = []
+        for law in laws:
+            r = stats[law]["per_seed"][str(s)]
+            cells.append(
+                f"{_num(r['ee_pos_err_peak_after_20s_m'], 100)} cm"
+                if r["finished"]
+                else r["fate"].split(" (")[0]
+            )
+        lines.append(f"| {s} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def assess(results: dict, *, max_force_n: float) -> list[Check]:
@@ -138,7 +326,9 @@ def _cm(x: float | None) -> str:
     return "n/a" if x is None or not math.isfinite(x) else f"{100 * x:.2f} cm"
 
 
-def results_markdown(results: dict, checks: list[Check], scenario: Scenario) -> str:
+def results_markdown(
+    results: dict, checks: list[Check], scenario: Scenario, *, profile: str = DEFAULT_PROFILE
+) -> str:
     """``results.md``: our figures with the paper's beside them, then the checks."""
     rows = [
         ("ee position error peak after 20 s [cm]", lambda r: _num(r["ee_pos_err_peak_after_20s_m"], 100)),
@@ -153,6 +343,7 @@ def results_markdown(results: dict, checks: list[Check], scenario: Scenario) -> 
         ("allocation-saturated steps", lambda r: str(r["saturated_steps"])),
         ("guard-status steps (Remark 3.2)", lambda r: str(r["guard_steps"])),
         ("simulated time flown [s]", lambda r: f"{r['flown_s']:.2f}" + (" (diverged)" if diverged(r) else "")),
+        ("outcome", fate),
     ]  # fmt: skip
     laws = list(results)
     paper = {
@@ -164,7 +355,8 @@ def results_markdown(results: dict, checks: list[Check], scenario: Scenario) -> 
         "",
         f"Seed {scenario.seed}; plant {scenario.physics_rate_hz:g} Hz ({scenario.integrator}), controller "
         f"{scenario.control_rate_hz:g} Hz; eq. (73) from 20 s, eq. (74), measurement noise "
-        f"{'on' if scenario.noise else 'off'}. Written by `amsitl reproduce`.",
+        f"{'on' if scenario.noise else 'off'}; gains: profile `{profile}` "
+        f"({_profile_file(profile)}). Written by `amsitl reproduce`.",
         "",
         "| figure | " + " | ".join(laws) + " | paper |",
         "|---|" + "---|" * (len(laws) + 1),
@@ -178,6 +370,11 @@ def results_markdown(results: dict, checks: list[Check], scenario: Scenario) -> 
     lines += ["", "## Checks", ""]
     lines += [f"- {'PASS' if c.passed else 'FAIL'}: {c.name} — {c.detail}" for c in checks]
     return "\n".join(lines) + "\n"
+
+
+def _profile_file(profile: str) -> str:
+    root = DEFAULT_GAINS_PATH.parent.parent
+    return str(profile_path(profile).relative_to(root))
 
 
 def _num(x: float | None, scale: float = 1.0, *, fmt: str = ".3g") -> str:
@@ -215,32 +412,58 @@ def reproduce(
     jobs: int = 1,
     rerun: bool = True,
     integrator: str = DEFAULT_INTEGRATOR,
+    profile: str = DEFAULT_PROFILE,
+    seeds: tuple[int, ...] | None = None,
 ) -> int:
     """Run the case study, write figures and results into ``out_dir``; 0 if every check passes.
 
     ``integrator``: MuJoCo's (`plant.mjcf.INTEGRATORS`); an unknown one raises
-    `plant.mjcf.IntegratorError` before anything is written.
+    `plant.mjcf.IntegratorError` before anything is written. ``profile``: the gains
+    (`profile_path`); an unknown one raises `ProfileError`, a file that does not
+    load `controller.config.GainsError`, both before anything is written.
+    ``seeds``: the first one's report (``seed`` is then not used) plus per-law
+    statistics over all (`seed_statistics`) in ``results.json`` ("seeds") and
+    ``results.md``; the checks are the first seed's.
     """
     from bridge.robot_description import RobotDescription
     from deploy.figures import write_figures
 
+    gains_path = profile_path(profile)
+    ControllerConfig.load(gains_path)  # a bad file fails here, before any run
+    if seeds is not None:
+        if not seeds:
+            raise ValueError("seeds: none given")
+        seed = seeds[0]
     scenario = Scenario(seed=seed, duration_s=duration_s, integrator=integrator)
     out_dir.mkdir(parents=True, exist_ok=True)
-    results, logs = run_laws(scenario, jobs=jobs)
+    results, logs, per_seed = run_laws(scenario, jobs=jobs, gains_path=gains_path, seeds=seeds)
     checks = assess(results, max_force_n=RobotDescription.load().max_rotor_force_n)
     doc = {law: {k: v for k, v in r.items() if k != "wall_time_s"} for law, r in results.items()}
     doc["paper"] = PAPER
     doc["checks"] = [c.__dict__ for c in checks]
-    doc["scenario"] = {"seed": seed, "duration_s": duration_s, "integrator": integrator}
+    doc["scenario"] = {
+        "seed": seed,
+        "duration_s": duration_s,
+        "integrator": integrator,
+        "profile": profile,
+    }
+    md = results_markdown(results, checks, scenario, profile=profile)
+    stats = seed_statistics(per_seed) if seeds is not None else None
+    if stats is not None:
+        doc["seeds"] = stats
+        md += "\n" + seeds_markdown(stats)
     (out_dir / "results.json").write_text(json.dumps(doc, indent=2) + "\n")
-    (out_dir / "results.md").write_text(results_markdown(results, checks, scenario))
+    (out_dir / "results.md").write_text(md)
     flown = {law: a for law, a in logs.items() if len(a["t_s"])}  # a run lost at once: no curve
     figures = write_figures(flown, out_dir) if flown else []
     recordings = write_recordings(flown, out_dir, seed=seed) if rerun else []
+    print(f"profile {profile} ({_profile_file(profile)}), seed {seed}")
     for law, r in results.items():
-        lost = diverged(r)
-        if lost is not None:
-            print(f"{law:<12} DIVERGED: physics {lost} ({r['wall_time_s']:.1f} s wall)")
+        if diverged(r) is not None:
+            print(f"{law:<12} DIVERGED: {fate(r)} ({r['wall_time_s']:.1f} s wall)")
+            continue
+        if r["lost_t_s"] is not None:
+            print(f"{law:<12} LOST: {fate(r)} ({r['wall_time_s']:.1f} s wall)")
             continue
         print(
             f"{law:<12} ee peak after 20 s {_cm(r['ee_pos_err_peak_after_20s_m']):>9}  "
@@ -249,6 +472,14 @@ def reproduce(
         )
     for c in checks:
         print(f"{'PASS' if c.passed else 'FAIL'}  {c.name}: {c.detail}")
+    for law, st in (stats or {}).items():
+        peak, rms = st["ee_pos_err_peak_after_20s_m"], st["ee_pos_err_rms_m"]
+        print(
+            f"seeds {','.join(map(str, st['seeds']))} {law:<12} finished {st['finished']}/{st['runs']}"
+            f" (diverged {st['diverged']}, lost {st['lost']}); peak after 20 s median "
+            f"{_cm(peak['median'])} max {_cm(peak['max'])}; RMS median {_cm(rms['median'])} "
+            f"max {_cm(rms['max'])}"
+        )
     print(
         f"wrote {out_dir / 'results.json'}, results.md, {len(figures)} figures"
         + (f" and {len(recordings)} Rerun recordings (<law>.rrd)" if recordings else "")
