@@ -117,25 +117,34 @@ def _run_one(args: tuple[str, Scenario, str, bool]) -> tuple[str, int, dict, dic
 
 
 def run_laws(
+    scenario: Scenario, laws=LAWS, *, jobs: int = 1, gains_path: Path = DEFAULT_GAINS_PATH
+) -> tuple[dict, dict]:
+    """Run each law on ``scenario``; returns ({law: metrics}, {law: log arrays}).
+
+    Runs are independent, so ``jobs`` > 1 runs them in parallel processes with
+    bit-identical results.
+    """
+    results, logs, _ = run_seeds(scenario, (scenario.seed,), laws, jobs=jobs, gains_path=gains_path)
+    return results, logs
+
+
+def run_seeds(
     scenario: Scenario,
+    seeds: tuple[int, ...],
     laws=LAWS,
     *,
     jobs: int = 1,
     gains_path: Path = DEFAULT_GAINS_PATH,
-    seeds: tuple[int, ...] | None = None,
 ) -> tuple[dict, dict, dict]:
-    """Run each law on ``scenario`` and on its copy for each other seed of ``seeds``.
+    """Run each law on ``scenario`` with each noise seed of ``seeds`` (``scenario.seed`` first).
 
-    Returns ({law: metrics}, {law: log arrays}) of ``scenario``'s seed and
-    {seed: {law: metrics}} of every seed (``seeds`` None: ``scenario``'s only).
-    Runs are independent, so ``jobs`` > 1 runs them in parallel processes with
-    bit-identical results; only ``scenario``'s logs are kept.
+    Returns ({law: metrics}, {law: log arrays}) of ``scenario.seed`` and
+    {seed: {law: metrics}} of every seed; only ``scenario.seed``'s logs are kept.
+    ``jobs`` > 1 runs them in parallel processes, bit-identical.
     """
     from dataclasses import replace
 
-    seeds = (scenario.seed,) if seeds is None else tuple(seeds)
-    if scenario.seed not in seeds:
-        seeds = (scenario.seed, *seeds)
+    seeds = (scenario.seed, *(s for s in seeds if s != scenario.seed))
     work = [
         (law, replace(scenario, seed=s), str(gains_path), s == scenario.seed)
         for s in seeds
@@ -436,7 +445,9 @@ def reproduce(
         seed = seeds[0]
     scenario = Scenario(seed=seed, duration_s=duration_s, integrator=integrator)
     out_dir.mkdir(parents=True, exist_ok=True)
-    results, logs, per_seed = run_laws(scenario, jobs=jobs, gains_path=gains_path, seeds=seeds)
+    results, logs, per_seed = run_seeds(
+        scenario, seeds or (seed,), jobs=jobs, gains_path=gains_path
+    )
     checks = assess(results, max_force_n=RobotDescription.load().max_rotor_force_n)
     doc = {law: {k: v for k, v in r.items() if k != "wall_time_s"} for law, r in results.items()}
     doc["paper"] = PAPER

@@ -72,6 +72,7 @@ def _direct(args: tuple[int, str, float]) -> tuple[str, float | None, dict]:
         results, _ = run_laws(Scenario(seed=seed, duration_s=2.0), laws=(law,))
         m = dict(results[law])
         m.pop("wall_time_s")
+        m.pop("lost_t_s")  # reproduce's own (the campaign rows have ee max instead)
     else:
         m = metrics(run_in_process(law, Scenario(seed=seed, duration_s=2.0, payload_kg=payload)))
     outcome = m.pop("outcome")

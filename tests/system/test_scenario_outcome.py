@@ -76,12 +76,12 @@ def test_reproduce_reports_a_diverged_law_by_name_time_and_reason(tmp_path, monk
     # Given a reproduction whose PID run loses the plant (the others fly)
     real = deploy.reproduce.run_in_process
 
-    def run(law, scenario):
+    def run(law, scenario, **kw):
         if law == "pid":
             scenario = Scenario(
                 seed=scenario.seed, duration_s=scenario.duration_s, disturbances=LOST
             )
-        return real(law, scenario)
+        return real(law, scenario, **kw)
 
     monkeypatch.setattr(deploy.reproduce, "run_in_process", run)
     monkeypatch.chdir(tmp_path)
