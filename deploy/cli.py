@@ -58,17 +58,26 @@ def _add_bench_parser(sub) -> None:
 def _cmd_reproduce(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from deploy.reproduce import default_jobs, reproduce
+    from controller.config import GainsError
+    from deploy.reproduce import ProfileError, SeedsError, default_jobs, parse_seeds, reproduce
     from deploy.run_config import RunConfigError
     from deploy.run_options import run_config_of
 
-    try:
+    try:  # every setting, the profile and the seeds are checked before anything runs
         run = run_config_of(args, "reproduce")
-    except RunConfigError as exc:
+        seeds = None if args.seeds is None else parse_seeds(args.seeds)
+        jobs = args.jobs or default_jobs()
+        return reproduce(
+            Path(args.out),
+            run=run,
+            jobs=jobs,
+            rerun=not args.no_rerun,
+            profile=args.profile,
+            seeds=seeds,
+        )
+    except (RunConfigError, ProfileError, GainsError, SeedsError) as exc:
         print(f"amsitl reproduce: error: {exc}", file=sys.stderr)
         return 2
-    jobs = args.jobs or default_jobs()
-    return reproduce(Path(args.out), run=run, jobs=jobs, rerun=not args.no_rerun)
 
 
 def _add_reproduce_parser(sub) -> None:
@@ -80,6 +89,14 @@ def _add_reproduce_parser(sub) -> None:
     rep.add_argument(
         "--no-rerun", action="store_true", help="do not write the <law>.rrd recordings"
     )
+    rep.add_argument(
+        "--seeds", default=None, metavar="0-9|0,3,5",
+        help="several noise seeds: the first one's report plus per-law median/max (replaces --seed)",
+    )  # fmt: skip
+    rep.add_argument(
+        "--profile", default="default",
+        help="gains: default (controller/gains.toml) or controller/profiles/<NAME>.toml, e.g. paper",
+    )  # fmt: skip
     add_run_options(rep, "reproduce")  # --run-config, --seed, --duration, --integrator, ...
     rep.set_defaults(func=_cmd_reproduce)
 
