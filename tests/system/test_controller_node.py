@@ -149,7 +149,9 @@ def run() -> Iterator:
 def test_controller_flies_frames_skips_bad_poses_and_reports_a_dead_plant(run, tmp_path) -> None:
     # Given a controller armed at start, logging, connected to the fake plant
     log = tmp_path / "controller.npz"
-    proc, plant, _ = run("--autostart", "--log", str(log))
+    # (a 10 s joint-state wait: the first sample on a fresh Zenoh session can take over the
+    # default 1 s on a loaded machine, and the loop then starts a frame late, unarmed)
+    proc, plant, _ = run("--autostart", "--log", str(log), "--joint-timeout", "10")
     plant.accept()
     # When 20 frames are sent
     for k in range(20):
