@@ -59,7 +59,8 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from controller.config import GainsError
-    from deploy.reproduce import ProfileError, SeedsError, default_jobs, parse_seeds, reproduce
+    from deploy.reproduce import default_jobs, reproduce
+    from deploy.reproduce_inputs import ProfileError, SeedsError, parse_seeds
     from deploy.run_config import RunConfigError
     from deploy.run_options import run_config_of
 

@@ -26,6 +26,12 @@ import numpy as np
 from controller.gains_file import DEFAULT_PATH as DEFAULT_GAINS_PATH
 from controller.gains_file import load_gains
 from controller.laws import LAW_NAMES
+from deploy.reproduce_inputs import (
+    DEFAULT_PROFILE,
+    SeedsError,
+    profile_file,
+    profile_path,
+)
 from deploy.run_config import RunConfig
 from deploy.scenario import Scenario, metrics, run_in_process
 
@@ -38,52 +44,6 @@ PAPER = {
 }
 ADAPTIVE_PEAK_BOUND_M = 0.015  # the issue's acceptance bound on the adaptive peak after 20 s
 DIVERGED_EE_ERROR_M = 0.5  # an end-effector error beyond this is a lost run, not a tracking figure
-PROFILES_DIR = DEFAULT_GAINS_PATH.parent / "profiles"
-DEFAULT_PROFILE = "default"
-
-
-class ProfileError(ValueError):
-    """A profile name with no gains file."""
-
-
-class SeedsError(ValueError):
-    """A ``--seeds`` text that is no list of seeds."""
-
-
-def profiles() -> list[str]:
-    """The profile names: ``default`` and each ``controller/profiles/<name>.toml``."""
-    return [DEFAULT_PROFILE, *sorted(p.stem for p in PROFILES_DIR.glob("*.toml"))]
-
-
-def profile_path(name: str) -> Path:
-    """The gains file of profile ``name``; `ProfileError` (naming the known ones) if none."""
-    if name == DEFAULT_PROFILE:
-        return DEFAULT_GAINS_PATH
-    path = PROFILES_DIR / f"{name}.toml"
-    if "/" in name or "\\" in name or not path.is_file():
-        raise ProfileError(f"no profile {name!r}; profiles are {', '.join(profiles())}")
-    return path
-
-
-def parse_seeds(text: str) -> tuple[int, ...]:
-    """``"0-9"`` (inclusive), ``"0,3,5"`` or a mix (``"0-3,7"``) -> the seeds, in order, once each.
-
-    Raises `SeedsError` (its message says what is wrong) on anything else.
-    """
-    seeds: list[int] = []
-    for part in text.split(","):
-        lo, dash, hi = part.strip().partition("-")
-        try:
-            a = int(lo)
-            b = int(hi) if dash else a
-        except ValueError:
-            raise SeedsError(
-                f"seeds {text!r}: {part.strip()!r} is not N or N-M (non-negative integers)"
-            ) from None
-        if a < 0 or b < a:
-            raise SeedsError(f"seeds {text!r}: {part.strip()!r} is an empty range")
-        seeds += [k for k in range(a, b + 1) if k not in seeds]
-    return tuple(seeds)
 
 
 @dataclass(frozen=True)
@@ -366,7 +326,7 @@ def results_markdown(
         f"Seed {scenario.seed}; plant {scenario.physics_rate_hz:g} Hz ({scenario.integrator}), controller "
         f"{scenario.control_rate_hz:g} Hz; eq. (73) from 20 s, eq. (74), measurement noise "
         f"{'on' if scenario.noise else 'off'}; gains: profile `{profile}` "
-        f"({_profile_file(profile)}). Written by `amsitl reproduce`.",
+        f"({profile_file(profile)}). Written by `amsitl reproduce`.",
         "",
         "| figure | " + " | ".join(laws) + " | paper |",
         "|---|" + "---|" * (len(laws) + 1),
@@ -380,11 +340,6 @@ def results_markdown(
     lines += ["", "## Checks", ""]
     lines += [f"- {'PASS' if c.passed else 'FAIL'}: {c.name} — {c.detail}" for c in checks]
     return "\n".join(lines) + "\n"
-
-
-def _profile_file(profile: str) -> str:
-    root = DEFAULT_GAINS_PATH.parent.parent
-    return str(profile_path(profile).relative_to(root))
 
 
 def _num(x: float | None, scale: float = 1.0, *, fmt: str = ".3g") -> str:
@@ -475,7 +430,7 @@ def reproduce(
     flown = {law: a for law, a in logs.items() if len(a["t_s"])}  # a run lost at once: no curve
     figures = write_figures(flown, out_dir) if flown else []
     recordings = write_recordings(flown, out_dir, seed=seed) if rerun else []
-    print(f"profile {profile} ({_profile_file(profile)}), seed {seed}")
+    print(f"profile {profile} ({profile_file(profile)}), seed {seed}")
     for law, r in results.items():
         if diverged(r) is not None:
             print(f"{law:<12} DIVERGED: {fate(r)} ({r['wall_time_s']:.1f} s wall)")

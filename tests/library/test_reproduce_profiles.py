@@ -12,15 +12,8 @@ import pytest
 from controller.gains_file import load_gains
 from controller.laws import LAW_NAMES
 from deploy.cli import main
-from deploy.reproduce import (
-    DIVERGED_EE_ERROR_M,
-    ProfileError,
-    SeedsError,
-    lost_at,
-    parse_seeds,
-    profile_path,
-    seed_statistics,
-)
+from deploy.reproduce import DIVERGED_EE_ERROR_M, lost_at, seed_statistics
+from deploy.reproduce_inputs import ProfileError, SeedsError, parse_seeds, profile_path
 
 
 def test_seeds_are_ranges_or_lists_in_order_once_each():
