@@ -156,7 +156,8 @@ def test_the_run_configuration_file_is_what_every_law_flies(tmp_path):
     assert main([*argv, "--no-rerun", "--jobs", "2"]) in (0, 1)  # 1: the paper's checks
     doc = json.loads((out / "results.json").read_text())
     assert doc["scenario"] == {
-        "seed": 4, "duration_s": None, "integrator": "implicit", "payload_kg": 0.25,
+        "seed": 4, "duration_s": None, "integrator": "implicit", "profile": "default",
+        "payload_kg": 0.25,
         "payload_offset_m": [0.0, 0.0, 0.05], "helix.turns": 0.5, "helix.duration_s": 10.0,
         "helix.hover_s": 2.0,
     }  # fmt: skip
@@ -165,4 +166,6 @@ def test_the_run_configuration_file_is_what_every_law_flies(tmp_path):
     helix = HelixTrajectory(p0_W_m=p0, R0_WE=R0, turns=0.5, duration_s=10.0, hover_s=2.0)
     by_hand = Scenario(seed=4, payload_kg=0.25, payload_offset_m=(0.0, 0.0, 0.05), trajectory=helix)
     m = metrics(run_in_process("pid", by_hand))
-    assert doc["pid"] == json.loads(json.dumps(m)) and m["control_steps"] == 2400  # 12 s
+    row = dict(doc["pid"])
+    assert row.pop("lost_t_s") is None  # reproduce's own verdict: the run was not lost
+    assert row == json.loads(json.dumps(m)) and m["control_steps"] == 2400  # 12 s
