@@ -127,12 +127,28 @@ class FakeAutopilot:
         return msgs
 
     def answer(self, t_us: int, *, extra: bytes = b"") -> None:
-        """HIL_ACTUATOR_CONTROLS (armed, lockstep) and the arm torques answering ``t_us``."""
+        """HIL_ACTUATOR_CONTROLS (armed, lockstep) and the arm torques answering ``t_us``.
+
+        The torques go out once the plant's joint state of that frame has arrived, as the
+        real controller's do: the plant's arm gate opens a frame for an answer with that
+        joint state, so an answer racing ahead of it (e.g. to the frame a reconnecting
+        peer is sent again, whose joint state follows the handshake) would be refused.
+        """
         msg = encode_hil_actuator_controls(time_usec=t_us, motors=self.hover.motors, armed=True)
         self.sock.sendall(extra + self.encoder.pack(msg))
         if self.link is not None and t_us <= self.torques_until_us:
+            self._await_joint_state(t_us)
             self.link.send(TorqueCmd(seq=self._tau_seq, t_us=t_us, tau_arm_nm=self.hover.tau_nm))
             self._tau_seq += 1
+
+    def _await_joint_state(self, t_us: int, timeout_s: float = 5.0) -> bool:
+        """Read the arm link up to the joint state stamped ``t_us`` (False: none within the
+        timeout, and the torques go out anyway, as before this wait)."""
+        deadline = time.monotonic() + timeout_s
+        while (msg := self.link.recv(max(0.0, deadline - time.monotonic()))) is not None:
+            if msg.t_us >= t_us:
+                return True
+        return False
 
     def run(self, *, frames: int, answer_from_us: int = 0, extra=None) -> None:
         """Read and answer ``frames`` HIL_SENSOR frames (bounded by DEADLINE_S)."""
