@@ -108,20 +108,24 @@ def test_link_urls_are_checked() -> None:
         UdpLink("udpout:127.0.0.1", system_id=1, component_id=1)
 
 
+def _hovering(**end_effector) -> VehicleState:
+    """A valid state at rest 2 m up, level (the end-effector pose given or absent)."""
+    return VehicleState(
+        valid=True,
+        p_WB_W_m=np.array([0, 0, 2.0]),
+        R_WB=np.eye(3),
+        v_WB_W_m_s=np.zeros(3),
+        omega_B_rad_s=np.zeros(3),
+        **end_effector,
+    )
+
+
 def test_arming_is_refused_then_accepted_with_a_state(rig) -> None:
     endpoint = rig[0]
     cmd = mavlink.MAVLink_command_long_message(1, 1, 400, 0, 1, *(math.nan,) * 6)
     (ack,) = of(exchange(rig, cmd), "COMMAND_ACK")
     assert (ack.command, ack.result, ack.target_system) == (400, mavlink.MAV_RESULT_DENIED, 255)
-    endpoint.publish(
-        VehicleState(
-            valid=True,
-            p_WB_W_m=np.array([0, 0, 2.0]),
-            R_WB=np.eye(3),
-            v_WB_W_m_s=np.zeros(3),
-            omega_B_rad_s=np.zeros(3),
-        )
-    )
+    endpoint.publish(_hovering())
     (ack,) = of(exchange(rig, cmd), "COMMAND_ACK")
     assert ack.result == mavlink.MAV_RESULT_ACCEPTED
     assert endpoint.poll_events() == [ArmEvent(True, reason="command")]
@@ -178,15 +182,7 @@ def test_set_message_interval_then_the_stream_runs(rig) -> None:
     odometry = mavlink.MAVLINK_MSG_ID_ODOMETRY
     cmd = mavlink.MAVLink_command_long_message(1, 1, 511, 0, odometry, 50_000, *(math.nan,) * 5)
     assert of(exchange(rig, cmd), "COMMAND_ACK")[0].result == mavlink.MAV_RESULT_ACCEPTED
-    endpoint.publish(
-        VehicleState(
-            valid=True,
-            p_WB_W_m=np.array([0, 0, 2.0]),
-            R_WB=np.eye(3),
-            v_WB_W_m_s=np.zeros(3),
-            omega_B_rad_s=np.zeros(3),
-        )
-    )
+    endpoint.publish(_hovering())
     got = 0
     for _ in range(10):  # 0.5 s of fake time at 50 ms steps: 10 ODOMETRY
         clock.t += 0.05
@@ -267,17 +263,7 @@ def test_only_links_with_a_short_loss_time_are_probed(links) -> None:
 
 def start_mission(endpoint, gcs, clock) -> None:
     """A fresh state, a stored mission, then arm and start from ``gcs``."""
-    endpoint.publish(
-        VehicleState(
-            valid=True,
-            p_WB_W_m=np.array([0, 0, 2.0]),
-            R_WB=np.eye(3),
-            v_WB_W_m_s=np.zeros(3),
-            omega_B_rad_s=np.zeros(3),
-            p_WE_W_m=P_E,
-            R_WE=R_E,
-        )
-    )
+    endpoint.publish(_hovering(p_WE_W_m=P_E, R_WE=R_E))
     endpoint.step()
     endpoint.commander.on_mission(MissionAcceptedEvent(MISSION))
     for cmd in (
