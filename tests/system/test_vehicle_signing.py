@@ -334,8 +334,13 @@ def fly_mission(rig: Rig, system) -> None:
     action.arm()
     MissionRaw(system).start_mission()
     n = len(rig.endpoint.missions.items)
-    assert wait_until(lambda: rig.endpoint.commander.reached == n, timeout_s=20.0)
-    assert rig.endpoint.status().mission_state.name == "COMPLETE"
+    # status() is the snapshot taken at the end of the endpoint's step, one step after
+    # the commander counts the last item: wait for both, not for one and then read the other.
+    assert wait_until(
+        lambda: rig.endpoint.commander.reached == n
+        and rig.endpoint.status().mission_state.name == "COMPLETE",
+        timeout_s=20.0,
+    )
     action.kill()  # forced disarm: the fake vehicle hovers
     assert wait_until(lambda: not rig.endpoint.status().armed)
 
