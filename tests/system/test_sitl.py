@@ -145,7 +145,11 @@ def test_sitl_flies_a_short_helix_end_to_end_and_prints_its_figures(procs, tmp_p
     assert results["adaptive"]["control_steps"] == 2400
     vehicle = results["mission"]["figures_from_vehicle"]
     truth = results["adaptive"]
-    assert vehicle["pos_rms_m"] == pytest.approx(truth["ee_pos_err_rms_m"], rel=0.15)
+    # The vehicle's figure is its estimate's error, rounded to 0.01 cm: the estimate's noise
+    # adds in quadrature (measured 2.7 mm against the truth's 2.35 mm; 2.4 mm with the
+    # observer's wrist poles at 15 rad/s), so it reads high, never far below.
+    assert 0.9 * truth["ee_pos_err_rms_m"] <= vehicle["pos_rms_m"]
+    assert vehicle["pos_rms_m"] <= 1.3 * truth["ee_pos_err_rms_m"] + 5e-5
     assert results["mission"]["wall_s_to_completion"] < wall_s
     # and the children are gone, and the Rerun recording was written: one file, the
     # processes' shares merged into it
