@@ -52,6 +52,7 @@ def test_short_campaign_no_divergence_and_adaptive_at_most_model_based():
     ("name", "count"),
     [
         ("adaptive_payload.toml", 160),
+        ("adaptive_q.toml", 60),
         ("adaptive_short.toml", 18),
         ("adaptive_wrist_observer.toml", 36),
         ("pid_baseline.toml", 20),
@@ -59,6 +60,7 @@ def test_short_campaign_no_divergence_and_adaptive_at_most_model_based():
         ("posture60.toml", 20),
         ("posture60_nominal.toml", 20),
         ("robust_suite.toml", 8),
+        ("wrist_observer20.toml", 160),
     ],
 )
 def test_the_issue_14_specs_validate(name, count):
