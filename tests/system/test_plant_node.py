@@ -110,10 +110,14 @@ def test_strict_plant_measures_its_ratio(start_plant, peers, hover) -> None:
 
 def test_px4_silent_peer_does_not_deadlock_and_no_brake(start_plant, peers, hover) -> None:
     # Given a px4-mode plant at real time, and a peer silent for the first 0.25 s (the vehicle
-    # falls meanwhile: 0.3 m, 2.5 m/s; longer and it would hit the floor, a crash)
+    # falls meanwhile: 0.3 m, 2.5 m/s; longer and it would hit the floor, a crash). The brake
+    # threshold, 20 unanswered frames, is below the >= 25 of the silence, so an armed brake
+    # would fire there; with 2 it also fired whenever this Python peer answered ~10 ms late
+    # once in its second of answers (CI: brakes 1 on an idle machine), which is not the claim.
     plant = start_plant(
-        "--lockstep", "px4", "--max-unanswered", "2", "--health-period", "0.5", "--no-arm-lockstep"
-    )
+        "--lockstep", "px4", "--max-unanswered", "20", "--health-period", "0.5",
+        "--no-arm-lockstep",
+    )  # fmt: skip
     # ... that then answers with 1.3 x the hover commands (1.7 x its weight), to stop the fall
     climb = Hover(motors=np.minimum(1.3 * hover.motors, 1.0), tau_nm=hover.tau_nm)
     peer = FakeAutopilot(plant, climb, arm=False)
