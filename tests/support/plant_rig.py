@@ -7,12 +7,16 @@ a wall deadline; the fixtures of `tests/system/conftest.py` stop what they start
 
 from __future__ import annotations
 
+import contextlib
 import math
+import os
 import signal
 import socket
 import subprocess
 import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
@@ -21,6 +25,7 @@ from bridge.arm_messages import TorqueCmd
 from bridge.hil import decode_hil_state_quaternion, encode_hil_actuator_controls
 from bridge.mavlink_stream import HilDecoder, HilEncoder
 from bridge.zenoh_link import ArmLink, Role, default_endpoint
+from deploy.sitl import free_instance
 
 DEADLINE_S = 30.0
 
@@ -60,6 +65,38 @@ class PlantProcess:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait(5.0)
+
+
+@contextlib.contextmanager
+def plant_processes(
+    command: list[str], *, cwd: Path, env: dict[str, str] | None = None
+) -> Iterator[Callable[..., PlantProcess]]:
+    """``start(*args)``: ``command + ["--instance", n, *args]`` on a free instance n.
+
+    Every process started is SIGKILLed on exit (the fixtures' teardown, even when the
+    test failed). ``env`` adds to this process's environment.
+    """
+    started: list[PlantProcess] = []
+
+    def start(*args: str) -> PlantProcess:
+        n = free_instance()
+        proc = subprocess.Popen(
+            [*command, "--instance", str(n), *args],
+            cwd=cwd,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})},
+        )
+        started.append(PlantProcess(proc, n))
+        return started[-1]
+
+    try:
+        yield start
+    finally:
+        for p in started:
+            if p.proc.poll() is None:
+                os.kill(p.proc.pid, signal.SIGKILL)
+                p.proc.wait(5.0)
 
 
 @dataclass

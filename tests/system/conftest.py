@@ -17,9 +17,7 @@
 from __future__ import annotations
 
 import contextlib
-import os
 import shutil
-import signal
 import subprocess
 import sys
 import threading
@@ -51,7 +49,7 @@ from deploy.sitl import free_instance
 from mission.client import from_mavsdk
 from mission.encoding import encode
 from mission.trajectory import HelixTrajectory
-from tests.support.plant_rig import FakeAutopilot, Hover, PlantProcess
+from tests.support.plant_rig import FakeAutopilot, Hover, plant_processes
 from tests.support.ports import free_udp_ports, random_port_base
 from tests.support.processes import REPO, Lines, Procs, start_cli, stop
 from tests.support.vehicle_rig import MISSION_S, TIMEOUT_S, FakeController, mavsdk_ground_station
@@ -81,28 +79,8 @@ def hover() -> Hover:
 @pytest.fixture
 def start_plant() -> Iterator:
     """``start_plant(*args)``: an ``amsitl plant`` on a free instance, SIGKILLed after the test."""
-    started: list[PlantProcess] = []
-
-    def start(*args: str) -> PlantProcess:
-        n = free_instance()
-        cmd = [sys.executable, "-m", "deploy.cli", "plant", "--instance", str(n), *args]
-        proc = subprocess.Popen(
-            cmd,
-            cwd=REPO,
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE,
-            env={**os.environ, "PYTHONUNBUFFERED": "1"},
-        )
-        started.append(PlantProcess(proc, n))
-        return started[-1]
-
-    try:
+    with plant_processes([sys.executable, "-m", "deploy.cli", "plant"], cwd=REPO) as start:
         yield start
-    finally:
-        for p in started:
-            if p.proc.poll() is None:
-                os.kill(p.proc.pid, signal.SIGKILL)
-                p.proc.wait(5.0)
 
 
 @pytest.fixture

@@ -13,9 +13,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import signal
-import subprocess
 import sys
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -29,9 +26,8 @@ from bridge.arm_messages import TorqueCmd
 from bridge.hil import encode_hil_actuator_controls
 from bridge.mavlink_stream import HilEncoder
 from bridge.robot_description import RobotDescription
-from deploy.sitl import free_instance
 from tests.support.failure_codes import GARBAGE, GPS, GYRO, MOTOR, OFF, OK, SERVO, SLOW, STUCK, VIO
-from tests.support.plant_rig import FakeAutopilot, PlantProcess, health_values
+from tests.support.plant_rig import FakeAutopilot, PlantProcess, health_values, plant_processes
 from tests.support.processes import REPO
 
 FRAME_US = 5000
@@ -286,27 +282,12 @@ sys.exit(main(sys.argv[1:]))
 @pytest.fixture
 def start_sabotaged_plant(tmp_path) -> Iterator:
     """A real plant process whose physics the test blows up at t = 0.1 s."""
-    started: list[PlantProcess] = []
-
-    def start(*args: str) -> PlantProcess:
-        n = free_instance()
-        proc = subprocess.Popen(
-            [sys.executable, "-c", _SABOTAGE, "plant", "--instance", str(n), *args],
-            cwd=tmp_path,  # MuJoCo writes MUJOCO_LOG.TXT into the working directory
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE,
-            env={**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONPATH": str(REPO)},
-        )
-        started.append(PlantProcess(proc, n))
-        return started[-1]
-
-    try:
+    with plant_processes(
+        [sys.executable, "-c", _SABOTAGE, "plant"],
+        cwd=tmp_path,  # MuJoCo writes MUJOCO_LOG.TXT into the working directory
+        env={"PYTHONPATH": str(REPO)},
+    ) as start:
         yield start
-    finally:
-        for p in started:
-            if p.proc.poll() is None:
-                os.kill(p.proc.pid, signal.SIGKILL)
-                p.proc.wait(5.0)
 
 
 def test_divergence_exits_with_code_6_and_keeps_the_record(
