@@ -53,6 +53,7 @@ def test_short_campaign_no_divergence_and_adaptive_at_most_model_based():
     [
         ("adaptive_payload.toml", 160),
         ("adaptive_q.toml", 60),
+        ("adaptive_rows.toml", 18),
         ("adaptive_short.toml", 18),
         ("adaptive_wrist_observer.toml", 36),
         ("pid_baseline.toml", 20),
