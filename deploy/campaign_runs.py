@@ -57,6 +57,8 @@ SETTINGS: dict[str, Setting] = {
     e.key: _setting(e) for e in _CAMPAIGN if not e.key.startswith("helix.")
 }
 HELIX_PARAMETERS = tuple(e.path[-1] for e in _CAMPAIGN if e.key.startswith("helix."))
+#: The setting a spec's ``[variants]`` add: the run's variant name (a label; it sets nothing).
+VARIANT = "variant"
 
 
 @functools.cache
@@ -146,7 +148,7 @@ class Inputs:
         config = self.config(settings)
         try:
             run = RunConfig().with_values(
-                {k: v for k, v in settings.items() if not k.startswith("gains.")}
+                {k: v for k, v in settings.items() if not k.startswith("gains.") and k != VARIANT}
             )
         except RunConfigError as exc:
             raise SpecError(str(exc)) from None

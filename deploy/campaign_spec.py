@@ -12,6 +12,12 @@ A spec has up to three tables (README, "Campaigns")::
     n = 100                     # every grid point is flown with each of the n draws
     seed = 7                    # the sampler's seed (not a run's)
     disturbance_gain = { uniform = [0.5, 1.5] }  # also normal, loguniform, choice
+    [variants.clip]             # optional: named bundles of settings, one more factor
+    "gains.model_based.allocation" = "clip"      # ("variant", outermost, in file order)
+    [variants.taylor]
+    "gains.model_based.reference_filter" = "taylor"
+    duration_s = 5.0            # a variant's value beats [campaign]'s, and replaces the
+    law = ["adaptive"]          # levels of a [factors] key (one value or a list)
 
 A setting is one of `SETTINGS`, ``helix.<parameter>`` (`mission.trajectory.HelixTrajectory`),
 or ``gains.<table>.<name>`` (a value of ``controller/gains.toml`` by its dotted name; a
@@ -19,6 +25,10 @@ number for a list-valued gain sets every entry). Dotted keys may be written as T
 dotted keys or quoted. Everything is checked before anything runs: an unknown key, a
 wrong type, an empty list, a range without values, a value out of range, or a run whose
 gains or trajectory do not build raise `SpecError` naming the key.
+
+A variant (an ablation's departure, a named tuning) is flown with every combination of
+the factors, or of its own levels where it replaces a factor; ``variant = <name>`` is then
+one of the run's settings, so that summaries group by it.
 
 Each run is keyed by a hash of its full settings (`deploy.campaign_runs.Inputs.key`).
 """
@@ -40,6 +50,7 @@ import numpy as np
 from deploy.campaign_runs import (
     HELIX_PARAMETERS,
     SETTINGS,
+    VARIANT,
     Inputs,
     Setting,
     SpecError,
@@ -252,9 +263,9 @@ def load_spec(path: str | Path, *, base=None) -> Campaign:
     except tomllib.TOMLDecodeError as exc:
         raise SpecError(f"{path}: not TOML: {exc}") from None
     for table in raw:
-        if table not in ("campaign", "factors", "sample"):
+        if table not in ("campaign", "factors", "sample", "variants"):
             raise SpecError(
-                f"{table}: unknown table; a spec has [campaign], [factors] and [sample]"
+                f"{table}: unknown table; a spec has [campaign], [factors], [sample] and [variants]"
             )
         if not isinstance(raw[table], dict):
             raise SpecError(f"{table}: must be a table")
@@ -279,12 +290,13 @@ def load_spec(path: str | Path, *, base=None) -> Campaign:
             raise SpecError(f"sample.n: expected an integer >= 1, got {n_draws!r}")
         if type(sample_seed) is not int:
             raise SpecError(f"sample.seed: expected an integer, got {sample_seed!r}")
+    variants = _variants(raw.get("variants", {}), factors, sampled)
     if "waypoints" in seen and any(k.startswith("helix.") for k in seen):
         raise SpecError("waypoints: cannot be set together with helix.* parameters")
 
     base = {k: s.default for k, s in SETTINGS.items()} if base is None else base.flat()
     base.update({k: _typed("campaign", k, v) for k, v in fixed.items()})
-    grid = [(k, _levels(k, v)) for k, v in factors.items()]
+    grid = {k: _levels(k, v) for k, v in factors.items()}
     draws: list[dict[str, Any]] = [{}]
     if n_draws is not None:
         rng = np.random.default_rng(sample_seed)
@@ -292,16 +304,59 @@ def load_spec(path: str | Path, *, base=None) -> Campaign:
         draws = [{k: f(rng) for k, f in samplers.items()} for _ in range(n_draws)]
     inputs = Inputs(spec_dir=path.parent)
     runs = []
-    for values in itertools.product(*(levels for _, levels in grid)):
-        for draw in draws:
-            settings = {**base, **dict(zip((k for k, _ in grid), values, strict=True)), **draw}
-            settings = {k: settings[k] for k in sorted(settings)}
-            try:
-                inputs.build(settings)
-            except SpecError as exc:
-                raise SpecError(f"run {len(runs)} ({_varying(settings, seen)}): {exc}") from None
-            runs.append(Run(len(runs), inputs.key(settings), settings))
-    return Campaign(name, path, tuple(runs), tuple(factors), tuple(sampled))
+    for variant, (fixed_v, levels_v) in (variants or {None: ({}, {})}).items():
+        head_v = {} if variant is None else {VARIANT: variant, **fixed_v}
+        grid_v = {**grid, **levels_v}
+        for values in itertools.product(*grid_v.values()):
+            for draw in draws:
+                settings = {**base, **head_v, **dict(zip(grid_v, values, strict=True)), **draw}
+                settings = {k: settings[k] for k in sorted(settings)}
+                try:
+                    inputs.build(settings)
+                except SpecError as exc:
+                    where = _varying(settings, [VARIANT, *seen])
+                    raise SpecError(f"run {len(runs)} ({where}): {exc}") from None
+                runs.append(Run(len(runs), inputs.key(settings), settings))
+    names = (VARIANT,) * bool(variants) + tuple(factors)
+    return Campaign(name, path, tuple(runs), names, tuple(sampled))
+
+
+def _variants(table: dict, factors: dict, sampled: dict) -> dict[str, tuple[dict, dict]]:
+    """``[variants]``: name -> (its settings, the factor levels it replaces), checked.
+
+    A variant's setting beats the same key in [campaign]; one of a [factors] key replaces
+    that factor's levels for the variant; a [sample] key cannot be set by a variant.
+    """
+    out: dict[str, tuple[dict, dict]] = {}
+    for name, body in table.items():
+        where = f"variants.{name}"
+        if not isinstance(body, dict):
+            raise SpecError(f"{where}: expected a table of settings, got {body!r}")
+        settings, levels = {}, {}
+        for key, v in _flatten(body).items():
+            _check_key(where, key)
+            if key in sampled:
+                raise SpecError(f"{where}.{key}: also a [sample] key; a variant cannot set it")
+            if key in factors:
+                levels[key] = [
+                    _typed(where, key, x) for x in (v if _is_level_list(key, v) else [v])
+                ]
+            else:
+                settings[key] = _typed(where, key, v)
+        out[name] = (settings, levels)
+    return out
+
+
+def _is_level_list(key: str, v: Any) -> bool:
+    """A variant's value for a factor key is a list of levels, unless the key's own value is a list."""
+    if not isinstance(v, list):
+        return False
+    ref = (
+        gain_default(key)
+        if key.startswith("gains.")
+        else SETTINGS.get(key, Setting("float", None)).default
+    )
+    return not isinstance(ref, list) or (bool(v) and isinstance(v[0], list))
 
 
 def _varying(settings: dict, keys) -> str:

@@ -48,10 +48,10 @@ def test_short_campaign_no_divergence_and_adaptive_at_most_model_based():
             assert median["adaptive"] <= median["model_based"], (payload, metric, median)
 
 
-@pytest.mark.parametrize(
-    ("name", "count"),
-    [
-        ("adaptive_payload.toml", 160),
+ISSUE_14_SPECS = [
+    ("ablation.toml", 240),
+    ("ablation_pid.toml", 160),
+    ("adaptive_payload.toml", 160),
         ("adaptive_q.toml", 60),
         ("adaptive_rows.toml", 18),
         ("adaptive_short.toml", 18),
@@ -61,8 +61,16 @@ def test_short_campaign_no_divergence_and_adaptive_at_most_model_based():
         ("posture60.toml", 20),
         ("posture60_nominal.toml", 20),
         ("robust_suite.toml", 8),
-        ("wrist_observer20.toml", 160),
-    ],
-)
+    ("wrist_observer20.toml", 160),
+]
+
+
+@pytest.mark.parametrize(("name", "count"), ISSUE_14_SPECS)
 def test_the_issue_14_specs_validate(name, count):
     assert len(load_spec(SPEC.parent / name).runs) == count
+
+
+def test_every_committed_spec_is_validated_somewhere():
+    # the issue-14 list above, and the two tests/unit/test_campaign_spec.py checks
+    checked = {name for name, _ in ISSUE_14_SPECS} | {"robustness.toml", "bench40.toml"}
+    assert {p.name for p in SPEC.parent.glob("*.toml")} == checked

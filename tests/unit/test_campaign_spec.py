@@ -133,6 +133,44 @@ def test_helix_parameters_and_waypoint_files(tmp_path):
     assert load_spec(tmp_path / "w.toml").runs[0].key != key  # the file's contents are keyed
 
 
+def test_variants_are_named_bundles_flown_with_every_factor_level(tmp_path):
+    c = load_spec(
+        _spec(
+            tmp_path,
+            '[campaign]\nduration_s = 2.0\n[factors]\nlaw = ["adaptive", "model_based"]\n'
+            "seed = [0, 1]\n"
+            "[variants.none]\n"
+            '[variants.clip]\n"gains.model_based.allocation" = "clip"\nduration_s = 1.0\n'
+            '[variants.q]\nlaw = "adaptive"\n"gains.adaptive.Q_cross" = 0.0\n'
+            '[variants.two]\nseed = [5, 6, 7]\nlaw = ["pid"]\n'
+            '"gains.adaptive.Q_velocity" = [150.0, 150.0, 150.0, 150.0, 150.0, 150.0, 150.0, 150.0, 150.0, 150.0, 150.0, 150.0]\n',
+        )
+    )
+    assert c.factors == ("variant", "law", "seed")
+    got = [(r.settings["variant"], r.settings["law"], r.settings["seed"]) for r in c.runs]
+    assert got == [
+        ("none", "adaptive", 0), ("none", "adaptive", 1), ("none", "model_based", 0),
+        ("none", "model_based", 1), ("clip", "adaptive", 0), ("clip", "adaptive", 1),
+        ("clip", "model_based", 0), ("clip", "model_based", 1), ("q", "adaptive", 0),
+        ("q", "adaptive", 1), ("two", "pid", 5), ("two", "pid", 6), ("two", "pid", 7),
+    ]  # fmt: skip
+    by = {(r.settings["variant"], r.settings["law"], r.settings["seed"]): r for r in c.runs}
+    # a variant's setting beats [campaign]'s and reaches what the run builds; the others keep theirs
+    clip, plain = by["clip", "model_based", 0], by["none", "model_based", 0]
+    assert clip.settings["duration_s"] == 1.0 and plain.settings["duration_s"] == 2.0
+    assert Inputs(tmp_path).build(clip.settings)[2].model_based.allocation == "clip"
+    assert Inputs(tmp_path).build(plain.settings)[2].model_based.allocation != "clip"
+    assert Inputs(tmp_path).build(plain.settings)[1].duration_s == 2.0
+    assert "gains.model_based.allocation" not in plain.settings
+    q = Inputs(tmp_path).build(by["q", "adaptive", 0].settings)[2].adaptive
+    assert np.all(np.asarray(q.Q_cross) == 0.0)
+    # a list-valued gain given as one list is one value, not levels
+    two = by["two", "pid", 5].settings["gains.adaptive.Q_velocity"]
+    assert two == [150.0] * 12
+    # the variant is in the key: the same bundle under two names is two runs
+    assert len({r.key for r in c.runs}) == len(c.runs)
+
+
 BAD = [
     ("[factors]\npaylod_kg = [0.1]\n", r"factors\.paylod_kg: unknown key \(did you mean 'payload_kg'"),
     ('[factors]\npayload_kg = ["heavy"]\n', r"factors\.payload_kg: expected a finite number, got 'heavy'"),
@@ -154,6 +192,14 @@ BAD = [
     ("[sample]\nn = 3\nfriction_gain = { gauss = [1, 2] }\n", r"sample\.friction_gain: expected one of"),
     ('[campaign]\nwaypoints = "missing.csv"\n', r"waypoints: .*missing\.csv"),
     ("[factors\n", r"not TOML"),
+    ("[variants]\nnone = 1\n", r"variants\.none: expected a table of settings"),
+    ("[variants.a]\nduraton_s = 1.0\n", r"variants\.a\.duraton_s: unknown key \(did you mean 'duration_s'"),
+    ("[variants.a]\nvariant = \"b\"\n", r"variants\.a\.variant: unknown key"),
+    ('[variants.a]\nlaw = ["lqr"]\n[factors]\nlaw = ["pid"]\n', r"variants\.a\.law: must be one of"),
+    ("[variants.a]\npayload_kg = -1.0\n", r"variants\.a\.payload_kg: must be >= 0"),
+    ("[sample]\nn = 2\nfriction_gain = { uniform = [0.5, 1.5] }\n[variants.a]\nfriction_gain = 1.0\n",
+     r"variants\.a\.friction_gain: also a \[sample\] key"),
+    ('[variants.a]\n"gains.adaptive.beta" = -1.0\n', r"run 0 \(variant='a'.*beta must be a positive"),
 ]  # fmt: skip
 
 
