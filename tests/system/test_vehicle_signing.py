@@ -337,8 +337,10 @@ def fly_mission(rig: Rig, system) -> None:
     # status() is the snapshot taken at the end of the endpoint's step, one step after
     # the commander counts the last item: wait for both, not for one and then read the other.
     assert wait_until(
-        lambda: rig.endpoint.commander.reached == n
-        and rig.endpoint.status().mission_state.name == "COMPLETE",
+        lambda: (
+            rig.endpoint.commander.reached == n
+            and rig.endpoint.status().mission_state.name == "COMPLETE"
+        ),
         timeout_s=20.0,
     )
     action.kill()  # forced disarm: the fake vehicle hovers
