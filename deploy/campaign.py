@@ -152,7 +152,7 @@ class Progress:
     def __init__(self, total: int, already: int, stream: TextIO) -> None:
         self.total, self.done, self.stream = total, already, stream
         self.session = 0
-        self.counts = {"ok": 0, "diverged": 0, "failed": 0}
+        self.counts = {"ok": 0, "diverged": 0, "crashed": 0, "failed": 0}
         self.t0 = time.monotonic()
         self.tty = hasattr(stream, "isatty") and stream.isatty()
 
@@ -160,7 +160,7 @@ class Progress:
         self.done += 1
         self.session += 1
         kind = row["outcome"]
-        kind = "failed" if kind in ("crashed", "error") else kind
+        kind = "failed" if kind == "error" else kind
         self.counts[kind] = self.counts.get(kind, 0) + 1
         self._show()
 
@@ -174,7 +174,8 @@ class Progress:
         c = self.counts
         line = (
             f"[{'#' * filled}{'.' * (width - filled)}] {self.done}/{self.total}  "
-            f"ok {c['ok']}  diverged {c['diverged']}  failed {c['failed']}  ETA {eta_text}"
+            f"ok {c['ok']}  diverged {c['diverged']}  crashed {c['crashed']}  failed {c['failed']}"
+            f"  ETA {eta_text}"
         )
         self.stream.write(("\r" + line) if self.tty else line + "\n")
         self.stream.flush()

@@ -124,18 +124,23 @@ def run_seeds(
 
 
 def diverged(r: dict) -> str | None:
-    """Why the run of metrics ``r`` was lost ("diverged at t = ... s: why"); None if it flew."""
+    """Why the run of metrics ``r`` stopped early ("diverged at t = ... s: why", or
+    "crashed at ..."); None if it flew to the end."""
     outcome = r.get("outcome", {"kind": "ok"})
     if outcome["kind"] == "ok":
         return None
     return f"{outcome['kind']} at t = {outcome['t_s']:.3f} s: {outcome['reason']}"
 
 
+def _kind(r: dict) -> str:
+    return r.get("outcome", {"kind": "ok"})["kind"]
+
+
 def fate(r: dict) -> str:
     """How the run of metrics ``r`` ended, in words: finished, diverged or lost, and when."""
     lost = diverged(r)
     if lost is not None:
-        return f"physics {lost} (figures over the {r['flown_s']:.2f} s flown)"
+        return f"{'physics ' * lost.startswith('diverged')}{lost} (figures over the {r['flown_s']:.2f} s flown)"
     t_lost = r.get("lost_t_s")
     if t_lost is not None:
         return (
@@ -158,11 +163,11 @@ def finished(r: dict) -> bool:
 
 
 def seed_statistics(per_seed: dict[int, dict]) -> dict:
-    """Per law over the seeds: runs, finished, diverged, lost; median and max of the
-    peak after 20 s and of the RMS over the finished runs (None if none finished).
+    """Per law over the seeds: runs, finished, diverged, crashed, lost; median and max of
+    the peak after 20 s and of the RMS over the finished runs (None if none finished).
 
-    ``per_seed``: {seed: {law: metrics}} (`run_laws`). Diverged and lost runs are
-    counted, not averaged: their figures are those of a lost vehicle.
+    ``per_seed``: {seed: {law: metrics}} (`run_laws`). Diverged, crashed and lost runs
+    are counted, not averaged: their figures are those of a lost vehicle.
     """
     laws = list(next(iter(per_seed.values())))
     out = {}
@@ -182,7 +187,8 @@ def seed_statistics(per_seed: dict[int, dict]) -> dict:
             "seeds": list(per_seed),
             "runs": len(rs),
             "finished": len(ok),
-            "diverged": sum(diverged(r) is not None for r in rs),
+            "diverged": sum(_kind(r) == "diverged" for r in rs),
+            "crashed": sum(_kind(r) == "crashed" for r in rs),
             "lost": sum(diverged(r) is None and r.get("lost_t_s") is not None for r in rs),
             "ee_pos_err_peak_after_20s_m": stat("ee_pos_err_peak_after_20s_m"),
             "ee_pos_err_rms_m": stat("ee_pos_err_rms_m"),
@@ -207,8 +213,8 @@ def seeds_markdown(stats: dict) -> str:
     lines = [
         f"## Over seeds {', '.join(map(str, seeds))}",
         "",
-        "Median / max over the runs that finished (neither diverged nor lost: ee error "
-        f"beyond {_cm(DIVERGED_EE_ERROR_M)}); diverged and lost runs are counted.",
+        "Median / max over the runs that finished (neither diverged, crashed nor lost: ee "
+        f"error beyond {_cm(DIVERGED_EE_ERROR_M)}); the others are counted.",
         "",
         "| figure | " + " | ".join(laws) + " |",
         "|---|" + "---|" * len(laws),
@@ -222,7 +228,7 @@ def seeds_markdown(stats: dict) -> str:
             for law in laws
         ]
         lines.append(f"| {name}, median / max | " + " | ".join(cells) + " |")
-    for name in ("runs", "finished", "diverged", "lost"):
+    for name in ("runs", "finished", "diverged", "crashed", "lost"):
         lines.append(f"| {name} | " + " | ".join(str(stats[law][name]) for law in laws) + " |")
     lines += ["", "| seed | " + " | ".join(laws) + " |", "|---|" + "---|" * len(laws)]
     for s in seeds:
@@ -312,7 +318,7 @@ def results_markdown(
         ("disturbance peak x, y, z [N]", lambda r: ", ".join(_num(v, fmt=".2f") for v in r["disturbance_peak_n"].values())),
         ("allocation-saturated steps", lambda r: str(r["saturated_steps"])),
         ("guard-status steps (Remark 3.2)", lambda r: str(r["guard_steps"])),
-        ("simulated time flown [s]", lambda r: f"{r['flown_s']:.2f}" + (" (diverged)" if diverged(r) else "")),
+        ("simulated time flown [s]", lambda r: f"{r['flown_s']:.2f}" + (f" ({r['outcome']['kind']})" if diverged(r) else "")),
         ("outcome", fate),
     ]  # fmt: skip
     laws = list(results)
@@ -433,7 +439,9 @@ def reproduce(
     print(f"profile {profile} ({profile_file(profile)}), seed {seed}")
     for law, r in results.items():
         if diverged(r) is not None:
-            print(f"{law:<12} DIVERGED: {fate(r)} ({r['wall_time_s']:.1f} s wall)")
+            print(
+                f"{law:<12} {r['outcome']['kind'].upper()}: {fate(r)} ({r['wall_time_s']:.1f} s wall)"
+            )
             continue
         if r["lost_t_s"] is not None:
             print(f"{law:<12} LOST: {fate(r)} ({r['wall_time_s']:.1f} s wall)")
@@ -449,7 +457,7 @@ def reproduce(
         peak, rms = st["ee_pos_err_peak_after_20s_m"], st["ee_pos_err_rms_m"]
         print(
             f"seeds {','.join(map(str, st['seeds']))} {law:<12} finished {st['finished']}/{st['runs']}"
-            f" (diverged {st['diverged']}, lost {st['lost']}); peak after 20 s median "
+            f" (diverged {st['diverged']}, crashed {st['crashed']}, lost {st['lost']}); peak after 20 s median "
             f"{_cm(peak['median'])} max {_cm(peak['max'])}; RMS median {_cm(rms['median'])} "
             f"max {_cm(rms['max'])}"
         )

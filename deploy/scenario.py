@@ -24,7 +24,7 @@ from controller.model import RobotModel
 from controller.tracking_errors import lowlevel_error_norms
 from mission.trajectory import EndEffectorTrajectory, HelixTrajectory
 from plant.disturbances import DisturbanceConfig
-from plant.guards import physics_fault
+from plant.guards import CrashDetector, physics_fault
 from plant.mjcf import DEFAULT_INTEGRATOR, Payload, check_integrator
 from plant.physics import MeasurementNoise, Plant, PoseFeedNoise
 
@@ -93,14 +93,16 @@ class RotorFailure:
 class Outcome:
     """How a run ended.
 
-    ``kind``: "ok" (flown to the end) or "diverged" (the physics guard,
-    `plant.failures.physics_fault`, tripped: a MuJoCo warning or reset, a
-    non-finite or physically absurd state). ``t_s``: the simulated time the
-    run stopped at [s] (the end of the frame the fault was seen in; None when
-    ok). ``reason``: the guard's words.
+    ``kind``: "ok" (flown to the end), "diverged" (the physics guard,
+    `plant.guards.physics_fault`, tripped: a MuJoCo warning or reset, a
+    non-finite or physically absurd state) or "crashed" (`plant.guards.CrashDetector`,
+    the SITL plant's own: the vehicle hit the floor faster than 2 m/s or tilted past
+    90 deg; what flies on after that is a wreck, not a figure). ``t_s``: the simulated
+    time the run stopped at [s] (the end of the control period the fault was seen in;
+    None when ok). ``reason``: the guard's words.
     """
 
-    kind: str  # "ok" | "diverged"
+    kind: str  # "ok" | "diverged" | "crashed"
     t_s: float | None = None
     reason: str = ""
 
@@ -306,6 +308,7 @@ def run_in_process(
     wire = PoseWire(scenario.noise) if scenario.wire_float32 else None
     outage = scenario.pose_outage_s
     log = RunLog()
+    crash = CrashDetector(plant.model)
     steps = control_steps(duration, loop.period_us)
     period_s = controller.loop.sim_time_s(loop.period_us)  # flown_s = steps x this, as metrics'
     for k in range(steps):
@@ -333,9 +336,12 @@ def run_in_process(
         applied = plant.applied_controls()
         plant.step(steps_per_control)
         why = physics_fault(plant.data)
+        kind = "diverged"
+        if why is None and (wreck := crash.update(plant.data, t_us + loop.period_us)) is not None:
+            why, kind = wreck.reason, "crashed"
         if why is not None:
             t_end = controller.loop.sim_time_s(t_us + loop.period_us)
-            log.outcome = Outcome("diverged", t_s=t_end, reason=why)
+            log.outcome = Outcome(kind, t_s=t_end, reason=why)
             log.flown_s = k * period_s
             return log
         if out is not None:

@@ -79,31 +79,32 @@ def test_the_paper_profile_is_tables_iii_and_iv_as_printed():
 
 
 def test_the_papers_law_is_lost_within_two_seconds_on_every_law(tmp_path, capsys):
-    """Measured (seeds 0-9, `amsitl reproduce --profile paper --seeds 0-9`): the end-effector
-    leaves 50 cm at 0.70-0.875 s (adaptive), 0.695-0.985 s (model-based), 1.195-1.755 s
-    (PID); the vehicle tumbles onto the floor, where the physics guard has nothing to
-    object to (no divergence: the run goes on, lost). Seeds 0-1 here: 0.700, 0.790 /
-    0.695, 0.780 / 1.200, 1.440 s."""
+    """The vehicle flips: the crash detector (tilt past 90 deg) ends every run. Measured
+    (seeds 0-1): 0.620, 0.705 s (adaptive), 0.515, 0.735 s (model-based), 1.400, 1.995 s
+    (PID). Before the in-process crash detector the runs went on, the end effector leaving
+    50 cm at 0.70-0.875 / 0.695-0.985 / 1.195-1.755 s (seeds 0-9), the vehicle on the floor."""
     out = tmp_path / "paper"
     args = ["reproduce", "--profile", "paper", "--seeds", "0,1", "--duration", "3"]
     assert main([*args, "--no-rerun", "--jobs", "1", "--out", str(out)]) == 1
     doc = json.loads((out / "results.json").read_text())
     assert doc["scenario"]["profile"] == "paper" and doc["scenario"]["seed"] == 0
-    window = {"adaptive": (0.4, 1.5), "model_based": (0.4, 1.5), "pid": (0.8, 2.5)}
+    window = {"adaptive": (0.3, 1.5), "model_based": (0.3, 1.5), "pid": (0.8, 2.5)}
     for law in LAW_NAMES:
         st = doc["seeds"][law]
-        assert (st["runs"], st["finished"], st["diverged"], st["lost"]) == (2, 0, 0, 2), law
+        counts = (st["runs"], st["finished"], st["diverged"], st["crashed"], st["lost"])
+        assert counts == (2, 0, 0, 2, 0), law
         assert st["ee_pos_err_rms_m"] == {"median": None, "max": None}
         lo, hi = window[law]
         for s in ("0", "1"):
-            assert st["per_seed"][s]["fate"].startswith("lost at t = "), (law, s)
-            assert lo <= st["per_seed"][s]["lost_t_s"] <= hi, (law, s)
-        assert doc[law]["outcome"]["kind"] == "ok"  # the physics held
-        assert doc[law]["lost_t_s"] == st["per_seed"]["0"]["lost_t_s"]
+            fate = st["per_seed"][s]["fate"]
+            assert fate.startswith("crashed at t = ") and "tilted" in fate, (law, s)
+            assert lo <= float(fate.split("t = ")[1].split(" s")[0]) <= hi, (law, s)
+        assert doc[law]["outcome"]["kind"] == "crashed"
+        assert lo <= doc[law]["outcome"]["t_s"] <= hi
     md = (out / "results.md").read_text()
     assert "profile `paper` (controller/profiles/paper.toml)" in md
-    assert "| outcome | lost at t = 0." in md
-    assert "adaptive     LOST: lost at t = 0." in capsys.readouterr().out
+    assert "| outcome | crashed at t = 0." in md
+    assert "adaptive     CRASHED: crashed at t = 0." in capsys.readouterr().out
 
 
 def test_seeds_give_the_first_seeds_report_and_median_max_over_all(tmp_path, capsys):
@@ -120,7 +121,9 @@ def test_seeds_give_the_first_seeds_report_and_median_max_over_all(tmp_path, cap
         assert rms[0] != rms[1]
         assert st["ee_pos_err_rms_m"] == {"median": float(np.median(rms)), "max": max(rms)}
     assert "## Over seeds 2, 0" in (out / "results.md").read_text()
-    assert "seeds 2,0 adaptive     finished 2/2 (diverged 0, lost 0)" in capsys.readouterr().out
+    assert "seeds 2,0 adaptive     finished 2/2 (diverged 0, crashed 0, lost 0)" in (
+        capsys.readouterr().out
+    )
 
 
 def _m(peak, rms, *, kind="ok", lost=None):
@@ -141,9 +144,11 @@ def test_seed_statistics_count_lost_runs_and_leave_them_out_of_the_figures():
         2: {"adaptive": _m(0.02, 0.003)},
         3: {"adaptive": _m(None, 0.5, kind="diverged")},
         4: {"adaptive": _m(5.0, 3.0, lost=0.7)},
+        5: {"adaptive": _m(None, 0.6, kind="crashed", lost=0.9)},
     }
     st = seed_statistics(per_seed)["adaptive"]
-    assert (st["runs"], st["finished"], st["diverged"], st["lost"]) == (5, 3, 1, 1)
+    counts = (st["runs"], st["finished"], st["diverged"], st["crashed"], st["lost"])
+    assert counts == (6, 3, 1, 1, 1)  # a crash that strayed first is a crash, not lost
     assert st["ee_pos_err_peak_after_20s_m"] == {"median": 0.02, "max": 0.03}
     assert st["ee_pos_err_rms_m"] == {"median": 0.003, "max": 0.004}
 

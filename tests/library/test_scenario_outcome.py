@@ -55,6 +55,27 @@ def test_metrics_of_a_diverged_run_say_so_and_cover_what_was_flown(lost_log):
     json.dumps(m)  # results.json material
 
 
+def test_a_crashed_run_stops_with_the_sitl_plants_crash_outcome():
+    # The paper's Taylor differentiator: the vehicle flips within a second (ablation item 2)
+    from pathlib import Path
+
+    from deploy.campaign_runs import Inputs
+
+    law, scenario, config = Inputs(Path(".")).build(
+        {"law": "adaptive", "seed": 0, "duration_s": 3.0,
+         "gains.model_based.reference_filter": "taylor"}
+    )  # fmt: skip
+    log = run_in_process(law, scenario, config=config)
+    out = log.outcome
+    # measured: "tilted 91 deg (limit 90 deg)" at 0.495 s (plant.guards.CrashDetector's words)
+    assert out.kind == "crashed" and out.reason.startswith(("tilted", "hit the floor")), out
+    assert 0.1 < out.t_s < 1.0
+    assert len(log.t_s) == round(out.t_s / 0.005) - 1 and log.arrays()["t_s"][-1] < out.t_s
+    m = metrics(log)
+    assert m["outcome"]["kind"] == "crashed" and m["flown_s"] == log.flown_s
+    assert m["ee_pos_err_peak_after_20s_m"] is None
+
+
 def test_metrics_of_an_empty_log_are_none_not_a_crash():
     m = metrics(RunLog(outcome=Outcome("diverged", t_s=0.005, reason="x"), flown_s=0.0))
     assert m["control_steps"] == 0 and m["flown_s"] == 0.0

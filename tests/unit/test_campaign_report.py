@@ -100,8 +100,8 @@ def test_rows_are_stored_one_file_per_key_and_progress_counts(tmp_path):
     (store.dir / "torn.json").write_text('{"key": ')
     assert store.load() == {"a": {"key": "a", "outcome": "ok", "x": 0.1 + 0.2}}
     out = io.StringIO()
-    p = Progress(4, 1, out)
-    for kind in ("ok", "diverged", "error"):
+    p = Progress(5, 1, out)
+    for kind in ("ok", "diverged", "crashed", "error"):
         p.update({"outcome": kind})
     assert out.getvalue().splitlines()[-1].startswith("[")
-    assert "4/4  ok 1  diverged 1  failed 1  ETA 0m00s" in out.getvalue()
+    assert "5/5  ok 1  diverged 1  crashed 1  failed 1  ETA 0m00s" in out.getvalue()
