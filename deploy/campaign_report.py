@@ -21,6 +21,7 @@ MAIN_METRICS = (
     ("ee_pos_err_peak_after_20s_m", "ee peak after 20 s [cm]", 100.0),
     ("ee_pos_err_rms_m", "ee RMS [cm]", 100.0),
     ("ee_pos_err_max_m", "ee max [cm]", 100.0),
+    ("ee_pos_err_final_hover_mean_m", "ee final hover mean [mm]", 1000.0),
     ("ee_ori_err_peak_after_20s_rad", "ori peak after 20 s [rad]", 1.0),
     ("lowlevel_rms.vehicle_position_m", "vehicle RMS [cm]", 100.0),
     ("saturated_steps", "saturated steps", 1.0),
@@ -188,8 +189,11 @@ def write_plots(campaign, rows: list[dict], out: Path) -> list[Path]:
     ]  # fmt: skip
     laws = sorted({r["law"] for r in ok})
     for k in numeric:
-        fig, axes = plt.subplots(2, 3, figsize=(13, 7), squeeze=False)
-        for ax, (col, head, scale) in zip(axes.ravel(), MAIN_METRICS, strict=True):
+        cols = math.ceil(len(MAIN_METRICS) / 2)
+        fig, axes = plt.subplots(2, cols, figsize=(4.3 * cols, 7), squeeze=False)
+        for ax in axes.ravel()[len(MAIN_METRICS) :]:
+            ax.set_visible(False)
+        for ax, (col, head, scale) in zip(axes.ravel(), MAIN_METRICS, strict=False):
             ys = []
             for law in laws:
                 pts = [(r[k], r.get(col)) for r in ok if r["law"] == law and r.get(col) is not None]

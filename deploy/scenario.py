@@ -371,15 +371,30 @@ def _flown_s(log: RunLog, t_s: np.ndarray) -> float:
     return float(len(t_s) * (t_s[1] - t_s[0])) if len(t_s) >= 2 else 0.0
 
 
+def final_rest_start(p_ref_W_m: np.ndarray) -> int | None:
+    """Index of the first sample of the final hover: the first after the reference
+    position's last change (N, 3) -> int; None if the reference still moves at the end."""
+    p = np.asarray(p_ref_W_m)
+    if len(p) < 2:
+        return None
+    moving = np.flatnonzero(np.any(p[1:] != p[:-1], axis=1))
+    start = int(moving[-1]) + 1 if moving.size else 0
+    return start if start < len(p) - 1 else None
+
+
 def metrics(log: RunLog, *, t_w_s: float = 20.0) -> dict:
     """The figures of `amsitl reproduce` (results.json) from one run's log.
 
     Defined on any log, also a short or empty one (a run that diverged early):
     a figure over no samples is None (e.g. the peaks after ``t_w_s`` of a run
     that ended before it). ``outcome`` says how the run ended, ``flown_s`` what
-    simulated time the figures cover.
+    simulated time the figures cover. ``ee_pos_err_final_hover_mean_m`` is the mean
+    end-effector error once the reference has come to rest for good (`final_rest_start`:
+    the paper's last 5 s), what an unmodelled payload leaves when nothing learns it; None
+    unless the run flew to its end and its reference rests there.
     """
     a = log.arrays()
+    rest = final_rest_start(a["p_e_d"]) if log.outcome.kind == "ok" else None
     after = a["t_s"] >= t_w_s
     n = len(a["t_s"])
 
@@ -418,4 +433,7 @@ def metrics(log: RunLog, *, t_w_s: float = 20.0) -> dict:
         "guard_steps": int(np.sum(a["status"] != 0)),
         "control_steps": n,
         "ee_pos_err_max_m": peak(a["ee_pos_err_m"]),
+        "ee_pos_err_final_hover_mean_m": (
+            None if rest is None else float(np.mean(a["ee_pos_err_m"][rest:]))
+        ),
     }

@@ -10,7 +10,16 @@ import pytest
 
 import deploy.reproduce
 from deploy.reproduce import assess, reproduce, results_markdown
-from deploy.scenario import SERIES, Outcome, RunLog, Scenario, metrics, run_in_process
+from deploy.scenario import (
+    SERIES,
+    Outcome,
+    RunLog,
+    Scenario,
+    case_study_helix,
+    final_rest_start,
+    metrics,
+    run_in_process,
+)
 from plant.disturbances import DisturbanceConfig
 
 # Eq. (73) with a gain 1e4 x the paper's: the explicit aerodynamic force overshoots and
@@ -129,3 +138,39 @@ def test_assess_and_markdown_take_a_run_lost_at_once():
     assert [c.passed for c in checks] == [False, False]
     assert "diverged at t = 0.005 s: why" in checks[0].detail
     assert "n/a" in results_markdown({"pid": lost}, checks, Scenario())
+
+
+def test_final_rest_starts_after_the_references_last_move():
+    still = np.ones((4, 3))
+    moving = np.arange(12.0).reshape(4, 3)
+    assert final_rest_start(np.vstack([moving, still])) == 4
+    assert final_rest_start(still) == 0  # a hover-only reference rests throughout
+    assert final_rest_start(moving) is None  # cut while the reference still moves
+    assert final_rest_start(np.vstack([moving, still[:1]])) is None  # one sample is no hover
+    assert final_rest_start(still[:1]) is None
+
+
+def test_the_final_hover_mean_is_over_the_helixs_own_hover():
+    # Independent of the log: the trajectory's motion_end_s says where the hover starts
+    from dataclasses import replace
+
+    from bridge.robot_description import RobotDescription
+    from controller.model import RobotModel
+
+    helix = replace(
+        case_study_helix(RobotModel(RobotDescription.load())),
+        turns=0.1,
+        duration_s=3.0,
+        hover_s=1.0,
+    )
+    log = run_in_process("adaptive", Scenario(seed=0, trajectory=helix))
+    a = log.arrays()
+    hover = a["t_s"] >= helix.motion_end_s
+    m = metrics(log)
+    assert hover.sum() == 200 and log.outcome.kind == "ok"
+    assert m["ee_pos_err_final_hover_mean_m"] == pytest.approx(
+        float(np.mean(a["ee_pos_err_m"][hover])), rel=1e-12
+    )
+    assert 0.0 < m["ee_pos_err_final_hover_mean_m"] < 0.01
+    cut = metrics(run_in_process("adaptive", Scenario(seed=0, trajectory=helix, duration_s=2.0)))
+    assert cut["ee_pos_err_final_hover_mean_m"] is None  # stopped before the hover
