@@ -27,6 +27,9 @@ EXIT_NO_PLANT = 4  # no plant within the connect timeout
 EXIT_PLANT_GONE = 5  # the plant closed the link (or went silent) before the run ended
 _WAIT_SLICE_S = 0.05
 _CONNECT_RETRY_S = 0.01
+#: Joint states of later frames kept for their frame. In-order delivery keeps one or two;
+#: the bound is what a peer stamping states with far-future frames can make it hold.
+MAX_PENDING_JOINT_STATES = 64
 
 
 class PlantLink:
@@ -148,8 +151,15 @@ class PlantLink:
         return EXIT_PLANT_GONE
 
     def _joint_state(self, t_us: int) -> JointState | None:
-        """The joint state of frame ``t_us`` (waits up to the timeout); None if it never came."""
-        js = self._pending.pop(t_us, None)
+        """The joint state of frame ``t_us`` (waits up to the timeout); None if it never came.
+
+        States of later frames are kept for their frame (at most `MAX_PENDING_JOINT_STATES`,
+        the rest dropped), those of frames passed are dropped.
+        """
+        pending = self._pending
+        js = pending.pop(t_us, None)
+        for passed in [k for k in pending if k < t_us]:
+            del pending[passed]
         if js is not None:
             return js
         deadline = time.monotonic() + self.config.joint_state_timeout_s
@@ -160,7 +170,8 @@ class PlantLink:
             if msg.t_us == t_us:
                 return msg
             if msg.t_us > t_us:  # a later frame's: keep it for then
-                self._pending[msg.t_us] = msg
+                if len(pending) < MAX_PENDING_JOINT_STATES:
+                    pending[msg.t_us] = msg
                 return None
             # older than this frame: a frame we already answered, drop it
 
