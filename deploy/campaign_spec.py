@@ -163,9 +163,8 @@ def _is_setting(name: str) -> bool:
         return False
 
 
-def _levels(key: str, v: Any) -> list[Any]:
+def _levels(key: str, v: Any, where: str = "factors") -> list[Any]:
     """The values of one factor: a list, ``{range = [a, b(, step)]}`` or ``{linspace = [a, b, n]}``."""
-    where = "factors"
     if isinstance(v, dict):
         if set(v) == {"range"}:
             r = v["range"]
@@ -338,25 +337,23 @@ def _variants(table: dict, factors: dict, sampled: dict) -> dict[str, tuple[dict
             if key in sampled:
                 raise SpecError(f"{where}.{key}: also a [sample] key; a variant cannot set it")
             if key in factors:
-                levels[key] = [
-                    _typed(where, key, x) for x in (v if _is_level_list(key, v) else [v])
-                ]
+                one = not isinstance(v, dict | list) or (_list_valued(key) and not _nested(v))
+                levels[key] = [_typed(where, key, v)] if one else _levels(key, v, where)
             else:
                 settings[key] = _typed(where, key, v)
         out[name] = (settings, levels)
     return out
 
 
-def _is_level_list(key: str, v: Any) -> bool:
-    """A variant's value for a factor key is a list of levels, unless the key's own value is a list."""
-    if not isinstance(v, list):
-        return False
-    ref = (
-        gain_default(key)
-        if key.startswith("gains.")
-        else SETTINGS.get(key, Setting("float", None)).default
-    )
-    return not isinstance(ref, list) or (bool(v) and isinstance(v[0], list))
+def _list_valued(key: str) -> bool:
+    """One value of ``key`` is a list (a list-valued gain, a vec3 or pair setting)."""
+    if key.startswith("gains."):
+        return isinstance(gain_default(key), list)
+    return key in SETTINGS and SETTINGS[key].kind in ("vec3", "pair")
+
+
+def _nested(v: Any) -> bool:
+    return isinstance(v, list) and bool(v) and isinstance(v[0], list)
 
 
 def _varying(settings: dict, keys) -> str:

@@ -171,6 +171,22 @@ def test_variants_are_named_bundles_flown_with_every_factor_level(tmp_path):
     assert len({r.key for r in c.runs}) == len(c.runs)
 
 
+def test_a_variant_gives_a_factor_levels_in_the_factors_own_forms(tmp_path):
+    c = load_spec(
+        _spec(
+            tmp_path,
+            "[factors]\nseed = [0]\npose_outage_s = [[1.0, 2.0], [3.0, 4.0]]\n"
+            "[variants.a]\nseed = { range = [3, 5] }\npose_outage_s = [5.0, 6.0]\n"
+            "[variants.b]\npose_outage_s = [[7.0, 8.0]]\n",
+        )
+    )
+    got = [(r.settings["variant"], r.settings["seed"], r.settings["pose_outage_s"]) for r in c.runs]
+    assert got == [
+        ("a", 3, [5.0, 6.0]), ("a", 4, [5.0, 6.0]),  # one pair is one level
+        ("b", 0, [7.0, 8.0]),  # a list of pairs is levels
+    ]  # fmt: skip
+
+
 BAD = [
     ("[factors]\npaylod_kg = [0.1]\n", r"factors\.paylod_kg: unknown key \(did you mean 'payload_kg'"),
     ('[factors]\npayload_kg = ["heavy"]\n', r"factors\.payload_kg: expected a finite number, got 'heavy'"),
@@ -200,6 +216,7 @@ BAD = [
     ("[sample]\nn = 2\nfriction_gain = { uniform = [0.5, 1.5] }\n[variants.a]\nfriction_gain = 1.0\n",
      r"variants\.a\.friction_gain: also a \[sample\] key"),
     ('[variants.a]\n"gains.adaptive.beta" = -1.0\n', r"run 0 \(variant='a'.*beta must be a positive"),
+    ('[factors]\nlaw = ["pid"]\n[variants.a]\nlaw = []\n', r"variants\.a\.law: empty list"),
 ]  # fmt: skip
 
 
