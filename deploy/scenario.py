@@ -24,7 +24,7 @@ from controller.model import RobotModel
 from controller.tracking_errors import lowlevel_error_norms
 from mission.trajectory import EndEffectorTrajectory, HelixTrajectory
 from plant.disturbances import DisturbanceConfig
-from plant.guards import physics_fault
+from plant.guards import CrashDetector, physics_fault
 from plant.mjcf import DEFAULT_INTEGRATOR, Payload, check_integrator
 from plant.physics import MeasurementNoise, Plant, PoseFeedNoise
 
@@ -93,14 +93,16 @@ class RotorFailure:
 class Outcome:
     """How a run ended.
 
-    ``kind``: "ok" (flown to the end) or "diverged" (the physics guard,
-    `plant.failures.physics_fault`, tripped: a MuJoCo warning or reset, a
-    non-finite or physically absurd state). ``t_s``: the simulated time the
-    run stopped at [s] (the end of the frame the fault was seen in; None when
-    ok). ``reason``: the guard's words.
+    ``kind``: "ok" (flown to the end), "diverged" (the physics guard,
+    `plant.guards.physics_fault`, tripped: a MuJoCo warning or reset, a
+    non-finite or physically absurd state) or "crashed" (`plant.guards.CrashDetector`,
+    the SITL plant's own: the vehicle hit the floor faster than 2 m/s or tilted past
+    90 deg; what flies on after that is a wreck, not a figure). ``t_s``: the simulated
+    time the run stopped at [s] (the end of the control period the fault was seen in;
+    None when ok). ``reason``: the guard's words.
     """
 
-    kind: str  # "ok" | "diverged"
+    kind: str  # "ok" | "diverged" | "crashed"
     t_s: float | None = None
     reason: str = ""
 
@@ -306,6 +308,7 @@ def run_in_process(
     wire = PoseWire(scenario.noise) if scenario.wire_float32 else None
     outage = scenario.pose_outage_s
     log = RunLog()
+    crash = CrashDetector(plant.model)
     steps = control_steps(duration, loop.period_us)
     period_s = controller.loop.sim_time_s(loop.period_us)  # flown_s = steps x this, as metrics'
     for k in range(steps):
@@ -333,9 +336,12 @@ def run_in_process(
         applied = plant.applied_controls()
         plant.step(steps_per_control)
         why = physics_fault(plant.data)
+        kind = "diverged"
+        if why is None and (wreck := crash.update(plant.data, t_us + loop.period_us)) is not None:
+            why, kind = wreck.reason, "crashed"
         if why is not None:
             t_end = controller.loop.sim_time_s(t_us + loop.period_us)
-            log.outcome = Outcome("diverged", t_s=t_end, reason=why)
+            log.outcome = Outcome(kind, t_s=t_end, reason=why)
             log.flown_s = k * period_s
             return log
         if out is not None:
@@ -365,15 +371,30 @@ def _flown_s(log: RunLog, t_s: np.ndarray) -> float:
     return float(len(t_s) * (t_s[1] - t_s[0])) if len(t_s) >= 2 else 0.0
 
 
+def final_rest_start(p_ref_W_m: np.ndarray) -> int | None:
+    """Index of the first sample of the final hover: the first after the reference
+    position's last change (N, 3) -> int; None if the reference still moves at the end."""
+    p = np.asarray(p_ref_W_m)
+    if len(p) < 2:
+        return None
+    moving = np.flatnonzero(np.any(p[1:] != p[:-1], axis=1))
+    start = int(moving[-1]) + 1 if moving.size else 0
+    return start if start < len(p) - 1 else None
+
+
 def metrics(log: RunLog, *, t_w_s: float = 20.0) -> dict:
     """The figures of `amsitl reproduce` (results.json) from one run's log.
 
     Defined on any log, also a short or empty one (a run that diverged early):
     a figure over no samples is None (e.g. the peaks after ``t_w_s`` of a run
     that ended before it). ``outcome`` says how the run ended, ``flown_s`` what
-    simulated time the figures cover.
+    simulated time the figures cover. ``ee_pos_err_final_hover_mean_m`` is the mean
+    end-effector error once the reference has come to rest for good (`final_rest_start`:
+    the paper's last 5 s), what an unmodelled payload leaves when nothing learns it; None
+    unless the run flew to its end and its reference rests there.
     """
     a = log.arrays()
+    rest = final_rest_start(a["p_e_d"]) if log.outcome.kind == "ok" else None
     after = a["t_s"] >= t_w_s
     n = len(a["t_s"])
 
@@ -412,4 +433,7 @@ def metrics(log: RunLog, *, t_w_s: float = 20.0) -> dict:
         "guard_steps": int(np.sum(a["status"] != 0)),
         "control_steps": n,
         "ee_pos_err_max_m": peak(a["ee_pos_err_m"]),
+        "ee_pos_err_final_hover_mean_m": (
+            None if rest is None else float(np.mean(a["ee_pos_err_m"][rest:]))
+        ),
     }

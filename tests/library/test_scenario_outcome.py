@@ -10,7 +10,16 @@ import pytest
 
 import deploy.reproduce
 from deploy.reproduce import assess, reproduce, results_markdown
-from deploy.scenario import SERIES, Outcome, RunLog, Scenario, metrics, run_in_process
+from deploy.scenario import (
+    SERIES,
+    Outcome,
+    RunLog,
+    Scenario,
+    case_study_helix,
+    final_rest_start,
+    metrics,
+    run_in_process,
+)
 from plant.disturbances import DisturbanceConfig
 
 # Eq. (73) with a gain 1e4 x the paper's: the explicit aerodynamic force overshoots and
@@ -53,6 +62,27 @@ def test_metrics_of_a_diverged_run_say_so_and_cover_what_was_flown(lost_log):
     assert m["control_steps"] == len(lost_log.t_s)
     assert math.isfinite(m["ee_pos_err_rms_m"]) and math.isfinite(m["thrust_max_n"])
     json.dumps(m)  # results.json material
+
+
+def test_a_crashed_run_stops_with_the_sitl_plants_crash_outcome():
+    # The paper's Taylor differentiator: the vehicle flips within a second (ablation item 2)
+    from pathlib import Path
+
+    from deploy.campaign_runs import Inputs
+
+    law, scenario, config = Inputs(Path(".")).build(
+        {"law": "adaptive", "seed": 0, "duration_s": 3.0,
+         "gains.model_based.reference_filter": "taylor"}
+    )  # fmt: skip
+    log = run_in_process(law, scenario, config=config)
+    out = log.outcome
+    # measured: "tilted 91 deg (limit 90 deg)" at 0.495 s (plant.guards.CrashDetector's words)
+    assert out.kind == "crashed" and out.reason.startswith(("tilted", "hit the floor")), out
+    assert 0.1 < out.t_s < 1.0
+    assert len(log.t_s) == round(out.t_s / 0.005) - 1 and log.arrays()["t_s"][-1] < out.t_s
+    m = metrics(log)
+    assert m["outcome"]["kind"] == "crashed" and m["flown_s"] == log.flown_s
+    assert m["ee_pos_err_peak_after_20s_m"] is None
 
 
 def test_metrics_of_an_empty_log_are_none_not_a_crash():
@@ -108,3 +138,39 @@ def test_assess_and_markdown_take_a_run_lost_at_once():
     assert [c.passed for c in checks] == [False, False]
     assert "diverged at t = 0.005 s: why" in checks[0].detail
     assert "n/a" in results_markdown({"pid": lost}, checks, Scenario())
+
+
+def test_final_rest_starts_after_the_references_last_move():
+    still = np.ones((4, 3))
+    moving = np.arange(12.0).reshape(4, 3)
+    assert final_rest_start(np.vstack([moving, still])) == 4
+    assert final_rest_start(still) == 0  # a hover-only reference rests throughout
+    assert final_rest_start(moving) is None  # cut while the reference still moves
+    assert final_rest_start(np.vstack([moving, still[:1]])) is None  # one sample is no hover
+    assert final_rest_start(still[:1]) is None
+
+
+def test_the_final_hover_mean_is_over_the_helixs_own_hover():
+    # Independent of the log: the trajectory's motion_end_s says where the hover starts
+    from dataclasses import replace
+
+    from bridge.robot_description import RobotDescription
+    from controller.model import RobotModel
+
+    helix = replace(
+        case_study_helix(RobotModel(RobotDescription.load())),
+        turns=0.1,
+        duration_s=3.0,
+        hover_s=1.0,
+    )
+    log = run_in_process("adaptive", Scenario(seed=0, trajectory=helix))
+    a = log.arrays()
+    hover = a["t_s"] >= helix.motion_end_s
+    m = metrics(log)
+    assert hover.sum() == 200 and log.outcome.kind == "ok"
+    assert m["ee_pos_err_final_hover_mean_m"] == pytest.approx(
+        float(np.mean(a["ee_pos_err_m"][hover])), rel=1e-12
+    )
+    assert 0.0 < m["ee_pos_err_final_hover_mean_m"] < 0.01
+    cut = metrics(run_in_process("adaptive", Scenario(seed=0, trajectory=helix, duration_s=2.0)))
+    assert cut["ee_pos_err_final_hover_mean_m"] is None  # stopped before the hover
