@@ -158,8 +158,9 @@ class PlantLink:
         """
         pending = self._pending
         js = pending.pop(t_us, None)
-        for passed in [k for k in pending if k < t_us]:
-            del pending[passed]
+        if pending:  # empty but for a late or hostile peer: no work per frame
+            for passed in [k for k in pending if k < t_us]:
+                del pending[passed]
         if js is not None:
             return js
         deadline = time.monotonic() + self.config.joint_state_timeout_s

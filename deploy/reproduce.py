@@ -123,24 +123,26 @@ def run_seeds(
     return per_seed[scenario.seed], logs, per_seed
 
 
-def diverged(r: dict) -> str | None:
+def _kind(r: dict) -> str:
+    """How the run of metrics ``r`` ended: "ok", "diverged" or "crashed"."""
+    return r.get("outcome", {"kind": "ok"})["kind"]
+
+
+def stopped_early(r: dict) -> str | None:
     """Why the run of metrics ``r`` stopped early ("diverged at t = ... s: why", or
     "crashed at ..."); None if it flew to the end."""
-    outcome = r.get("outcome", {"kind": "ok"})
-    if outcome["kind"] == "ok":
+    if _kind(r) == "ok":
         return None
-    return f"{outcome['kind']} at t = {outcome['t_s']:.3f} s: {outcome['reason']}"
-
-
-def _kind(r: dict) -> str:
-    return r.get("outcome", {"kind": "ok"})["kind"]
+    o = r["outcome"]
+    return f"{o['kind']} at t = {o['t_s']:.3f} s: {o['reason']}"
 
 
 def fate(r: dict) -> str:
     """How the run of metrics ``r`` ended, in words: finished, diverged or lost, and when."""
-    lost = diverged(r)
-    if lost is not None:
-        return f"{'physics ' * lost.startswith('diverged')}{lost} (figures over the {r['flown_s']:.2f} s flown)"
+    stop = stopped_early(r)
+    if stop is not None:
+        physics = "physics " if _kind(r) == "diverged" else ""
+        return f"{physics}{stop} (figures over the {r['flown_s']:.2f} s flown)"
     t_lost = r.get("lost_t_s")
     if t_lost is not None:
         return (
@@ -151,7 +153,7 @@ def fate(r: dict) -> str:
 
 
 def _flies(r: dict) -> tuple[bool, str]:
-    if diverged(r) is not None or r.get("lost_t_s") is not None:
+    if stopped_early(r) is not None or r.get("lost_t_s") is not None:
         return False, fate(r)
     peak = r["ee_pos_err_max_m"]
     return peak is not None and peak < DIVERGED_EE_ERROR_M, f"max {_cm(peak)}"
@@ -159,7 +161,9 @@ def _flies(r: dict) -> tuple[bool, str]:
 
 def finished(r: dict) -> bool:
     """The run flew the task to the end: no physics divergence, never lost."""
-    return diverged(r) is None and r.get("lost_t_s") is None and r["ee_pos_err_max_m"] is not None
+    return (
+        stopped_early(r) is None and r.get("lost_t_s") is None and r["ee_pos_err_max_m"] is not None
+    )
 
 
 def seed_statistics(per_seed: dict[int, dict]) -> dict:
@@ -189,7 +193,7 @@ def seed_statistics(per_seed: dict[int, dict]) -> dict:
             "finished": len(ok),
             "diverged": sum(_kind(r) == "diverged" for r in rs),
             "crashed": sum(_kind(r) == "crashed" for r in rs),
-            "lost": sum(diverged(r) is None and r.get("lost_t_s") is not None for r in rs),
+            "lost": sum(stopped_early(r) is None and r.get("lost_t_s") is not None for r in rs),
             "ee_pos_err_peak_after_20s_m": stat("ee_pos_err_peak_after_20s_m"),
             "ee_pos_err_rms_m": stat("ee_pos_err_rms_m"),
             "per_seed": {
@@ -318,7 +322,7 @@ def results_markdown(
         ("disturbance peak x, y, z [N]", lambda r: ", ".join(_num(v, fmt=".2f") for v in r["disturbance_peak_n"].values())),
         ("allocation-saturated steps", lambda r: str(r["saturated_steps"])),
         ("guard-status steps (Remark 3.2)", lambda r: str(r["guard_steps"])),
-        ("simulated time flown [s]", lambda r: f"{r['flown_s']:.2f}" + (f" ({r['outcome']['kind']})" if diverged(r) else "")),
+        ("simulated time flown [s]", lambda r: f"{r['flown_s']:.2f}" + (f" ({_kind(r)})" if stopped_early(r) else "")),
         ("outcome", fate),
     ]  # fmt: skip
     laws = list(results)
@@ -438,10 +442,8 @@ def reproduce(
     recordings = write_recordings(flown, out_dir, seed=seed) if rerun else []
     print(f"profile {profile} ({profile_file(profile)}), seed {seed}")
     for law, r in results.items():
-        if diverged(r) is not None:
-            print(
-                f"{law:<12} {r['outcome']['kind'].upper()}: {fate(r)} ({r['wall_time_s']:.1f} s wall)"
-            )
+        if stopped_early(r) is not None:
+            print(f"{law:<12} {_kind(r).upper()}: {fate(r)} ({r['wall_time_s']:.1f} s wall)")
             continue
         if r["lost_t_s"] is not None:
             print(f"{law:<12} LOST: {fate(r)} ({r['wall_time_s']:.1f} s wall)")
