@@ -51,6 +51,11 @@ class ClikGains:
     # gains k_P,N (q_0 - q_r) on the joints, towards the configuration the CLIK was reset
     # at (``Clik.reset``); 0: the paper's damping only.
     posture_gain: float = 0.0
+    # Null-space joint-load gain k_G [rad^2/s^2] (not in the paper): eq. (19)'s null-space
+    # input also descends H(q) = 1/2 sum_j (tau_j / tau_max,j)^2, the commanded joint torques
+    # as fractions of their servo limits (`controller.model.RobotModel.joint_load_gradient`);
+    # 0: off.
+    joint_load_gain: float = 0.0
 
 
 def null_space_projector(J: np.ndarray, J_pinv: np.ndarray) -> np.ndarray:
@@ -118,6 +123,7 @@ class Clik:
         xi_dot: np.ndarray,
         sigma_ddot: np.ndarray,
         ref,
+        load_gradient: np.ndarray | None = None,
     ) -> np.ndarray:
         """ddzeta_r (10,) of eq. (19) at the measured state.
 
@@ -130,6 +136,9 @@ class Clik:
             a second numerical derivative of noisy angles).
         ref : end-effector reference (``p_W_m, R_WE, v_W_m_s, omega_W_rad_s,
             a_W_m_s2, alpha_W_rad_s2``).
+        load_gradient : (6,) dH/dq of the joint load H [1/rad]
+            (`controller.model.RobotModel.joint_load_gradient`), descended in the null
+            space with ``joint_load_gain``; None: not descended.
         """
         g = self.gains
         J = terms.J
@@ -163,15 +172,26 @@ class Clik:
             # (refs. [28, 34]), joints only, on the CLIK's own reference q_r (no measurement
             # noise). Projected by N, J_zeta does not see it: eq. (16)'s task is unchanged.
             x[4:10] -= g.posture_gain * (self.zeta_posture[4:10] - self.zeta_r[4:10])
+        if g.joint_load_gain > 0.0 and load_gradient is not None:
+            # Descend H(q) in the null space: configurations that hold the same end-effector
+            # pose with less of each servo's range spent (a payload loads the same lever arms
+            # until a servo saturates).
+            x[4:10] += g.joint_load_gain * load_gradient
         return J_pinv.dot(task - drift) - (x - J_pinv.dot(J_z.dot(x)))
 
-    def update(self, *, terms, xi_dot, sigma_ddot, ref, dt_s: float):
+    def update(self, *, terms, xi_dot, sigma_ddot, ref, dt_s: float, load_gradient=None):
         """Compute ddzeta_r, integrate the references over ``dt_s``; returns (zeta_r, dzeta_r, ddzeta_r).
 
         The returned zeta_r, dzeta_r are those at the start of the step (they
         pair with the measured state); the integration prepares the next step.
         """
-        a = self.acceleration(terms=terms, xi_dot=xi_dot, sigma_ddot=sigma_ddot, ref=ref)
+        a = self.acceleration(
+            terms=terms,
+            xi_dot=xi_dot,
+            sigma_ddot=sigma_ddot,
+            ref=ref,
+            load_gradient=load_gradient,
+        )
         zeta_r, zeta_r_dot = self.zeta_r, self.zeta_r_dot
         self.zeta_r_ddot = a
         self.zeta_r = zeta_r + dt_s * zeta_r_dot + 0.5 * dt_s * dt_s * a

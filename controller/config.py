@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from controller.clik import ClikGains
+from controller.payload import PayloadEstimateGains
 
 #: Metadata keys of a field exposed as parameters (`Param`) or holding a section (`ParamGroup`).
 PARAM = "param"
@@ -134,6 +135,11 @@ def _clik(raw: dict) -> ClikGains:
         posture_gain=(
             _scalar(raw, "posture_gain", allow_zero=True) if "posture_gain" in raw else 0.0
         ),
+        joint_load_gain=(
+            _scalar(raw, "joint_load_gain", allow_zero=True)
+            if "joint_load_gain" in raw
+            else 0.0
+        ),
     )
 
 
@@ -238,6 +244,8 @@ class ControllerConfig:
     # (6,) the observer's pole magnitudes on the joint coordinates [rad/s]; None = the
     # vehicle's (issue 14: the nominal arm model under an unmodelled payload).
     observer_joint_bandwidth_rad_s: np.ndarray | None = None
+    # The observer's on-line payload-mass estimate (controller/payload.py); rate 0 = none.
+    payload_estimate: PayloadEstimateGains = field(default_factory=PayloadEstimateGains)
 
     @property
     def dt_s(self) -> float:
@@ -343,6 +351,18 @@ class ControllerConfig:
                 model_based=model_based,
                 adaptive=adaptive,
                 pid=pid_gains,
+                payload_estimate=PayloadEstimateGains(
+                    rate_per_s=(
+                        _scalar(meas, "payload_estimate_rate_per_s", allow_zero=True)
+                        if "payload_estimate_rate_per_s" in meas
+                        else 0.0
+                    ),
+                    max_kg=(
+                        _scalar(meas, "payload_estimate_max_kg")
+                        if "payload_estimate_max_kg" in meas
+                        else PayloadEstimateGains.max_kg
+                    ),
+                ),
             )
         except (KeyError, TypeError) as exc:
             raise GainsError(f"{source}: missing or malformed value: {exc}") from exc

@@ -84,10 +84,12 @@ class HierarchicalLaw:
         self.clik = Clik(clik_gains)
         self.with_coriolis = with_coriolis
         self.weight_n = robot.total_mass_kg * 9.81
+        self._tau_max_nm = np.asarray(robot.desc.max_torque_nm, dtype=float)
         self.output = LawOutput()
         self._xi: np.ndarray | None = None
         self._xi_dot: np.ndarray | None = None
         self._unmodelled_acc: np.ndarray | None = None
+        self._payload_kg = 0.0
         self._ref = None
         self._started = False
         self._allocation_mode = config.model_based.allocation
@@ -97,13 +99,19 @@ class HierarchicalLaw:
 
     # ------------------------------------------------------------------ inputs
     def set_state(
-        self, xi: np.ndarray, xi_dot: np.ndarray, unmodelled_acc: np.ndarray | None = None
+        self,
+        xi: np.ndarray,
+        xi_dot: np.ndarray,
+        unmodelled_acc: np.ndarray | None = None,
+        payload_kg: float = 0.0,
     ) -> None:
         """Measured configuration xi (12,), its filtered rates (12,) and, if the estimator
-        has one, its unmodelled-acceleration estimate (12,) [m/s^2, rad/s^2] (issue 14:
-        the adaptive law's prediction error, `controller.adaptive`)."""
+        has them, its unmodelled-acceleration estimate (12,) [m/s^2, rad/s^2] (issue 14:
+        the adaptive law's prediction error, `controller.adaptive`) and its payload-mass
+        estimate [kg] (`controller.payload`; the model-based laws' model carries it)."""
         self._xi, self._xi_dot = xi, xi_dot
         self._unmodelled_acc = unmodelled_acc
+        self._payload_kg = payload_kg
 
     def set_reference(self, ref: EndEffectorReference) -> None:
         """End-effector reference of this step (e.g. a `mission.trajectory` sample)."""
@@ -165,8 +173,21 @@ class HierarchicalLaw:
             )
         else:  # one pass: M, g and the kinematics do not depend on the rates
             terms = clik_terms = self.robot.terms(xi, clik_rates, with_coriolis=self.with_coriolis)
+        load_gradient = None
+        if gains.joint_load_gain > 0.0:
+            # At the CLIK's own joint references (no encoder noise), on last step's torques.
+            xi_ref = xi.copy()
+            xi_ref[6:12] = self.clik.zeta_r[4:10]
+            load_gradient = self.robot.joint_load_gradient(
+                xi_ref, self.output.joint_torques_nm, self._tau_max_nm
+            )
         zeta_r, zeta_r_dot, zeta_r_ddot = self.clik.update(
-            terms=clik_terms, xi_dot=clik_rates, sigma_ddot=_NO_SIGMA_DDOT, ref=ref, dt_s=dt_s
+            terms=clik_terms,
+            xi_dot=clik_rates,
+            sigma_ddot=_NO_SIGMA_DDOT,
+            ref=ref,
+            dt_s=dt_s,
+            load_gradient=load_gradient,
         )
         if not math.isfinite(
             zeta_r.dot(zeta_r) + zeta_r_dot.dot(zeta_r_dot) + zeta_r_ddot.dot(zeta_r_ddot)

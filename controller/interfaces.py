@@ -111,9 +111,16 @@ class Law(Protocol):
     output: LawOutput
     allocation: Allocation
 
-    def set_state(self, xi: Array, xi_dot: Array, unmodelled_acc: Array | None = None) -> None:
+    def set_state(
+        self,
+        xi: Array,
+        xi_dot: Array,
+        unmodelled_acc: Array | None = None,
+        payload_kg: float = 0.0,
+    ) -> None:
         """Estimated configuration xi (12,), its rates dxi (12,) and, when the estimator has
-        one, its unmodelled-acceleration estimate (12,) [m/s^2, rad/s^2]."""
+        them, its unmodelled-acceleration estimate (12,) [m/s^2, rad/s^2] and its
+        payload-mass estimate [kg]."""
         ...
 
     def set_reference(self, ref: EndEffectorReference) -> None:
@@ -146,9 +153,12 @@ class Estimator(Protocol):
     unmodelled : the acceleration (12,) [m/s^2, rad/s^2] the estimator's model does not
         explain after the last update (the observer's third state), or None when it has no
         model (the paper's filter); the adaptive law's composite term reads it.
+    payload_kg : the end-effector payload mass [kg] its model carries (`controller.payload`;
+        0 when it estimates none); the model-based laws' model carries it too.
     """
 
     unmodelled: Array | None
+    payload_kg: float
 
     def reset(self, xi0: Array, u0: Array) -> None:
         """Start at rest at xi0 (12,) with the generalised input u0 (12,) applied."""

@@ -30,6 +30,7 @@ from controller.filters import FirstOrderDifferentiator, LowPass
 from controller.hierarchical_law import HierarchicalLaw, body_torque_from_u_mu
 from controller.interfaces import Law, Status
 from controller.model import RobotModel
+from controller.payload import payload_model
 from controller.reference_filters import CommandFilter, TaylorDifferentiator
 
 #: The laws `make_law` builds, by name (what ``--law`` takes).
@@ -152,6 +153,15 @@ class ModelBasedLaw(HierarchicalLaw):
     def _bottom(self, terms, zeta_r, zeta_r_dot, zeta_r_ddot, dt_s):
         xi, xi_dot = self._xi, self._xi_dot
         M = terms.M
+        payload_b = None
+        if self._payload_kg > 0.0:
+            # The estimator's payload estimate in the model (controller/payload.py (i)): its
+            # weight and drift Delta_b in every row, its inertia m J_p^T J_p on the joint-joint
+            # block only (the whole Delta_M couples the wrist's inertia into the position and
+            # attitude rows, and that loop diverged with the true mass: docs/assumptions.md).
+            dM, payload_b = payload_model(terms, self._payload_kg)
+            M = M.copy()
+            M[6:12, 6:12] += dM[6:12, 6:12]
         out = self.output
         adaptive = self.adaptive
         adapting = adaptive.enabled
@@ -171,6 +181,8 @@ class ModelBasedLaw(HierarchicalLaw):
         bias = terms.g + terms.c if self.with_coriolis else terms.g
         if adapting:
             bias = bias + M.dot(self._delta_hat)
+        if payload_b is not None:
+            bias = bias + payload_b
         # Position controller eq. (26) with M_bar: alpha's roll/pitch rows are still zero, so
         # M[0:3] alpha uses only the psi column of M_pphi.
         u_f = M[0:3].dot(alpha) + bias[0:3]

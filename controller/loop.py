@@ -192,7 +192,8 @@ class ControlLoop:
             xi_hat, xi_dot = xi_meas, true_rates
         ref = self.trajectory.at(t_s)
         law = self.law
-        law.set_state(np.array(xi_hat), np.array(xi_dot), self.estimator.unmodelled)
+        est = self.estimator
+        law.set_state(np.array(xi_hat), np.array(xi_dot), est.unmodelled, est.payload_kg)
         law.set_reference(ref)
         status = law.update(self.dt_s)
         out = law.output

@@ -30,6 +30,12 @@ from bridge.geometry import body_rate_matrix, rotation_from_ypr
 from controller.filters import FirstOrderDifferentiator
 from controller.interfaces import Estimator
 from controller.model import RobotModel
+from controller.payload import (
+    PayloadEstimateGains,
+    PayloadMassEstimator,
+    payload_model,
+    payload_regressor,
+)
 
 _WRAPPED = (3, 4, 5)  # Euler angles: innovations wrapped into (-pi, pi]
 _NO_RATES = np.zeros(12)
@@ -85,6 +91,10 @@ class ModelObserver:
         The nominal arm model misses an unmodelled payload's inertia (on the wrist
         several times its own), so its predicted joint accelerations are that much too
         large; a faster correction leans on the joint encoders (noise 5e-4 rad) instead.
+    payload : the on-line payload-mass estimate of `controller.payload` (eq. iii there);
+        None or rate 0: none. With it the model is the robot carrying the point mass
+        m_hat at the end effector (``payload_kg``), learnt from the joints' unmodelled
+        acceleration.
     """
 
     def __init__(
@@ -94,6 +104,7 @@ class ModelObserver:
         dt_s: float,
         bandwidth_rad_s: float,
         joint_bandwidth_rad_s=None,
+        payload: PayloadEstimateGains | None = None,
     ) -> None:
         joint_bw = np.full(6, bandwidth_rad_s, dtype=float)
         if joint_bandwidth_rad_s is not None:
@@ -111,6 +122,14 @@ class ModelObserver:
         self.unmodelled = np.zeros(12)  # acceleration the model does not explain [m/s^2, rad/s^2]
         self._u = np.zeros(12)
         self._started = False
+        self._payload = (
+            PayloadMassEstimator(payload) if payload is not None and payload.enabled else None
+        )
+
+    @property
+    def payload_kg(self) -> float:
+        """The payload-mass estimate m_hat [kg] its model carries (0 without the estimate)."""
+        return 0.0 if self._payload is None else self._payload.mass_kg
 
     def reset(self, xi0: np.ndarray, u0: np.ndarray) -> None:
         """Start at rest at xi0 with input u0 (12,) applied (e.g. the hover input)."""
@@ -119,6 +138,8 @@ class ModelObserver:
         self.unmodelled = np.zeros(12)
         self._u = np.array(u0, dtype=float)
         self._started = True
+        if self._payload is not None:
+            self._payload.reset()
 
     def reanchor(self, xi_meas: np.ndarray) -> None:
         """Take the configuration xi_meas (12,) as the estimate; keep the predicted rates.
@@ -146,8 +167,16 @@ class ModelObserver:
         if not self._started:
             self.reset(xi_meas, self._u)
         dt = self.dt_s
-        M, g = self.robot.mass_matrix_and_gravity(self.xi)
-        acc = np.linalg.solve(M, self._u - g) + self.unmodelled
+        if self._payload is None:
+            M, g = self.robot.mass_matrix_and_gravity(self.xi)
+            acc = np.linalg.solve(M, self._u - g) + self.unmodelled
+        else:  # the model with m_hat (controller.payload (i)); then m_hat's step (iii)
+            terms = self.robot.terms(self.xi, self.xi_dot, with_coriolis=False)
+            dM, db = payload_model(terms, self._payload.mass_kg)
+            M = terms.M + dM
+            acc = np.linalg.solve(M, self._u - terms.g - db) + self.unmodelled
+            y = payload_regressor(terms, M, acc)
+            self._payload.update(y[6:12], self.unmodelled[6:12], dt)
         xi = self.xi + dt * self.xi_dot + 0.5 * dt * dt * acc
         xi_dot = self.xi_dot + dt * acc
         if np.isfinite(xi_meas).all():
@@ -174,6 +203,8 @@ class FilteredDifferentiatorEstimator:
 
     #: No unmodelled-acceleration estimate (the `ModelObserver` attribute): the filter has no model.
     unmodelled = None
+    #: No payload estimate: the filter has no model to carry one.
+    payload_kg = 0.0
 
     def __init__(self, *, tau_s: float, dt_s: float) -> None:
         self.dt_s = float(dt_s)
@@ -215,5 +246,6 @@ def make_estimator(config, robot: RobotModel) -> Estimator:
             dt_s=config.dt_s,
             bandwidth_rad_s=config.observer_bandwidth_rad_s,
             joint_bandwidth_rad_s=config.observer_joint_bandwidth_rad_s,
+            payload=config.payload_estimate,
         )
     return FilteredDifferentiatorEstimator(tau_s=config.velocity_filter_tau_s, dt_s=config.dt_s)

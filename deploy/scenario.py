@@ -137,6 +137,9 @@ class RunLog:
     saturated: list = field(default_factory=list)
     outcome: Outcome = OUTCOME_OK
     flown_s: float | None = None
+    # The estimator's payload-mass estimate when the run ended [kg] (`controller.payload`;
+    # 0 without the estimate); None where the controller's estimator is not in this process.
+    payload_estimate_kg: float | None = None
 
     def record(
         self,
@@ -197,7 +200,9 @@ class RunLog:
 
 
 #: The per-step series of a `RunLog`, in order.
-SERIES = tuple(f.name for f in fields(RunLog) if f.name not in ("outcome", "flown_s"))
+SERIES = tuple(
+    f.name for f in fields(RunLog) if f.name not in ("outcome", "flown_s", "payload_estimate_kg")
+)
 
 
 class PoseWire:
@@ -339,6 +344,7 @@ def run_in_process(
         kind = "diverged"
         if why is None and (wreck := crash.update(plant.data, t_us + loop.period_us)) is not None:
             why, kind = wreck.reason, "crashed"
+        log.payload_estimate_kg = loop.estimator.payload_kg
         if why is not None:
             t_end = controller.loop.sim_time_s(t_us + loop.period_us)
             log.outcome = Outcome(kind, t_s=t_end, reason=why)
@@ -391,7 +397,8 @@ def metrics(log: RunLog, *, t_w_s: float = 20.0) -> dict:
     simulated time the figures cover. ``ee_pos_err_final_hover_mean_m`` is the mean
     end-effector error once the reference has come to rest for good (`final_rest_start`:
     the paper's last 5 s), what an unmodelled payload leaves when nothing learns it; None
-    unless the run flew to its end and its reference rests there.
+    unless the run flew to its end and its reference rests there. ``payload_estimate_kg``
+    is the estimator's payload mass at the end (`controller.payload`).
     """
     a = log.arrays()
     rest = final_rest_start(a["p_e_d"]) if log.outcome.kind == "ok" else None
@@ -436,4 +443,5 @@ def metrics(log: RunLog, *, t_w_s: float = 20.0) -> dict:
         "ee_pos_err_final_hover_mean_m": (
             None if rest is None else float(np.mean(a["ee_pos_err_m"][rest:]))
         ),
+        "payload_estimate_kg": log.payload_estimate_kg,
     }
