@@ -136,9 +136,7 @@ def _clik(raw: dict) -> ClikGains:
             _scalar(raw, "posture_gain", allow_zero=True) if "posture_gain" in raw else 0.0
         ),
         joint_load_gain=(
-            _scalar(raw, "joint_load_gain", allow_zero=True)
-            if "joint_load_gain" in raw
-            else 0.0
+            _scalar(raw, "joint_load_gain", allow_zero=True) if "joint_load_gain" in raw else 0.0
         ),
     )
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from types import SimpleNamespace
 
@@ -302,3 +303,69 @@ def test_posture_term_removes_a_null_space_drift_and_keeps_the_task(robot, desc)
     start = np.linalg.norm(drift[4:10])
     assert finals[0.0] > 0.5 * start  # damping alone keeps the drift
     assert finals[0.25] < 0.2 * finals[0.0]
+
+
+def _load_clik(load_gain: float) -> Clik:
+    gains = _posture_clik(0.0).gains
+    return Clik(dataclasses.replace(gains, joint_load_gain=load_gain))
+
+
+def test_joint_load_term_is_the_projected_descent_of_the_load(robot, desc):
+    # At rest on the task, the load term alone is -N(J_zeta) [0; k_G dH/dq]: J_zeta does
+    # not see it, and along the joints it points down H's gradient.
+    xi = desc.initial_xi().copy()
+    z = co.ZETA_IDX
+    ref = _hover_reference(robot, xi, np.zeros(3))
+    tau_max = np.asarray(desc.max_torque_nm, dtype=float)
+    grad = robot.joint_load_gradient(xi, robot.gravity(xi)[6:12], tau_max)
+    on, off = _load_clik(2.0), _load_clik(0.0)
+    for c in (on, off):
+        c.reset(xi[z])
+    t = robot.terms(xi, np.zeros(12))
+    args = dict(terms=t, xi_dot=np.zeros(12), sigma_ddot=np.zeros(2), ref=ref)
+    d = on.acceleration(**args, load_gradient=grad) - off.acceleration(**args, load_gradient=grad)
+    J = t.J_zeta
+    N = null_space_projector(J, right_pseudo_inverse(J))
+    push = np.zeros(10)
+    push[4:10] = 2.0 * grad
+    np.testing.assert_allclose(d, -N @ push, atol=1e-12)
+    np.testing.assert_allclose(J @ d, 0.0, atol=1e-12)
+    assert d[4:10].dot(grad) < 0.0  # downhill
+    # None (the law's default when the gain is 0) and a zero gain leave eq. (19) as it was
+    np.testing.assert_array_equal(on.acceleration(**args), off.acceleration(**args))
+
+
+def test_joint_load_term_lowers_the_gravity_load_and_keeps_the_task(robot, desc):
+    # The plant follows the reference; the torques are the gravity torques of the joint
+    # references. With k_G = 1 the servos' load H falls while the end effector holds.
+    xi0 = desc.initial_xi().copy()
+    z = co.ZETA_IDX
+    ref = _hover_reference(robot, xi0, np.zeros(3))
+    tau_max = np.asarray(desc.max_torque_nm, dtype=float)
+
+    def load(xi):
+        return 0.5 * float(np.sum((robot.gravity(xi)[6:12] / tau_max) ** 2))
+
+    finals = {}
+    for gain in (1.0, 0.0):
+        clik = _load_clik(gain)
+        xi = xi0.copy()
+        clik.reset(xi[z])
+        dt, T = 5e-3, 8.0
+        for _ in range(round(T / dt)):
+            xi_dot = np.zeros(12)
+            xi[z], xi_dot[z] = clik.zeta_r, clik.zeta_r_dot
+            grad = robot.joint_load_gradient(xi, robot.gravity(xi)[6:12], tau_max)
+            clik.update(
+                terms=robot.terms(xi, xi_dot),
+                xi_dot=xi_dot,
+                sigma_ddot=np.zeros(2),
+                ref=ref,
+                dt_s=dt,
+                load_gradient=grad,
+            )
+        p_e, _ = robot.end_effector_pose(xi)
+        assert np.linalg.norm(ref.p_W_m - p_e) < 1e-3  # the task holds either way
+        finals[gain] = load(xi)
+    assert finals[0.0] == pytest.approx(load(xi0), rel=1e-6)  # nothing moves it without
+    assert finals[1.0] < 0.9 * finals[0.0]

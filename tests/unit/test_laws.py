@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from bridge import geometry as co
+from bridge.robot_description import GRAVITY_M_S2
 from controller.adaptive import lyapunov_q
 from controller.autopilot.parameters import apply_param
 from controller.config import ControllerConfig, GainsError
@@ -78,6 +79,56 @@ def test_at_hover_every_law_commands_the_hover_keyframe(robot, mj_model, desc, c
     np.testing.assert_allclose(law.output.rotor_forces_n, key[:8], atol=1e-9)
     np.testing.assert_allclose(law.output.joint_torques_nm, key[8:], atol=1e-9)
     assert not law.output.saturated
+
+
+@pytest.mark.parametrize("law_name", ["model_based", "adaptive"])
+def test_at_hover_the_model_based_laws_carry_the_payload_estimate(robot, desc, config, law_name):
+    # controller/payload.py (i) at rest: the rotors lift the estimate's weight too, and the
+    # joints hold its moment, m_hat J_p,q^T g0 e_z, on top of the hover keyframe.
+    m_hat = 0.3
+    xi0 = desc.initial_xi()
+    ref = make_trajectory(robot, xi0).at(0.0)
+    out = {}
+    for m in (0.0, m_hat):
+        law = make_law(law_name, robot=robot, config=config)
+        law.reset(xi0)
+        law.set_state(xi0, np.zeros(12), None, m)
+        law.set_reference(ref)
+        assert law.update(0.005) == Status.OK
+        out[m] = law.output
+    weight = m_hat * GRAVITY_M_S2
+    assert out[m_hat].thrust_n - out[0.0].thrust_n == pytest.approx(weight, rel=1e-9)
+    J_p = robot.terms(xi0, np.zeros(12)).J[0:3]
+    np.testing.assert_allclose(
+        out[m_hat].joint_torques_nm - out[0.0].joint_torques_nm,
+        J_p[:, 6:12].T @ [0.0, 0.0, weight],
+        atol=1e-9,
+    )
+
+
+def test_payload_estimate_and_joint_load_settings_are_read_and_validated():
+    raw = tomllib.load(open(DEFAULT_PATH, "rb"))
+    base = ControllerConfig.from_dict(raw)
+    assert base.payload_estimate.rate_per_s == 0.0  # off by default
+    assert base.model_based.clik.joint_load_gain == 0.0
+    raw["measurement"]["payload_estimate_rate_per_s"] = 0.5
+    raw["measurement"]["payload_estimate_max_kg"] = 1.5
+    raw["model_based"]["clik"]["joint_load_gain"] = 1.0
+    c = ControllerConfig.from_dict(raw)
+    assert (c.payload_estimate.rate_per_s, c.payload_estimate.max_kg) == (0.5, 1.5)
+    assert c.model_based.clik.joint_load_gain == 1.0
+    for table, key, value in (
+        ("measurement", "payload_estimate_rate_per_s", -0.5),
+        ("measurement", "payload_estimate_max_kg", 0.0),
+        ("model_based.clik", "joint_load_gain", float("nan")),
+    ):
+        bad = tomllib.load(open(DEFAULT_PATH, "rb"))
+        section = bad
+        for name in table.split("."):
+            section = section[name]
+        section[key] = value
+        with pytest.raises(GainsError, match=key):
+            ControllerConfig.from_dict(bad)
 
 
 def test_non_finite_input_returns_a_status_and_keeps_the_last_output(robot, desc, config):
@@ -320,11 +371,12 @@ def test_law_names_are_what_make_law_builds(robot, config):
 def test_every_estimator_is_an_estimator(robot, config, estimator):
     est = make_estimator(dataclasses.replace(config, estimator=estimator), robot)
     methods = {"reset", "reanchor", "set_input", "update", "reported_state"}
-    assert _members(Estimator) == methods | {"unmodelled"}
+    assert _members(Estimator) == methods | {"unmodelled", "payload_kg"}
     assert all(callable(getattr(est, m)) for m in methods)
     # the unmodelled acceleration: the observer's third state, none for the paper's filter
     expected_unmodelled = (12,) if estimator == "observer" else None
     assert getattr(est.unmodelled, "shape", None) == expected_unmodelled
+    assert est.payload_kg == 0.0  # no estimate by default (the filter has none at all)
 
 
 # ------------------------------------------------------------------ gain setters

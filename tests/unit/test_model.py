@@ -208,3 +208,22 @@ def test_mass_matrix_and_gravity_alone_equal_the_terms_ones(robot):
         t = robot.terms(xi, xi_dot, with_coriolis=False)
         np.testing.assert_array_equal(M, t.M)
         np.testing.assert_array_equal(g, t.g)
+
+
+@pytest.mark.parametrize(("xi", "xi_dot"), STATES[:3])
+def test_joint_load_gradient_is_the_finite_difference_of_the_gravity_load(robot, desc, xi, xi_dot):
+    # With tau = g_q(xi), dH/dq is the exact gradient of H(q) = 1/2 sum (g_j(q) / tau_max,j)^2.
+    tau_max = np.asarray(desc.max_torque_nm, dtype=float)
+
+    def load(x):
+        return 0.5 * float(np.sum((robot.gravity(x)[6:12] / tau_max) ** 2))
+
+    h = 1e-6
+    fd = np.zeros(6)
+    for j in range(6):
+        step = np.zeros(12)
+        step[6 + j] = h
+        fd[j] = (load(xi + step) - load(xi - step)) / (2 * h)
+    grad = robot.joint_load_gradient(xi, robot.gravity(xi)[6:12], tau_max)
+    np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-8)
+    assert np.linalg.norm(grad) > 1e-2  # a non-trivial load
