@@ -52,10 +52,13 @@ class ClikGains:
     # at (``Clik.reset``); 0: the paper's damping only.
     posture_gain: float = 0.0
     # Null-space joint-load gain k_G [rad^2/s^2] (not in the paper): eq. (19)'s null-space
-    # input also descends H(q) = 1/2 sum_j (tau_j / tau_max,j)^2, the commanded joint torques
-    # as fractions of their servo limits (`controller.model.RobotModel.joint_load_gradient`);
+    # input also descends H(q) = 1/2 sum_j max(0, |tau_j| / tau_max,j - s)^2, the commanded
+    # joint torques as fractions of their servo limits (`controller.model.RobotModel.joint_load_gradient`);
     # 0: off.
     joint_load_gain: float = 0.0
+    # The fraction s of each servo's limit that the joint load leaves free [-]: H counts
+    # only max(0, |tau_j| / tau_max,j - s); 0: the whole torque.
+    joint_load_threshold: float = 0.0
 
 
 def null_space_projector(J: np.ndarray, J_pinv: np.ndarray) -> np.ndarray:

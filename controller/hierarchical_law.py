@@ -179,7 +179,7 @@ class HierarchicalLaw:
             xi_ref = xi.copy()
             xi_ref[6:12] = self.clik.zeta_r[4:10]
             load_gradient = self.robot.joint_load_gradient(
-                xi_ref, self.output.joint_torques_nm, self._tau_max_nm
+                xi_ref, self.output.joint_torques_nm, self._tau_max_nm, gains.joint_load_threshold
             )
         zeta_r, zeta_r_dot, zeta_r_ddot = self.clik.update(
             terms=clik_terms,

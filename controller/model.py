@@ -214,19 +214,29 @@ class RobotModel:
         )
 
     def joint_load_gradient(
-        self, xi: np.ndarray, tau_nm: np.ndarray, tau_max_nm: np.ndarray
+        self,
+        xi: np.ndarray,
+        tau_nm: np.ndarray,
+        tau_max_nm: np.ndarray,
+        threshold: float = 0.0,
     ) -> np.ndarray:
-        """dH/dq (6,) [1/rad] of the joint load H = 1/2 sum_j (tau_j / tau_max,j)^2.
+        """dH/dq (6,) [1/rad] of the joint load H = 1/2 sum_j max(0, |tau_j| / tau_max,j - s)^2.
 
-        The torques tau_nm (6,) [N m] are taken to change with q as the joints' gravity
-        torques g_q(xi) do (at hover they are mostly those): dH/dq = (dg_q/dq)^T tau /
-        tau_max^2, with dg_q/dq Pinocchio's analytical gravity derivatives (the velocity
-        map of `bridge.geometry.pinocchio_velocity_map` is the identity on the joints).
-        With tau = g_q(xi) this is the exact gradient of H(g_q(q)). tau_max_nm (6,) [N m].
+        s = ``threshold`` [-]: the fraction of each servo's limit that costs nothing (0: the
+        whole torque counts). The torques tau_nm (6,) [N m] are taken to change with q as
+        the joints' gravity torques g_q(xi) do (at hover they are mostly those):
+        dH/dq = (dg_q/dq)^T [sign(tau_j) max(0, |tau_j| / tau_max,j - s) / tau_max,j], with
+        dg_q/dq Pinocchio's analytical gravity derivatives (the velocity map of
+        `bridge.geometry.pinocchio_velocity_map` is the identity on the joints). With
+        tau = g_q(xi) this is the exact gradient of H(g_q(q)). tau_max_nm (6,) [N m].
         """
+        ratio = tau_nm / tau_max_nm
+        excess = np.sign(ratio) * np.maximum(np.abs(ratio) - threshold, 0.0)
+        if not excess.any():
+            return np.zeros(6)
         self._map.update(xi)
         dg_pin = pin.computeGeneralizedGravityDerivatives(self.model, self.data, self._map.q)
-        return dg_pin[6:12, 6:12].T.dot(tau_nm / (tau_max_nm * tau_max_nm))
+        return dg_pin[6:12, 6:12].T.dot(excess / tau_max_nm)
 
     def jacobian_dot(self, xi: np.ndarray, xi_dot: np.ndarray) -> np.ndarray:
         """dJ_xi/dt (6, 12) along dxi alone: the `terms` J_dot without the dynamics (eq. 15).

@@ -210,13 +210,18 @@ def test_mass_matrix_and_gravity_alone_equal_the_terms_ones(robot):
         np.testing.assert_array_equal(g, t.g)
 
 
+@pytest.mark.parametrize("threshold", [0.0, 0.1])
 @pytest.mark.parametrize(("xi", "xi_dot"), STATES[:3])
-def test_joint_load_gradient_is_the_finite_difference_of_the_gravity_load(robot, desc, xi, xi_dot):
-    # With tau = g_q(xi), dH/dq is the exact gradient of H(q) = 1/2 sum (g_j(q) / tau_max,j)^2.
+def test_joint_load_gradient_is_the_finite_difference_of_the_gravity_load(
+    robot, desc, xi, xi_dot, threshold
+):
+    # With tau = g_q(xi), dH/dq is the exact gradient of
+    # H(q) = 1/2 sum max(0, |g_j(q)| / tau_max,j - s)^2.
     tau_max = np.asarray(desc.max_torque_nm, dtype=float)
 
     def load(x):
-        return 0.5 * float(np.sum((robot.gravity(x)[6:12] / tau_max) ** 2))
+        ratio = np.abs(robot.gravity(x)[6:12]) / tau_max
+        return 0.5 * float(np.sum(np.maximum(ratio - threshold, 0.0) ** 2))
 
     h = 1e-6
     fd = np.zeros(6)
@@ -224,6 +229,10 @@ def test_joint_load_gradient_is_the_finite_difference_of_the_gravity_load(robot,
         step = np.zeros(12)
         step[6 + j] = h
         fd[j] = (load(xi + step) - load(xi - step)) / (2 * h)
-    grad = robot.joint_load_gradient(xi, robot.gravity(xi)[6:12], tau_max)
+    tau = robot.gravity(xi)[6:12]
+    grad = robot.joint_load_gradient(xi, tau, tau_max, threshold)
     np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-8)
-    assert np.linalg.norm(grad) > 1e-2  # a non-trivial load
+    assert np.linalg.norm(grad) > 1e-3  # a non-trivial load
+    # a threshold above every joint's load frees them all
+    free = float(np.max(np.abs(tau) / tau_max)) + 0.01
+    np.testing.assert_array_equal(robot.joint_load_gradient(xi, tau, tau_max, free), 0.0)
