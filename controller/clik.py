@@ -51,6 +51,10 @@ class ClikGains:
     # gains k_P,N (q_0 - q_r) on the joints, towards the configuration the CLIK was reset
     # at (``Clik.reset``); 0: the paper's damping only.
     posture_gain: float = 0.0
+    # The posture term's dead band d [rad] per joint: it pulls on the excess
+    # sign(q_0 - q_r) max(0, |q_0 - q_r| - d) only, so motions within d of q_0 cost nothing;
+    # 0: the whole offset.
+    posture_deadband_rad: float = 0.0
     # Null-space joint-load gain k_G [rad^2/s^2] (not in the paper): eq. (19)'s null-space
     # input also descends H(q) = 1/2 sum_j max(0, |tau_j| / tau_max,j - s)^2, the commanded
     # joint torques as fractions of their servo limits (`controller.model.RobotModel.joint_load_gradient`);
@@ -174,7 +178,10 @@ class Clik:
             # the lower-priority posture task of the task-priority scheme Sec. 3.1 points to
             # (refs. [28, 34]), joints only, on the CLIK's own reference q_r (no measurement
             # noise). Projected by N, J_zeta does not see it: eq. (16)'s task is unchanged.
-            x[4:10] -= g.posture_gain * (self.zeta_posture[4:10] - self.zeta_r[4:10])
+            offset = self.zeta_posture[4:10] - self.zeta_r[4:10]
+            if g.posture_deadband_rad > 0.0:
+                offset = np.sign(offset) * np.maximum(np.abs(offset) - g.posture_deadband_rad, 0.0)
+            x[4:10] -= g.posture_gain * offset
         if g.joint_load_gain > 0.0 and load_gradient is not None:
             # Descend H(q) in the null space: configurations that hold the same end-effector
             # pose with less of each servo's range spent (a payload loads the same lever arms

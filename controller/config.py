@@ -138,6 +138,11 @@ def _clik(raw: dict) -> ClikGains:
         joint_load_gain=(
             _scalar(raw, "joint_load_gain", allow_zero=True) if "joint_load_gain" in raw else 0.0
         ),
+        posture_deadband_rad=(
+            _scalar(raw, "posture_deadband_rad", allow_zero=True)
+            if "posture_deadband_rad" in raw
+            else 0.0
+        ),
         joint_load_threshold=(
             _scalar(raw, "joint_load_threshold", allow_zero=True)
             if "joint_load_threshold" in raw
