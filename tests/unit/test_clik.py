@@ -233,7 +233,7 @@ def test_tilt_compensation_cancels_the_end_effector_motion_of_a_tilt(robot):
     assert np.linalg.norm(tilt_compensation(J, 0.3)) < np.linalg.norm(A)
 
 
-def _posture_clik(posture_gain: float) -> Clik:
+def _posture_clik(posture_gain: float, deadband_rad: float = 0.0) -> Clik:
     return Clik(
         ClikGains(
             K_p=np.array([9, 9, 9, 8, 8, 8.0]),
@@ -242,17 +242,21 @@ def _posture_clik(posture_gain: float) -> Clik:
             attitude_feedthrough=False,
             rates_from_reference=True,
             posture_gain=posture_gain,
+            posture_deadband_rad=deadband_rad,
         )
     )
 
 
-def test_posture_term_is_the_projected_spring_towards_the_reset_configuration(robot, desc):
+@pytest.mark.parametrize("deadband", [0.0, 0.025])
+def test_posture_term_is_the_projected_spring_towards_the_reset_configuration(
+    robot, desc, deadband
+):
     # At rest on the task (e = 0), the posture term alone is N(J_zeta) [0; k_P,N (q_0 - q_r)],
-    # which J_zeta does not see.
+    # which J_zeta does not see; with a dead band d, on the offset beyond d only.
     xi = desc.initial_xi().copy()
     z = co.ZETA_IDX
     ref = _hover_reference(robot, xi, np.zeros(3))
-    on, off = _posture_clik(0.25), _posture_clik(0.0)
+    on, off = _posture_clik(0.25, deadband), _posture_clik(0.0)
     for c in (on, off):
         c.reset(xi[z])
         c.zeta_r[4:10] += np.array([0.05, -0.04, 0.03, 0.02, -0.03, 0.01])  # away from q_0
@@ -263,7 +267,12 @@ def test_posture_term_is_the_projected_spring_towards_the_reset_configuration(ro
     J = t.J_zeta
     N = null_space_projector(J, right_pseudo_inverse(J))
     spring = np.zeros(10)
-    spring[4:10] = 0.25 * (on.zeta_posture[4:10] - on.zeta_r[4:10])
+    # offsets -0.05, 0.04, -0.03, -0.02, 0.03, -0.01: with d = 0.025 the excess is
+    # -0.025, 0.015, -0.005, 0, 0.005, 0
+    offset = on.zeta_posture[4:10] - on.zeta_r[4:10]
+    if deadband:
+        offset = np.array([-0.025, 0.015, -0.005, 0.0, 0.005, 0.0])
+    spring[4:10] = 0.25 * offset
     np.testing.assert_allclose(d, N @ spring, atol=1e-12)
     np.testing.assert_allclose(J @ d, 0.0, atol=1e-12)
     assert np.linalg.norm(d) > 1e-3  # a non-trivial null-space component

@@ -114,13 +114,22 @@ def test_payload_estimate_and_joint_load_settings_are_read_and_validated():
     raw["measurement"]["payload_estimate_rate_per_s"] = 0.5
     raw["measurement"]["payload_estimate_max_kg"] = 1.5
     raw["model_based"]["clik"]["joint_load_gain"] = 1.0
+    raw["model_based"]["clik"]["joint_load_threshold"] = 0.6
+    raw["model_based"]["clik"]["posture_deadband_rad"] = 0.2
     c = ControllerConfig.from_dict(raw)
     assert (c.payload_estimate.rate_per_s, c.payload_estimate.max_kg) == (0.5, 1.5)
-    assert c.model_based.clik.joint_load_gain == 1.0
+    clik = c.model_based.clik
+    assert (clik.joint_load_gain, clik.joint_load_threshold, clik.posture_deadband_rad) == (
+        1.0,
+        0.6,
+        0.2,
+    )
     for table, key, value in (
         ("measurement", "payload_estimate_rate_per_s", -0.5),
         ("measurement", "payload_estimate_max_kg", 0.0),
         ("model_based.clik", "joint_load_gain", float("nan")),
+        ("model_based.clik", "joint_load_threshold", -0.1),
+        ("pid.clik", "posture_deadband_rad", float("inf")),
     ):
         bad = tomllib.load(open(DEFAULT_PATH, "rb"))
         section = bad
