@@ -34,7 +34,7 @@ def flights():
 
 
 def test_the_observer_learns_the_plants_payload(flights):
-    log, m = flights[(PAYLOAD_KG, 0.5)]
+    _, m = flights[(PAYLOAD_KG, 0.5)]
     assert m["outcome"]["kind"] == "ok"
     # m - m_hat ~ exp(-k t): 0.5 exp(-5) = 3 g left at 10 s (measured at 8 s: 18 g, 9 g by
     # the exponential: the observer lags the helix start). Seed 3 (any: the run is deterministic).
