@@ -25,6 +25,7 @@ MAIN_METRICS = (
     ("ee_ori_err_peak_after_20s_rad", "ori peak after 20 s [rad]", 1.0),
     ("lowlevel_rms.vehicle_position_m", "vehicle RMS [cm]", 100.0),
     ("saturated_steps", "saturated steps", 1.0),
+    ("payload_estimate_kg", "payload estimate [kg]", 1.0),
 )
 FIRST = ("index", "key")
 OUTCOME = ("outcome", "outcome_t_s", "outcome_reason")

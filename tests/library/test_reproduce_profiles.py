@@ -44,6 +44,7 @@ def test_the_paper_profile_is_tables_iii_and_iv_as_printed():
     mb, clik, ad, pid = c.model_based, c.model_based.clik, c.adaptive, c.pid
     eq = np.testing.assert_array_equal
     assert (c.estimator, c.velocity_filter_tau_s, c.control_rate_hz) == ("first_order", 0.03, 200)
+    assert c.payload_estimate.rate_per_s == 0.0
     eq(mb.K_pP, [12] * 3), eq(mb.K_pV, [8] * 3), eq(mb.K_qP, [150] * 6), eq(mb.K_qV, [50] * 6)
     eq(mb.K_phiP, [6.4, 5, 5]), eq(mb.K_phiV, [3, 5, 5])
     assert not mb.compensate_coriolis and mb.reference_filter == "taylor"
@@ -52,6 +53,7 @@ def test_the_paper_profile_is_tables_iii_and_iv_as_printed():
         assert g.k_N == 0.6 and g.damping == 0.0 and g.attitude_feedthrough
         assert not g.rates_from_reference and not g.vehicle_error_compensation
         assert g.tilt_compensation_damping == 0.0 and g.posture_gain == 0.0
+        assert g.joint_load_gain == 0.0
     assert ad.beta == 5.0
     eq(ad.Q_velocity, [25] * 3 + [8] * 3 + [100] * 6), eq(ad.Q_cross, np.zeros(12))
     eq(pid.K_pP, [150, 150, 200]), eq(pid.K_pD, [30] * 3), eq(pid.K_pI, [1.5] * 3)

@@ -56,6 +56,7 @@ ISSUE_14_SPECS = [
     ("adaptive_rows.toml", 18),
     ("adaptive_short.toml", 18),
     ("adaptive_wrist_observer.toml", 36),
+    ("payload_estimate.toml", 360),
     ("pid_baseline.toml", 20),
     ("posture.toml", 40),
     ("posture60.toml", 20),

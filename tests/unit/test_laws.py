@@ -31,6 +31,7 @@ from controller.interfaces import Estimator, Law, Status
 from controller.laws import LAW_NAMES, make_law
 from controller.loop import ControlLoop
 from controller.observer import make_estimator
+from controller.payload import PayloadEstimateGains
 from mission.trajectory import HelixTrajectory
 from plant.disturbances import DisturbanceConfig
 from plant.physics import Plant
@@ -108,9 +109,14 @@ def test_at_hover_the_model_based_laws_carry_the_payload_estimate(robot, desc, c
 
 def test_payload_estimate_and_joint_load_settings_are_read_and_validated():
     raw = tomllib.load(open(DEFAULT_PATH, "rb"))
-    base = ControllerConfig.from_dict(raw)
-    assert base.payload_estimate.rate_per_s == 0.0  # off by default
-    assert base.model_based.clik.joint_load_gain == 0.0
+    for key in ("payload_estimate_rate_per_s", "payload_estimate_max_kg"):
+        del raw["measurement"][key]
+    for key in ("joint_load_gain", "joint_load_threshold", "posture_deadband_rad"):
+        del raw["model_based"]["clik"][key]
+    base = ControllerConfig.from_dict(raw)  # a gains file without them: all off
+    assert base.payload_estimate == PayloadEstimateGains(rate_per_s=0.0, max_kg=2.0)
+    clik = base.model_based.clik
+    assert clik.joint_load_gain == clik.joint_load_threshold == clik.posture_deadband_rad == 0.0
     raw["measurement"]["payload_estimate_rate_per_s"] = 0.5
     raw["measurement"]["payload_estimate_max_kg"] = 1.5
     raw["model_based"]["clik"]["joint_load_gain"] = 1.0
