@@ -79,6 +79,8 @@ class LoopOutput:
     xi_r : (12,) the law's configuration reference.
     delta_hat_norm : norm of the adaptive estimate.
     saturated : some rotor force was limited.
+    payload_estimate_kg : the estimator's payload mass the law flew with [kg]
+        (`controller.payload`; 0 without the estimate).
     """
 
     rotor_forces_n: Array
@@ -90,6 +92,7 @@ class LoopOutput:
     xi_r: Array
     delta_hat_norm: float
     saturated: bool
+    payload_estimate_kg: float = 0.0
 
 
 class ControlLoop:
@@ -219,4 +222,5 @@ class ControlLoop:
             xi_r=np.array(out.xi_r),
             delta_hat_norm=float(out.delta_hat_norm),
             saturated=bool(out.saturated),
+            payload_estimate_kg=float(est.payload_kg),
         )

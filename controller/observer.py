@@ -18,6 +18,10 @@ be low (noise-robust). The measurement is still the paper's: pose only.
 
 Error dynamics per coordinate are linear and independent of the model's
 quality: the discrete poles are placed at exp(-omega dt) (triple).
+
+With ``payload`` the model is the robot carrying an end-effector point mass m_hat, and
+m_hat is learnt from the joints' unmodelled acceleration (`controller.payload`, eq. iii
+there) on a time scale (1/k = 2 s by default) slow against those poles.
 """
 
 from __future__ import annotations

@@ -26,6 +26,7 @@ class ControllerRecord:
     delta_hat_norm: list[float] = field(default_factory=list)
     status: list[int] = field(default_factory=list)
     saturated: list[bool] = field(default_factory=list)
+    payload_estimate_kg: list[float] = field(default_factory=list)
 
     def add(self, t_us: int, out: LoopOutput) -> None:
         """Append one step."""
@@ -36,6 +37,7 @@ class ControllerRecord:
         self.delta_hat_norm.append(out.delta_hat_norm)
         self.status.append(int(out.status))
         self.saturated.append(out.saturated)
+        self.payload_estimate_kg.append(out.payload_estimate_kg)
 
     def save(self, path: str, counters: dict) -> None:
         """Write the record and the counters (JSON) to ``path`` (.npz), atomically."""
@@ -50,6 +52,7 @@ class ControllerRecord:
             delta_hat_norm=np.asarray(self.delta_hat_norm, dtype=float),
             status=np.asarray(self.status, dtype=np.int64),
             saturated=np.asarray(self.saturated, dtype=bool),
+            payload_estimate_kg=np.asarray(self.payload_estimate_kg, dtype=float),
             counters=np.array(json.dumps(counters)),
         )
         os.replace(tmp, path)

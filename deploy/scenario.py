@@ -137,8 +137,9 @@ class RunLog:
     saturated: list = field(default_factory=list)
     outcome: Outcome = OUTCOME_OK
     flown_s: float | None = None
-    # The estimator's payload-mass estimate when the run ended [kg] (`controller.payload`;
-    # 0 without the estimate); None where the controller's estimator is not in this process.
+    # The estimator's payload-mass estimate at the last step logged [kg] (`controller.payload`;
+    # 0 without the estimate); None when no step was logged, or a SITL controller's log
+    # predates it.
     payload_estimate_kg: float | None = None
 
     def record(
@@ -344,7 +345,6 @@ def run_in_process(
         kind = "diverged"
         if why is None and (wreck := crash.update(plant.data, t_us + loop.period_us)) is not None:
             why, kind = wreck.reason, "crashed"
-        log.payload_estimate_kg = loop.estimator.payload_kg
         if why is not None:
             t_end = controller.loop.sim_time_s(t_us + loop.period_us)
             log.outcome = Outcome(kind, t_s=t_end, reason=why)
@@ -364,6 +364,7 @@ def run_in_process(
                 applied=applied,
                 disturbance_n=plant.disturbance_W[0:3].copy(),
             )
+            log.payload_estimate_kg = out.payload_estimate_kg
             if recorder is not None:
                 recorder.log_step(**log.row(-1))
     log.flown_s = steps * period_s

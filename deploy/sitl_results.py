@@ -53,6 +53,8 @@ def merge_records(plant_path: Path, controller_path: Path, robot, *, t_end_s: fl
             applied=plant["applied"][i],
             disturbance_n=plant["disturbance_n"][i],
         )
+        if "payload_estimate_kg" in ctrl:  # absent from a log written before it existed
+            log.payload_estimate_kg = float(ctrl["payload_estimate_kg"][j])
     health = {
         "plant": json.loads(str(plant["health"])),
         "controller": json.loads(str(ctrl["counters"])),

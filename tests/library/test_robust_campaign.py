@@ -57,6 +57,7 @@ ISSUE_14_SPECS = [
     ("adaptive_short.toml", 18),
     ("adaptive_wrist_observer.toml", 36),
     ("payload_estimate.toml", 360),
+    ("payload_estimate_parts.toml", 150),
     ("pid_baseline.toml", 20),
     ("posture.toml", 40),
     ("posture60.toml", 20),
