@@ -278,6 +278,23 @@ def test_posture_term_is_the_projected_spring_towards_the_reset_configuration(
     assert np.linalg.norm(d) > 1e-3  # a non-trivial null-space component
 
 
+def _follow_the_reference(robot, clik, xi, ref, seconds, load_gradient=None):
+    """A plant that follows the CLIK's references exactly for ``seconds`` (xi updated in place)."""
+    z = co.ZETA_IDX
+    dt = 5e-3
+    for _ in range(round(seconds / dt)):
+        xi_dot = np.zeros(12)
+        xi[z], xi_dot[z] = clik.zeta_r, clik.zeta_r_dot
+        clik.update(
+            terms=robot.terms(xi, xi_dot),
+            xi_dot=xi_dot,
+            sigma_ddot=np.zeros(2),
+            ref=ref,
+            dt_s=dt,
+            load_gradient=None if load_gradient is None else load_gradient(xi),
+        )
+
+
 def test_posture_term_removes_a_null_space_drift_and_keeps_the_task(robot, desc):
     # The plant follows the reference; the references start displaced along the null space
     # (the end-effector on target). With k_P,N = 0.25 the drift decays; without, it stays.
@@ -295,17 +312,7 @@ def test_posture_term_removes_a_null_space_drift_and_keeps_the_task(robot, desc)
         xi = xi0.copy()
         clik.reset(xi[z])
         clik.zeta_r = clik.zeta_r + drift
-        dt, T = 5e-3, 12.0
-        for _ in range(round(T / dt)):
-            xi_dot = np.zeros(12)
-            xi[z], xi_dot[z] = clik.zeta_r, clik.zeta_r_dot
-            clik.update(
-                terms=robot.terms(xi, xi_dot),
-                xi_dot=xi_dot,
-                sigma_ddot=np.zeros(2),
-                ref=ref,
-                dt_s=dt,
-            )
+        _follow_the_reference(robot, clik, xi, ref, 12.0)
         p_e, _ = robot.end_effector_pose(xi)
         assert np.linalg.norm(ref.p_W_m - p_e) < 1e-3  # the task holds either way
         finals[gain] = np.linalg.norm(clik.zeta_r[4:10] - xi0[6:12])
@@ -360,19 +367,14 @@ def test_joint_load_term_lowers_the_gravity_load_and_keeps_the_task(robot, desc)
         clik = _load_clik(gain)
         xi = xi0.copy()
         clik.reset(xi[z])
-        dt, T = 5e-3, 8.0
-        for _ in range(round(T / dt)):
-            xi_dot = np.zeros(12)
-            xi[z], xi_dot[z] = clik.zeta_r, clik.zeta_r_dot
-            grad = robot.joint_load_gradient(xi, robot.gravity(xi)[6:12], tau_max)
-            clik.update(
-                terms=robot.terms(xi, xi_dot),
-                xi_dot=xi_dot,
-                sigma_ddot=np.zeros(2),
-                ref=ref,
-                dt_s=dt,
-                load_gradient=grad,
-            )
+        _follow_the_reference(
+            robot,
+            clik,
+            xi,
+            ref,
+            8.0,
+            load_gradient=lambda x: robot.joint_load_gradient(x, robot.gravity(x)[6:12], tau_max),
+        )
         p_e, _ = robot.end_effector_pose(xi)
         assert np.linalg.norm(ref.p_W_m - p_e) < 1e-3  # the task holds either way
         finals[gain] = load(xi)
