@@ -47,6 +47,10 @@ class ClikGains:
     # With tilt compensation on: the arm also absorbs the vehicle's position and yaw
     # tracking error (dq = P J_[p,psi] e_v), as a fast micro-manipulator on the vehicle.
     vehicle_error_compensation: bool = False
+    # With tilt compensation on: the roll/pitch (and rates) it cancels are those the bottom
+    # layer commanded at the last step (its filtered reference of eq. 31-32), not the
+    # measured ones; False, or a law without such a reference: the measured ones.
+    tilt_from_reference: bool = False
     # Null-space posture gain k_P,N [1/s^2] (not in the paper): eq. (19)'s null-space input
     # gains k_P,N (q_0 - q_r) on the joints, towards the configuration the CLIK was reset
     # at (``Clik.reset``); 0: the paper's damping only.

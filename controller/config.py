@@ -118,20 +118,29 @@ def _scalar(raw: dict, key: str, *, allow_zero: bool = False) -> float:
     return v
 
 
+def _flag(raw: dict, key: str, default: bool | None = None) -> bool:
+    """raw[key] (or ``default`` if absent and given), which must be a TOML boolean."""
+    value = raw[key] if default is None else raw.get(key, default)
+    if not isinstance(value, bool):
+        raise GainsError(f"{key} must be true or false, got {value!r}")
+    return value
+
+
 def _clik(raw: dict) -> ClikGains:
     return ClikGains(
         K_p=_diag(raw, "K_p", 6),
         K_v=_diag(raw, "K_v", 6),
         k_N=_scalar(raw, "k_N"),
         damping=_scalar(raw, "damping", allow_zero=True),
-        attitude_feedthrough=bool(raw["attitude_feedthrough"]),
-        rates_from_reference=bool(raw.get("rates_from_reference", False)),
+        attitude_feedthrough=_flag(raw, "attitude_feedthrough"),
+        rates_from_reference=_flag(raw, "rates_from_reference", False),
         tilt_compensation_damping=(
             _scalar(raw, "tilt_compensation_damping", allow_zero=True)
             if "tilt_compensation_damping" in raw
             else 0.0
         ),
-        vehicle_error_compensation=bool(raw.get("vehicle_error_compensation", False)),
+        vehicle_error_compensation=_flag(raw, "vehicle_error_compensation", False),
+        tilt_from_reference=_flag(raw, "tilt_from_reference", False),
         posture_gain=(
             _scalar(raw, "posture_gain", allow_zero=True) if "posture_gain" in raw else 0.0
         ),

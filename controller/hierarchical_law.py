@@ -90,6 +90,9 @@ class HierarchicalLaw:
         self._xi_dot: np.ndarray | None = None
         self._unmodelled_acc: np.ndarray | None = None
         self._payload_kg = 0.0
+        # The roll/pitch reference and its rate (2,) each that the bottom layer commanded
+        # at the last step, if it has a smooth one (`ClikGains.tilt_from_reference`).
+        self._sigma_reference: tuple[np.ndarray, np.ndarray] | None = None
         self._ref = None
         self._started = False
         self._allocation_mode = config.model_based.allocation
@@ -129,6 +132,7 @@ class HierarchicalLaw:
     def reset(self, xi0: np.ndarray) -> None:
         """Start at rest in xi0: references at the measured pose, integrators settled at hover."""
         self.clik.reset(xi0[ZETA_IDX])
+        self._sigma_reference = None
         self._reset_bottom(xi0)
         self.wrench_shortfall = np.zeros(4)
         self._started = True
@@ -206,8 +210,14 @@ class HierarchicalLaw:
             A = -P.dot(J[:, 4:6])  # dq = A dsigma cancels the tilt's end-effector motion
             zeta_r, zeta_r_dot = zeta_r.copy(), zeta_r_dot.copy()
             q_r, q_r_dot = zeta_r[4:10], zeta_r_dot[4:10]  # views: the += below write through
-            q_r += A.dot(xi[4:6])
-            q_r_dot += A.dot(xi_dot[4:6])
+            sigma, sigma_dot = xi[4:6], xi_dot[4:6]
+            if gains.tilt_from_reference and self._sigma_reference is not None:
+                # The commanded tilt, one step old: smooth (no pose noise on the arm's
+                # references) and no loop through the vehicle's attitude, which follows it
+                # at the attitude loop's bandwidth (docs/assumptions.md, departure 14).
+                sigma, sigma_dot = self._sigma_reference
+            q_r += A.dot(sigma)
+            q_r_dot += A.dot(sigma_dot)
             if gains.vehicle_error_compensation:
                 # Where the vehicle lags its reference the end-effector moves by -J_v e_v;
                 # the arm puts it back (the vehicle error itself is left to the inner loop).

@@ -49,7 +49,7 @@ def test_short_campaign_no_divergence_and_adaptive_at_most_model_based():
 
 
 ISSUE_14_SPECS = [
-    ("ablation.toml", 240),
+    ("ablation.toml", 280),
     ("ablation_pid.toml", 160),
     ("adaptive_payload.toml", 160),
     ("adaptive_q.toml", 60),
@@ -63,6 +63,8 @@ ISSUE_14_SPECS = [
     ("posture60.toml", 20),
     ("posture60_nominal.toml", 20),
     ("robust_suite.toml", 8),
+    ("tilt_reference.toml", 240),
+    ("tilt_reference_parts.toml", 60),
     ("wrist_observer20.toml", 160),
 ]
 

@@ -113,10 +113,12 @@ def test_payload_estimate_and_joint_load_settings_are_read_and_validated():
         del raw["measurement"][key]
     for key in ("joint_load_gain", "joint_load_threshold", "posture_deadband_rad"):
         del raw["model_based"]["clik"][key]
+    del raw["model_based"]["clik"]["tilt_from_reference"]
     base = ControllerConfig.from_dict(raw)  # a gains file without them: all off
     assert base.payload_estimate == PayloadEstimateGains(rate_per_s=0.0, max_kg=2.0)
     clik = base.model_based.clik
     assert clik.joint_load_gain == clik.joint_load_threshold == clik.posture_deadband_rad == 0.0
+    assert clik.tilt_from_reference is False
     raw["measurement"]["payload_estimate_rate_per_s"] = 0.5
     raw["measurement"]["payload_estimate_max_kg"] = 1.5
     raw["model_based"]["clik"]["joint_load_gain"] = 1.0
@@ -136,6 +138,8 @@ def test_payload_estimate_and_joint_load_settings_are_read_and_validated():
         ("model_based.clik", "joint_load_gain", float("nan")),
         ("model_based.clik", "joint_load_threshold", -0.1),
         ("pid.clik", "posture_deadband_rad", float("inf")),
+        ("model_based.clik", "tilt_from_reference", "false"),  # a string, not a boolean
+        ("pid.clik", "attitude_feedthrough", 0),
     ):
         bad = tomllib.load(open(DEFAULT_PATH, "rb"))
         section = bad
@@ -235,6 +239,68 @@ def _running_law(robot, desc, config, name="adaptive"):
     law.set_reference(make_trajectory(robot, xi0).at(0.0))
     assert law.update(0.005) == Status.OK
     return law, xi0
+
+
+def _with_clik(config, table: str, **clik):
+    """config with ``table``'s (``model_based`` | ``pid``) CLIK gains replaced by ``clik``."""
+    gains = getattr(config, table)
+    return dataclasses.replace(
+        config, **{table: dataclasses.replace(gains, clik=dataclasses.replace(gains.clik, **clik))}
+    )
+
+
+def _joint_refs_after_a_tilt(robot, desc, config, name, d_sigma):
+    """(q_r (6,) of the second step, measured with roll/pitch xi0 + d_sigma, and that xi)."""
+    law, xi0 = _running_law(robot, desc, config, name)
+    xi = xi0.copy()
+    xi[co.SIGMA_IDX] += d_sigma
+    law.set_state(xi, np.zeros(12))
+    assert law.update(0.005) == Status.OK
+    return law.output.xi_r[6:12].copy(), xi
+
+
+def test_tilt_compensation_cancels_the_commanded_tilt_with_tilt_from_reference(robot, desc, config):
+    """Departure 14: the arm's references cancel the roll/pitch the attitude loop was
+    commanded at the last step, so a measured tilt moves them only without the setting,
+    by A d_sigma (A = -P J_sigma, test_clik); the CLIK's own zeta_r of the step is that
+    of the last one, the same in every run here."""
+    from controller.clik import arm_inverse
+
+    d_sigma = np.array([2e-3, -1e-3])
+    measured = _with_clik(config, "model_based", tilt_from_reference=False)
+    commanded = _with_clik(config, "model_based", tilt_from_reference=True)
+    q_level, _ = _joint_refs_after_a_tilt(robot, desc, measured, "model_based", 0.0)
+    q_tilted, xi = _joint_refs_after_a_tilt(robot, desc, measured, "model_based", d_sigma)
+    J = robot.terms(xi, np.zeros(12)).J
+    A = -arm_inverse(J, measured.model_based.clik.tilt_compensation_damping) @ J[:, co.SIGMA_IDX]
+    shift = A @ d_sigma
+    assert np.linalg.norm(shift) > 1e-3  # the measured tilt moves the joints by mrad
+    np.testing.assert_allclose(q_tilted - q_level, shift, atol=1e-12)
+    q_level, _ = _joint_refs_after_a_tilt(robot, desc, commanded, "model_based", 0.0)
+    q_tilted, _ = _joint_refs_after_a_tilt(robot, desc, commanded, "model_based", d_sigma)
+    assert np.linalg.norm(q_tilted - q_level) < 1e-12
+
+
+def test_tilt_from_reference_takes_the_measured_tilt_until_a_reference_exists(robot, desc, config):
+    """The first step after a reset has no commanded tilt yet, and the PID has none at all
+    (eq. 37-38 give no filtered roll/pitch reference): both use the measured one."""
+    d_sigma = np.array([2e-3, -1e-3])
+    for name, table in (("model_based", "model_based"), ("pid", "pid")):
+        on = _with_clik(config, table, tilt_from_reference=True)
+        off = _with_clik(config, table, tilt_from_reference=False)
+        law_on, law_off = (make_law(name, robot=robot, config=c) for c in (on, off))
+        xi = desc.initial_xi()
+        xi[co.SIGMA_IDX] += d_sigma
+        ref = make_trajectory(robot, desc.initial_xi()).at(0.0)
+        for law in (law_on, law_off):
+            law.reset(xi)
+            law.set_reference(ref)
+        steps = 1 if name == "model_based" else 3
+        for _ in range(steps):
+            for law in (law_on, law_off):
+                law.set_state(xi, np.zeros(12))
+                assert law.update(0.005) == Status.OK
+            np.testing.assert_array_equal(law_on.output.xi_r, law_off.output.xi_r)
 
 
 def test_diverged_clik_reference_is_restarted_and_never_reaches_the_bottom_layer(
