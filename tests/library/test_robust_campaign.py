@@ -49,7 +49,7 @@ def test_short_campaign_no_divergence_and_adaptive_at_most_model_based():
 
 
 ISSUE_14_SPECS = [
-    ("ablation.toml", 280),
+    ("ablation.toml", 240),
     ("ablation_pid.toml", 160),
     ("adaptive_payload.toml", 160),
     ("adaptive_q.toml", 60),
@@ -63,8 +63,8 @@ ISSUE_14_SPECS = [
     ("posture60.toml", 20),
     ("posture60_nominal.toml", 20),
     ("robust_suite.toml", 8),
-    ("tilt_reference.toml", 240),
-    ("tilt_reference_parts.toml", 60),
+    ("tilt_reference.toml", 120),
+    ("tilt_reference_parts.toml", 72),
     ("wrist_observer20.toml", 160),
 ]
 
