@@ -41,15 +41,19 @@ def test_the_observer_learns_the_plants_payload(flights):
     assert m["payload_estimate_kg"] == pytest.approx(PAYLOAD_KG, abs=0.015)
 
 
-def test_without_the_estimate_nothing_is_learnt_and_the_arm_sags_further(flights):
+def test_without_the_estimate_nothing_is_learnt_and_the_end_effector_tracks_worse(flights):
     (learnt, _), (blind, blind_metrics) = flights[(PAYLOAD_KG, 0.5)], flights[(PAYLOAD_KG, 0.0)]
     assert blind_metrics["payload_estimate_kg"] == 0.0
 
-    def late_error_m(log):  # mean end-effector error over the last 2 s (measured: 2.0 / 12.7 mm)
+    # Mean end-effector error over the last 2 s, measured: 2.0 mm learnt, 4.3 mm blind. Before
+    # departure 14 the blind arm sagged (12.7 mm); with the commanded tilt it holds the height
+    # and the error is the blind model's tracking (over 60 s the blind run diverges at 37 s:
+    # docs/campaigns/tilt_reference_parts.toml).
+    def late_error_m(log):
         a = log.arrays()
         return float(np.mean(a["ee_pos_err_m"][a["t_s"] >= SECONDS - 2.0]))
 
-    assert late_error_m(learnt) < 0.5 * late_error_m(blind)
+    assert late_error_m(learnt) < 0.6 * late_error_m(blind)
 
 
 def test_with_no_payload_the_estimate_stays_near_zero(flights):

@@ -62,9 +62,10 @@ def test_tracking_figures_of_the_three_laws(reproduction):
 
     Seed 0 gives 1.68 cm (1.48 cm before issue 14's distribution-tuned defaults: the wrist
     observer poles and the adaptive Q of the vehicle-position and wrist rows, 1.65 cm; then
-    the payload estimate with the CLIK's joint load and posture, which carry 0.5 kg: over
-    seeds 0-19 median 1.72 / max 2.00 cm nominally: docs/campaigns/wrist_observer20.toml,
-    adaptive_q.toml, payload_estimate.toml). The issue's 1.5 cm is a distribution target
+    the payload estimate with the CLIK's joint load and posture, which carry 0.5 kg, 1.68 cm;
+    then the tilt compensation on the commanded tilt, 1.68 cm again: over seeds 0-19 median
+    1.64 / max 1.82 cm nominally: docs/campaigns/wrist_observer20.toml, adaptive_q.toml,
+    payload_estimate.toml, tilt_reference.toml). The issue's 1.5 cm is a distribution target
     (median 1.2 / max 1.5 cm over seeds 0-19), not met; this bound pins seed 0 with a
     0.10 cm margin. Of the low-level
     RMS ordering the vehicle part is not met (the PID's stiffer position loop,

@@ -65,6 +65,7 @@ ISSUE_14_SPECS = [
     ("robust_suite.toml", 8),
     ("tilt_reference.toml", 120),
     ("tilt_reference_parts.toml", 72),
+    ("tilt_reference_heavy.toml", 12),
     ("wrist_observer20.toml", 160),
 ]
 
