@@ -49,7 +49,7 @@ def test_short_campaign_no_divergence_and_adaptive_at_most_model_based():
 
 
 ISSUE_14_SPECS = [
-    ("ablation.toml", 240),
+    ("ablation.toml", 280),
     ("ablation_pid.toml", 160),
     ("adaptive_payload.toml", 160),
     ("adaptive_q.toml", 60),
