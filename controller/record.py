@@ -7,11 +7,11 @@ SIGKILLed, finds the last complete checkpoint) and read back by `deploy.sitl`.
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from bridge.npz_file import save_npz_atomically
 from controller.loop import LoopOutput
 
 
@@ -42,9 +42,8 @@ class ControllerRecord:
     def save(self, path: str, counters: dict) -> None:
         """Write the record and the counters (JSON) to ``path`` (.npz), atomically."""
         n = len(self.t_us)
-        tmp = f"{path}.tmp.npz"
-        np.savez(
-            tmp,
+        save_npz_atomically(
+            path,
             t_us=np.asarray(self.t_us, dtype=np.int64),
             ref_p_W_m=np.asarray(self.ref_p_W_m, dtype=float).reshape(n, 3),
             ref_R_WE=np.asarray(self.ref_R_WE, dtype=float).reshape(n, 3, 3),
@@ -55,7 +54,6 @@ class ControllerRecord:
             payload_estimate_kg=np.asarray(self.payload_estimate_kg, dtype=float),
             counters=np.array(json.dumps(counters)),
         )
-        os.replace(tmp, path)
 
 
 @dataclass

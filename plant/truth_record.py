@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import json
-import os
 
 import numpy as np
+
+from bridge.npz_file import save_npz_atomically
 
 #: Wall time between checkpoints of the truth record [s].
 RECORD_CHECKPOINT_S = 1.0
@@ -37,13 +38,11 @@ class TruthRecord:
     def save(self, path: str, health: dict) -> None:
         """Write the record and the health counters (JSON) to ``path`` (.npz), atomically."""
         n = len(self.t_us)
-        tmp = f"{path}.tmp.npz"
-        np.savez(
-            tmp,
+        save_npz_atomically(
+            path,
             t_us=np.asarray(self.t_us, dtype=np.int64),
             xi=np.asarray(self.xi, dtype=float).reshape(n, 12),
             applied=np.asarray(self.applied, dtype=float).reshape(n, 14),
             disturbance_n=np.asarray(self.disturbance_n, dtype=float).reshape(n, 3),
             health=np.array(json.dumps(health)),
         )
-        os.replace(tmp, path)  # a reader never sees half a file
