@@ -194,6 +194,7 @@ class ModelBasedLaw(HierarchicalLaw):
         # With the command filter its state is the (smooth) roll/pitch reference.
         xi_r[4:6] = est[0] if self._command_filter else (theta_r, phi_r)
         xi_r_dot[4:6] = sigma_r_dot
+        # The commanded tilt, for the next step's tilt compensation (tilt_from_reference).
         self._sigma_reference = (xi_r[4:6].copy(), xi_r_dot[4:6].copy())
         err[4:6] = xi_r[4:6] - xi[4:6]
         err_dot[4:6] = sigma_r_dot - xi_dot[4:6]
