@@ -51,6 +51,7 @@ def test_short_campaign_no_divergence_and_adaptive_at_most_model_based():
 ISSUE_14_SPECS = [
     ("ablation.toml", 280),
     ("ablation_pid.toml", 160),
+    ("clik_kp12.toml", 40),
     ("adaptive_payload.toml", 160),
     ("adaptive_q.toml", 60),
     ("adaptive_rows.toml", 18),
