@@ -282,7 +282,7 @@ class ControllerConfig:
                 K_qV=_diag(mb, "K_qV", 6),
                 K_phiP=np.array([_scalar(mb, k) for k in ("k_psiP", "k_thetaP", "k_phiP")]),
                 K_phiV=np.array([_scalar(mb, k) for k in ("k_psiV", "k_thetaV", "k_phiV")]),
-                compensate_coriolis=bool(mb["compensate_coriolis"]),
+                compensate_coriolis=_flag(mb, "compensate_coriolis"),
                 min_thrust_fraction=_scalar(mb, "min_thrust_fraction"),
                 max_tilt_rad=_scalar(mb, "max_tilt_rad"),
                 differentiator_window=int(mb["reference_differentiator_window"]),
@@ -306,7 +306,7 @@ class ControllerConfig:
                 grid_max=np.asarray(ad["grid_max"], dtype=float),
                 grid_count=np.asarray(ad["grid_count"], dtype=int),
                 width=_scalar(ad, "width"),
-                include_bias=bool(ad["include_bias"]),
+                include_bias=_flag(ad, "include_bias"),
                 rho=_scalar(ad, "rho"),
                 Q_cross=(
                     _diag(ad, "Q_cross", 12, allow_zero=True) if "Q_cross" in ad else np.zeros(12)
@@ -345,7 +345,7 @@ class ControllerConfig:
                     if "rate_filter_tau_s" in pid
                     else 0.0
                 ),
-                anti_windup=bool(pid.get("anti_windup", False)),
+                anti_windup=_flag(pid, "anti_windup", False),
                 joint_rates=str(pid.get("joint_rates", "estimator")),
             )
             if pid_gains.joint_rates not in ("estimator", "first_order"):

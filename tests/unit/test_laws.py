@@ -140,6 +140,8 @@ def test_payload_estimate_and_joint_load_settings_are_read_and_validated():
         ("pid.clik", "posture_deadband_rad", float("inf")),
         ("model_based.clik", "tilt_from_reference", "false"),  # a string, not a boolean
         ("pid.clik", "attitude_feedthrough", 0),
+        ("pid", "anti_windup", "yes"),
+        ("adaptive", "include_bias", 1),
     ):
         bad = tomllib.load(open(DEFAULT_PATH, "rb"))
         section = bad
