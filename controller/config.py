@@ -180,6 +180,12 @@ class ModelBasedGains:
     reference_filter: str = "taylor"  # "taylor" (ref. [36]) | "command" (2nd-order command filter)
     command_filter_omega_rad_s: float = 30.0
     allocation: str = "clip"  # "clip" | "yaw_last" (keep thrust, then roll/pitch, then yaw)
+    # > 0: the observer's unmodelled acceleration of the vehicle position, low-passed with this
+    # time constant [s], fed forward into eq. (26) (a disturbance observer); 0: off.
+    disturbance_feedforward_tau_s: float = 0.0
+    # True: eq. (26) as printed, M_p alpha with the joint rows' feedback; False: their
+    # reference acceleration only (departure 15).
+    joint_feedback_in_vehicle_rows: bool = True
 
 
 @dataclass(frozen=True)
@@ -291,6 +297,12 @@ class ControllerConfig:
                 reference_filter=str(mb.get("reference_filter", "taylor")),
                 command_filter_omega_rad_s=float(mb.get("command_filter_omega_rad_s", 30.0)),
                 allocation=str(mb.get("allocation", "clip")),
+                disturbance_feedforward_tau_s=(
+                    _scalar(mb, "disturbance_feedforward_tau_s", allow_zero=True)
+                    if "disturbance_feedforward_tau_s" in mb
+                    else 0.0
+                ),
+                joint_feedback_in_vehicle_rows=_flag(mb, "joint_feedback_in_vehicle_rows", True),
             )
             if model_based.reference_filter not in ("taylor", "command"):
                 raise GainsError("reference_filter must be 'taylor' or 'command'")

@@ -101,6 +101,9 @@ class ModelBasedLaw(HierarchicalLaw):
         )
         self._delta_hat = np.zeros(12)
         self._z = np.zeros(24)
+        self._joint_feedback_in_vehicle_rows = g.joint_feedback_in_vehicle_rows
+        tau = g.disturbance_feedforward_tau_s
+        self._disturbance_filter = LowPass(n=3, tau_s=tau) if tau > 0.0 else None
 
     def set_gains(self, config: ControllerConfig) -> None:
         """Use the ``model_based`` and ``adaptive`` gains of ``config`` from the next step.
@@ -149,6 +152,8 @@ class ModelBasedLaw(HierarchicalLaw):
         self.sigma_r_filter.reset(xi0[4:6])
         self.adaptive.reset()
         self._delta_hat = np.zeros(12)
+        if self._disturbance_filter is not None:
+            self._disturbance_filter.reset(np.zeros(3))
 
     def _bottom(self, terms, zeta_r, zeta_r_dot, zeta_r_ddot, dt_s):
         xi, xi_dot = self._xi, self._xi_dot
@@ -183,9 +188,22 @@ class ModelBasedLaw(HierarchicalLaw):
             bias = bias + M.dot(self._delta_hat)
         if payload_b is not None:
             bias = bias + payload_b
+        if self._disturbance_filter is not None and self._unmodelled_acc is not None:
+            w = self._disturbance_filter.update(self._unmodelled_acc[0:3], dt_s)
+            bias = bias.copy()
+            bias[0:3] -= M[0:3, 0:3].dot(w)
+        # The vehicle rows' alpha: with joint_feedback_in_vehicle_rows off, its arm rows are the
+        # joints' reference acceleration only. Their feedback K_qV de_q + K_qP e_q, which the
+        # tilt compensation's joint references drive, closes a loop within the step (commanded
+        # tilt -> q_r -> u_f -> commanded tilt; docs/assumptions.md, "What limits the nominal
+        # peak"); the vehicle then meets the arm's corrections as a disturbance.
+        alpha_v = alpha
+        if not self._joint_feedback_in_vehicle_rows:
+            alpha_v = alpha.copy()
+            alpha_v[6:12] = zeta_r_ddot[4:10]
         # Position controller eq. (26) with M_bar: alpha's roll/pitch rows are still zero, so
         # M[0:3] alpha uses only the psi column of M_pphi.
-        u_f = M[0:3].dot(alpha) + bias[0:3]
+        u_f = M[0:3].dot(alpha_v) + bias[0:3]
         status, f_z, theta_r, phi_r = self._attitude_reference(u_f, float(zeta_r[3]))
         # Attitude controller eq. (31)-(32) with Taylor-differentiated references [36].
         est = self.sigma_r_filter.update(np.array([theta_r, phi_r]))
@@ -201,6 +219,9 @@ class ModelBasedLaw(HierarchicalLaw):
         alpha[4:6] = sigma_r_ddot + self.K_V[4:6] * err_dot[4:6] + self.K_P[4:6] * err[4:6]
         # eq. (33) and (36): the lower rows of M alpha + C dxi + g + r (full M there).
         u_rest = M[3:12].dot(alpha) + bias[3:12]
+        if alpha_v is not alpha:  # eq. (33): the attitude rows with the vehicle rows' alpha
+            alpha_v[4:6] = alpha[4:6]
+            u_rest[0:3] = M[3:6].dot(alpha_v) + bias[3:6]
         mu_B = body_torque_from_u_mu(xi[3:6], u_rest[0:3])  # eq. (34)
         tau = u_rest[3:9]
         # Adaptive update eq. (47)/(56) with this step's errors; used next step.

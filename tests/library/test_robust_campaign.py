@@ -52,6 +52,8 @@ ISSUE_14_SPECS = [
     ("ablation.toml", 280),
     ("ablation_pid.toml", 160),
     ("clik_kp12.toml", 40),
+    ("disturbance_feedforward.toml", 40),
+    ("position_force.toml", 160),
     ("adaptive_payload.toml", 160),
     ("adaptive_q.toml", 60),
     ("adaptive_rows.toml", 18),

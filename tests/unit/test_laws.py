@@ -114,7 +114,11 @@ def test_payload_estimate_and_joint_load_settings_are_read_and_validated():
     for key in ("joint_load_gain", "joint_load_threshold", "posture_deadband_rad"):
         del raw["model_based"]["clik"][key]
     del raw["model_based"]["clik"]["tilt_from_reference"]
+    del raw["model_based"]["disturbance_feedforward_tau_s"]
+    del raw["model_based"]["joint_feedback_in_vehicle_rows"]
     base = ControllerConfig.from_dict(raw)  # a gains file without them: all off
+    assert base.model_based.disturbance_feedforward_tau_s == 0.0
+    assert base.model_based.joint_feedback_in_vehicle_rows is True  # eq. (26) as printed
     assert base.payload_estimate == PayloadEstimateGains(rate_per_s=0.0, max_kg=2.0)
     clik = base.model_based.clik
     assert clik.joint_load_gain == clik.joint_load_threshold == clik.posture_deadband_rad == 0.0
@@ -142,6 +146,8 @@ def test_payload_estimate_and_joint_load_settings_are_read_and_validated():
         ("pid.clik", "attitude_feedthrough", 0),
         ("pid", "anti_windup", "yes"),
         ("adaptive", "include_bias", 1),
+        ("model_based", "disturbance_feedforward_tau_s", -0.25),
+        ("model_based", "joint_feedback_in_vehicle_rows", "no"),
     ):
         bad = tomllib.load(open(DEFAULT_PATH, "rb"))
         section = bad
@@ -615,3 +621,71 @@ def test_the_other_laws_gains_are_stored_only(robot, desc, config, name, path, v
         law.update(0.005)
     np.testing.assert_array_equal(b.output.rotor_forces_n, a.output.rotor_forces_n)
     np.testing.assert_array_equal(b.output.joint_torques_nm, a.output.joint_torques_nm)
+
+
+def test_without_joint_feedback_in_the_vehicle_rows_they_ignore_the_joint_loop(
+    robot, desc, config
+):
+    """With ``joint_feedback_in_vehicle_rows`` off, the vehicle rows of M alpha (eq. 26 and
+    33) take the arm rows' reference acceleration only: a joint-rate error leaves u_f and the
+    body torques exactly as they were, and still reaches the joint torques. With it on (the
+    paper) u_f moves by -M_pq K_q,V d(dq)."""
+    d_q_dot = np.array([0.02, -0.01, 0.03, 0.01, -0.02, 0.015])
+    xi0 = desc.initial_xi()
+    M = robot.terms(xi0, np.zeros(12), with_coriolis=False).M
+    for on in (True, False):
+        cfg = dataclasses.replace(
+            config,
+            model_based=dataclasses.replace(config.model_based, joint_feedback_in_vehicle_rows=on),
+        )
+        outs = []
+        for dq in (np.zeros(6), d_q_dot):
+            law, _ = _running_law(robot, desc, cfg, "model_based")
+            xi_dot = np.zeros(12)
+            xi_dot[6:12] = dq
+            law.set_state(xi0, xi_dot)
+            assert law.update(0.005) == Status.OK
+            o = law.output
+            outs.append((o.u_f_W_n.copy(), o.mu_B_nm.copy(), o.joint_torques_nm.copy()))
+        (f0, mu0, tau0), (f1, mu1, tau1) = outs
+        if on:
+            np.testing.assert_allclose(
+                f1 - f0, -M[0:3, 6:12] @ (cfg.model_based.K_qV * d_q_dot), atol=1e-12
+            )
+            assert np.linalg.norm(mu1 - mu0) > 1e-4
+        else:
+            np.testing.assert_allclose(f1 - f0, np.zeros(3), atol=1e-12)
+            np.testing.assert_allclose(mu1 - mu0, np.zeros(3), atol=1e-12)
+        assert np.linalg.norm(tau1 - tau0) > 1e-4  # the joint loop itself still acts
+
+
+def test_disturbance_feedforward_is_the_low_passed_unmodelled_acceleration(robot, desc, config):
+    """``disturbance_feedforward_tau_s`` > 0 adds -M_pp w_f to eq. (26)'s u_f, w_f the
+    observer's unmodelled vehicle acceleration w through 1 / (tau s + 1): after k steps of a
+    constant w, exactly -M_pp w (1 - a^k), a = exp(-dt / tau). (No tilt compensation, so the
+    two laws' other terms cannot differ through the commanded tilt.)"""
+    tau_s, dt_s = 0.25, 0.005
+    w = np.zeros(12)
+    w[0:3] = (0.4, -0.3, 0.2)  # [m/s^2]
+    xi0 = desc.initial_xi()
+    ref = make_trajectory(robot, xi0)
+    forces = []
+    for tau in (0.0, tau_s):
+        cfg = _with_clik(config, "model_based", tilt_compensation_damping=0.0)
+        cfg = dataclasses.replace(
+            cfg,
+            model_based=dataclasses.replace(cfg.model_based, disturbance_feedforward_tau_s=tau),
+        )
+        law = make_law("model_based", robot=robot, config=cfg)
+        law.reset(xi0)
+        u_f = []
+        for k in range(5):
+            law.set_state(xi0, np.zeros(12), unmodelled_acc=w)
+            law.set_reference(ref.at(k * dt_s))
+            assert law.update(dt_s) == Status.OK
+            u_f.append(law.output.u_f_W_n.copy())
+        forces.append(np.array(u_f))
+    M_pp = robot.terms(xi0, np.zeros(12), with_coriolis=False).M[0:3, 0:3]
+    a = math.exp(-dt_s / tau_s)
+    expected = np.array([-(M_pp @ w[0:3]) * (1.0 - a ** (k + 1)) for k in range(5)])
+    np.testing.assert_allclose(forces[1] - forces[0], expected, atol=1e-12)
