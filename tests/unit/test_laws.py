@@ -623,9 +623,7 @@ def test_the_other_laws_gains_are_stored_only(robot, desc, config, name, path, v
     np.testing.assert_array_equal(b.output.joint_torques_nm, a.output.joint_torques_nm)
 
 
-def test_without_joint_feedback_in_the_vehicle_rows_they_ignore_the_joint_loop(
-    robot, desc, config
-):
+def test_without_joint_feedback_in_the_vehicle_rows_they_ignore_the_joint_loop(robot, desc, config):
     """With ``joint_feedback_in_vehicle_rows`` off, the vehicle rows of M alpha (eq. 26 and
     33) take the arm rows' reference acceleration only: a joint-rate error leaves u_f and the
     body torques exactly as they were, and still reaches the joint torques. With it on (the
