@@ -69,6 +69,7 @@ ISSUE_14_SPECS = [
     ("tilt_reference.toml", 120),
     ("tilt_reference_parts.toml", 72),
     ("tilt_reference_heavy.toml", 12),
+    ("vehicle_rows.toml", 120),
     ("wrist_observer20.toml", 160),
 ]
 
