@@ -183,9 +183,10 @@ class ModelBasedGains:
     # > 0: the observer's unmodelled acceleration of the vehicle position, low-passed with this
     # time constant [s], fed forward into eq. (26) (a disturbance observer); 0: off.
     disturbance_feedforward_tau_s: float = 0.0
-    # True: eq. (26) as printed, M_p alpha with the joint rows' feedback; False: their
+    # "full": eq. (26) and (33) as printed, the vehicle rows of M alpha with the joint rows'
+    # whole alpha; "position": without the joint loop's rate feedback; "none": their
     # reference acceleration only (departure 15).
-    joint_feedback_in_vehicle_rows: bool = True
+    joint_feedback_in_vehicle_rows: str = "full"
 
 
 @dataclass(frozen=True)
@@ -302,12 +303,18 @@ class ControllerConfig:
                     if "disturbance_feedforward_tau_s" in mb
                     else 0.0
                 ),
-                joint_feedback_in_vehicle_rows=_flag(mb, "joint_feedback_in_vehicle_rows", True),
+                joint_feedback_in_vehicle_rows=str(
+                    mb.get("joint_feedback_in_vehicle_rows", "full")
+                ),
             )
             if model_based.reference_filter not in ("taylor", "command"):
                 raise GainsError("reference_filter must be 'taylor' or 'command'")
             if model_based.allocation not in ("clip", "yaw_last"):
                 raise GainsError("allocation must be 'clip' or 'yaw_last'")
+            if model_based.joint_feedback_in_vehicle_rows not in ("full", "position", "none"):
+                raise GainsError(
+                    "joint_feedback_in_vehicle_rows must be 'full', 'position' or 'none'"
+                )
             if not model_based.max_tilt_rad < np.pi / 2:
                 raise GainsError("max_tilt_rad must be below pi/2 (Remark 3.2)")
             adaptive = AdaptiveGains(

@@ -101,7 +101,7 @@ class ModelBasedLaw(HierarchicalLaw):
         )
         self._delta_hat = np.zeros(12)
         self._z = np.zeros(24)
-        self._joint_feedback_in_vehicle_rows = g.joint_feedback_in_vehicle_rows
+        self._vehicle_rows_joint_feedback = g.joint_feedback_in_vehicle_rows
         tau = g.disturbance_feedforward_tau_s
         self._disturbance_filter = LowPass(n=3, tau_s=tau) if tau > 0.0 else None
 
@@ -192,15 +192,17 @@ class ModelBasedLaw(HierarchicalLaw):
             w = self._disturbance_filter.update(self._unmodelled_acc[0:3], dt_s)
             bias = bias.copy()
             bias[0:3] -= M[0:3, 0:3].dot(w)
-        # The vehicle rows' alpha: with joint_feedback_in_vehicle_rows off, its arm rows are the
-        # joints' reference acceleration only. Their feedback K_qV de_q + K_qP e_q, which the
-        # tilt compensation's joint references drive, closes a loop within the step (commanded
-        # tilt -> q_r -> u_f -> commanded tilt; docs/assumptions.md, "What limits the nominal
-        # peak"); the vehicle then meets the arm's corrections as a disturbance.
+        # The vehicle rows' alpha (joint_feedback_in_vehicle_rows): "full", eq. (26) and (33) as
+        # printed; "position", the arm rows without the joint loop's rate feedback K_qV de_q,
+        # "none", without K_qP e_q too. The tilt compensation drives de_q through the commanded
+        # tilt's rate, which closed a loop within the step (commanded tilt -> dq_r -> u_f ->
+        # commanded tilt; docs/assumptions.md, "What limits the nominal peak").
         alpha_v = alpha
-        if not self._joint_feedback_in_vehicle_rows:
+        if self._vehicle_rows_joint_feedback != "full":
             alpha_v = alpha.copy()
             alpha_v[6:12] = zeta_r_ddot[4:10]
+            if self._vehicle_rows_joint_feedback == "position":
+                alpha_v[6:12] += self.K_P[6:12] * err[6:12]
         # Position controller eq. (26) with M_bar: alpha's roll/pitch rows are still zero, so
         # M[0:3] alpha uses only the psi column of M_pphi.
         u_f = M[0:3].dot(alpha_v) + bias[0:3]

@@ -16,13 +16,13 @@ SECONDS = 10.0  # five time constants of k = 0.5 1/s
 PAYLOAD_KG = 0.5
 
 
-def _fly(payload_kg: float, rate_per_s: float):
+def _fly(payload_kg: float, rate_per_s: float, seconds: float = SECONDS):
     config = dataclasses.replace(
         load_gains(), payload_estimate=PayloadEstimateGains(rate_per_s=rate_per_s)
     )
     log = run_in_process(
         "adaptive",
-        Scenario(seed=3, duration_s=SECONDS, payload_kg=payload_kg),
+        Scenario(seed=3, duration_s=seconds, payload_kg=payload_kg),
         config=config,
     )
     return log, metrics(log)
@@ -45,15 +45,23 @@ def test_without_the_estimate_nothing_is_learnt_and_the_end_effector_tracks_wors
     (learnt, _), (blind, blind_metrics) = flights[(PAYLOAD_KG, 0.5)], flights[(PAYLOAD_KG, 0.0)]
     assert blind_metrics["payload_estimate_kg"] == 0.0
 
-    # Mean end-effector error over the last 2 s, measured: 2.0 mm learnt, 4.3 mm blind. Before
-    # departure 14 the blind arm sagged (12.7 mm); with the commanded tilt it holds the height
-    # and the error is the blind model's tracking (over 60 s the blind run diverges at 37 s:
-    # docs/campaigns/tilt_reference_parts.toml).
+    # Mean end-effector error over the last 2 s, measured: 1.63 mm learnt, 1.93 mm blind.
+    # Before departure 14 the blind arm sagged (12.7 mm); since departures 14-15 the blind
+    # model's arm holds the height over these 10 s, and what the estimate buys shows later:
+    # the next test.
     def late_error_m(log):
         a = log.arrays()
         return float(np.mean(a["ee_pos_err_m"][a["t_s"] >= SECONDS - 2.0]))
 
-    assert late_error_m(learnt) < 0.6 * late_error_m(blind)
+    assert late_error_m(learnt) < late_error_m(blind)
+
+
+def test_without_the_estimate_the_payload_flight_is_lost():
+    # Seed 3, 0.5 kg, no estimate: lost at 37.4 s (measured; over seeds 0-19 with the
+    # estimate none of 20 is lost: docs/campaigns/vehicle_rows.toml).
+    blind, m = _fly(PAYLOAD_KG, 0.0, seconds=40.0)
+    assert m["outcome"]["kind"] in ("diverged", "crashed"), m["outcome"]
+    assert 30.0 < m["outcome"]["t_s"] < 40.0
 
 
 def test_with_no_payload_the_estimate_stays_near_zero(flights):

@@ -53,7 +53,7 @@ ISSUE_14_SPECS = [
     ("ablation_pid.toml", 160),
     ("clik_kp12.toml", 40),
     ("disturbance_feedforward.toml", 40),
-    ("position_force.toml", 160),
+    ("position_force.toml", 200),
     ("adaptive_payload.toml", 160),
     ("adaptive_q.toml", 60),
     ("adaptive_rows.toml", 18),

@@ -65,14 +65,17 @@ def test_metrics_of_a_diverged_run_say_so_and_cover_what_was_flown(lost_log):
 
 
 def test_a_crashed_run_stops_with_the_sitl_plants_crash_outcome():
-    # The paper's Taylor differentiator: the vehicle flips within a second (ablation item 2)
+    # The paper's Taylor differentiator on the default before departure 15: the vehicle
+    # flips within a second (ablation item 2; with departure 15 it flies)
     from pathlib import Path
 
     from deploy.campaign_runs import Inputs
 
     law, scenario, config = Inputs(Path(".")).build(
         {"law": "adaptive", "seed": 0, "duration_s": 3.0,
-         "gains.model_based.reference_filter": "taylor"}
+         "gains.model_based.reference_filter": "taylor",
+         "gains.model_based.joint_feedback_in_vehicle_rows": "full",
+         "gains.model_based.clik.tilt_compensation_damping": 0.25}
     )  # fmt: skip
     log = run_in_process(law, scenario, config=config)
     out = log.outcome

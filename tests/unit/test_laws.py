@@ -118,7 +118,7 @@ def test_payload_estimate_and_joint_load_settings_are_read_and_validated():
     del raw["model_based"]["joint_feedback_in_vehicle_rows"]
     base = ControllerConfig.from_dict(raw)  # a gains file without them: all off
     assert base.model_based.disturbance_feedforward_tau_s == 0.0
-    assert base.model_based.joint_feedback_in_vehicle_rows is True  # eq. (26) as printed
+    assert base.model_based.joint_feedback_in_vehicle_rows == "full"  # eq. (26) as printed
     assert base.payload_estimate == PayloadEstimateGains(rate_per_s=0.0, max_kg=2.0)
     clik = base.model_based.clik
     assert clik.joint_load_gain == clik.joint_load_threshold == clik.posture_deadband_rad == 0.0
@@ -147,7 +147,7 @@ def test_payload_estimate_and_joint_load_settings_are_read_and_validated():
         ("pid", "anti_windup", "yes"),
         ("adaptive", "include_bias", 1),
         ("model_based", "disturbance_feedforward_tau_s", -0.25),
-        ("model_based", "joint_feedback_in_vehicle_rows", "no"),
+        ("model_based", "joint_feedback_in_vehicle_rows", "rates"),
     ):
         bad = tomllib.load(open(DEFAULT_PATH, "rb"))
         section = bad
@@ -201,11 +201,13 @@ def test_law_and_model_agree_eq41(robot, desc, config):
     eq. (41) with d = r = 0, ddxi = alpha - M^-1 Delta_M alpha, once the one term
     an underactuated vehicle cannot realise is accounted for: the law asks for
     the force u_f (eq. 26) but the rotors give R_b e_z ||u_f|| along the current
-    body axis; that difference enters the position rows only.
+    body axis; that difference enters the position rows only. Eq. (26) and (33) as
+    printed: the vehicle rows with the whole alpha (departure 15 off, its own test below).
     """
     mb = dataclasses.replace(
         config.model_based,
         compensate_coriolis=True,
+        joint_feedback_in_vehicle_rows="full",
         clik=dataclasses.replace(config.model_based.clik, attitude_feedthrough=False),
     )
     cfg = dataclasses.replace(config, model_based=mb)
@@ -623,38 +625,66 @@ def test_the_other_laws_gains_are_stored_only(robot, desc, config, name, path, v
     np.testing.assert_array_equal(b.output.joint_torques_nm, a.output.joint_torques_nm)
 
 
-def test_without_joint_feedback_in_the_vehicle_rows_they_ignore_the_joint_loop(robot, desc, config):
-    """With ``joint_feedback_in_vehicle_rows`` off, the vehicle rows of M alpha (eq. 26 and
-    33) take the arm rows' reference acceleration only: a joint-rate error leaves u_f and the
-    body torques exactly as they were, and still reaches the joint torques. With it on (the
-    paper) u_f moves by -M_pq K_q,V d(dq)."""
+def _with_vehicle_rows(config, feedback: str):
+    return dataclasses.replace(
+        config,
+        model_based=dataclasses.replace(
+            config.model_based, joint_feedback_in_vehicle_rows=feedback
+        ),
+    )
+
+
+def _one_step(robot, desc, config, xi, xi_dot):
+    law, _ = _running_law(robot, desc, config, "model_based")
+    law.set_state(xi, xi_dot)
+    assert law.update(0.005) == Status.OK
+    o = law.output
+    return o.u_f_W_n.copy(), o.mu_B_nm.copy(), o.joint_torques_nm.copy(), o.xi_r.copy()
+
+
+def test_the_vehicle_rows_without_the_joint_loops_rate_feedback_ignore_a_joint_rate_error(
+    robot, desc, config
+):
+    """Departure 15: with ``joint_feedback_in_vehicle_rows`` "position" or "none", a
+    joint-rate error leaves u_f (eq. 26) and the body torques (eq. 33) exactly as they were
+    and still reaches the joint torques; with "full" (the paper) u_f moves by exactly
+    -M_pq K_q,V d(dq)."""
     d_q_dot = np.array([0.02, -0.01, 0.03, 0.01, -0.02, 0.015])
     xi0 = desc.initial_xi()
     M = robot.terms(xi0, np.zeros(12), with_coriolis=False).M
-    for on in (True, False):
-        cfg = dataclasses.replace(
-            config,
-            model_based=dataclasses.replace(config.model_based, joint_feedback_in_vehicle_rows=on),
-        )
-        outs = []
-        for dq in (np.zeros(6), d_q_dot):
-            law, _ = _running_law(robot, desc, cfg, "model_based")
-            xi_dot = np.zeros(12)
-            xi_dot[6:12] = dq
-            law.set_state(xi0, xi_dot)
-            assert law.update(0.005) == Status.OK
-            o = law.output
-            outs.append((o.u_f_W_n.copy(), o.mu_B_nm.copy(), o.joint_torques_nm.copy()))
-        (f0, mu0, tau0), (f1, mu1, tau1) = outs
-        if on:
-            np.testing.assert_allclose(
-                f1 - f0, -M[0:3, 6:12] @ (cfg.model_based.K_qV * d_q_dot), atol=1e-12
-            )
+    for feedback in ("full", "position", "none"):
+        cfg = _with_vehicle_rows(config, feedback)
+        moved = np.zeros(12)
+        moved[6:12] = d_q_dot
+        f0, mu0, tau0, _ = _one_step(robot, desc, cfg, xi0, np.zeros(12))
+        f1, mu1, tau1, _ = _one_step(robot, desc, cfg, xi0, moved)
+        if feedback == "full":
+            K_qV = cfg.model_based.K_qV
+            np.testing.assert_allclose(f1 - f0, -M[0:3, 6:12] @ (K_qV * d_q_dot), atol=1e-12)
             assert np.linalg.norm(mu1 - mu0) > 1e-4
         else:
             np.testing.assert_allclose(f1 - f0, np.zeros(3), atol=1e-12)
             np.testing.assert_allclose(mu1 - mu0, np.zeros(3), atol=1e-12)
         assert np.linalg.norm(tau1 - tau0) > 1e-4  # the joint loop itself still acts
+
+
+def test_the_position_setting_keeps_the_joint_position_feedback_in_the_vehicle_rows(
+    robot, desc, config
+):
+    """ "position" and "none" differ by the joint loop's position feedback alone: at a joint
+    position error e_q = q_r - q, u_f differs by exactly M_pq K_q,P e_q."""
+    xi = desc.initial_xi()
+    xi[6:12] += np.array([0.01, -0.02, 0.015, 0.01, -0.01, 0.02])
+    f_pos, _, _, xi_r = _one_step(
+        robot, desc, _with_vehicle_rows(config, "position"), xi, np.zeros(12)
+    )
+    f_none, _, _, _ = _one_step(robot, desc, _with_vehicle_rows(config, "none"), xi, np.zeros(12))
+    M = robot.terms(xi, np.zeros(12), with_coriolis=False).M
+    e_q = xi_r[6:12] - xi[6:12]
+    assert np.linalg.norm(e_q) > 1e-3
+    np.testing.assert_allclose(
+        f_pos - f_none, M[0:3, 6:12] @ (config.model_based.K_qP * e_q), atol=1e-12
+    )
 
 
 def test_disturbance_feedforward_is_the_low_passed_unmodelled_acceleration(robot, desc, config):
