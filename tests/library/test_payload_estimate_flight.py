@@ -59,7 +59,7 @@ def test_without_the_estimate_nothing_is_learnt_and_the_end_effector_tracks_wors
 def test_without_the_estimate_the_payload_flight_is_lost():
     # Seed 3, 0.5 kg, no estimate: lost at 37.4 s (measured; over seeds 0-19 with the
     # estimate none of 20 is lost: docs/campaigns/vehicle_rows.toml).
-    blind, m = _fly(PAYLOAD_KG, 0.0, seconds=40.0)
+    _, m = _fly(PAYLOAD_KG, 0.0, seconds=40.0)
     assert m["outcome"]["kind"] in ("diverged", "crashed"), m["outcome"]
     assert 30.0 < m["outcome"]["t_s"] < 40.0
 
