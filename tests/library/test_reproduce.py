@@ -60,12 +60,12 @@ def test_writes_the_figures_and_the_results(reproduction):
 def test_tracking_figures_of_the_three_laws(reproduction):
     """What the reproduction achieves on the default seed (docs/assumptions.md).
 
-    Seed 0 gives 1.63 cm (1.48 cm before issue 14's distribution-tuned defaults: the wrist
+    Seed 0 gives 1.54 cm (1.48 cm before issue 14's distribution-tuned defaults: the wrist
     observer poles and the adaptive Q of the vehicle-position and wrist rows, 1.65 cm; then
     the payload estimate with the CLIK's joint load and posture, which carry 0.5 kg, 1.68 cm;
     then the tilt compensation on the commanded tilt, 1.68 cm again; then departure 15, the
-    vehicle rows without the joint loop's feedback, 1.63 cm: over seeds 0-19 median 1.46 /
-    max 2.06 cm nominally: docs/campaigns/wrist_observer20.toml, adaptive_q.toml,
+    vehicle rows without the joint loop's rate feedback, 1.54 cm: over seeds 0-19 median
+    1.47 / max 1.93 cm nominally: docs/campaigns/wrist_observer20.toml, adaptive_q.toml,
     payload_estimate.toml, tilt_reference.toml, vehicle_rows.toml). The issue's 1.5 cm is a
     distribution target (median 1.2 / max 1.5 cm over seeds 0-19), not met; this bound pins
     seed 0 with a 0.10 cm margin. Of the low-level
@@ -77,8 +77,8 @@ def test_tracking_figures_of_the_three_laws(reproduction):
     peak = {
         law: doc[law]["ee_pos_err_peak_after_20s_m"] for law in ("adaptive", "model_based", "pid")
     }
-    assert peak["adaptive"] <= 0.0173  # measured 1.63 cm
-    assert peak["adaptive"] < peak["model_based"] < peak["pid"]  # 1.63 < 2.20 < 8.80 cm
+    assert peak["adaptive"] <= 0.0164  # measured 1.54 cm
+    assert peak["adaptive"] < peak["model_based"] < peak["pid"]  # 1.54 < 1.97 < 8.80 cm
     assert peak["pid"] >= 2.0 * peak["adaptive"]  # the paper: ~4 cm vs ~1 cm
     rms = {law: doc[law]["lowlevel_rms"] for law in ("adaptive", "model_based", "pid")}
     assert rms["adaptive"]["vehicle_position_m"] < rms["model_based"]["vehicle_position_m"]
