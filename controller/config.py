@@ -180,6 +180,13 @@ class ModelBasedGains:
     reference_filter: str = "taylor"  # "taylor" (ref. [36]) | "command" (2nd-order command filter)
     command_filter_omega_rad_s: float = 30.0
     allocation: str = "clip"  # "clip" | "yaw_last" (keep thrust, then roll/pitch, then yaw)
+    # > 0: the observer's unmodelled acceleration of the vehicle position, low-passed with this
+    # time constant [s], fed forward into eq. (26) (a disturbance observer); 0: off.
+    disturbance_feedforward_tau_s: float = 0.0
+    # "full": eq. (26) and (33) as printed, the vehicle rows of M alpha with the joint rows'
+    # whole alpha; "position": without the joint loop's rate feedback; "none": their
+    # reference acceleration only (departure 15).
+    joint_feedback_in_vehicle_rows: str = "full"
 
 
 @dataclass(frozen=True)
@@ -291,11 +298,23 @@ class ControllerConfig:
                 reference_filter=str(mb.get("reference_filter", "taylor")),
                 command_filter_omega_rad_s=float(mb.get("command_filter_omega_rad_s", 30.0)),
                 allocation=str(mb.get("allocation", "clip")),
+                disturbance_feedforward_tau_s=(
+                    _scalar(mb, "disturbance_feedforward_tau_s", allow_zero=True)
+                    if "disturbance_feedforward_tau_s" in mb
+                    else 0.0
+                ),
+                joint_feedback_in_vehicle_rows=str(
+                    mb.get("joint_feedback_in_vehicle_rows", "full")
+                ),
             )
             if model_based.reference_filter not in ("taylor", "command"):
                 raise GainsError("reference_filter must be 'taylor' or 'command'")
             if model_based.allocation not in ("clip", "yaw_last"):
                 raise GainsError("allocation must be 'clip' or 'yaw_last'")
+            if model_based.joint_feedback_in_vehicle_rows not in ("full", "position", "none"):
+                raise GainsError(
+                    "joint_feedback_in_vehicle_rows must be 'full', 'position' or 'none'"
+                )
             if not model_based.max_tilt_rad < np.pi / 2:
                 raise GainsError("max_tilt_rad must be below pi/2 (Remark 3.2)")
             adaptive = AdaptiveGains(

@@ -52,6 +52,8 @@ ISSUE_14_SPECS = [
     ("ablation.toml", 280),
     ("ablation_pid.toml", 160),
     ("clik_kp12.toml", 40),
+    ("disturbance_feedforward.toml", 40),
+    ("position_force.toml", 200),
     ("adaptive_payload.toml", 160),
     ("adaptive_q.toml", 60),
     ("adaptive_rows.toml", 18),
@@ -67,6 +69,7 @@ ISSUE_14_SPECS = [
     ("tilt_reference.toml", 120),
     ("tilt_reference_parts.toml", 72),
     ("tilt_reference_heavy.toml", 12),
+    ("vehicle_rows.toml", 120),
     ("wrist_observer20.toml", 160),
 ]
 

@@ -114,7 +114,11 @@ def test_payload_estimate_and_joint_load_settings_are_read_and_validated():
     for key in ("joint_load_gain", "joint_load_threshold", "posture_deadband_rad"):
         del raw["model_based"]["clik"][key]
     del raw["model_based"]["clik"]["tilt_from_reference"]
+    del raw["model_based"]["disturbance_feedforward_tau_s"]
+    del raw["model_based"]["joint_feedback_in_vehicle_rows"]
     base = ControllerConfig.from_dict(raw)  # a gains file without them: all off
+    assert base.model_based.disturbance_feedforward_tau_s == 0.0
+    assert base.model_based.joint_feedback_in_vehicle_rows == "full"  # eq. (26) as printed
     assert base.payload_estimate == PayloadEstimateGains(rate_per_s=0.0, max_kg=2.0)
     clik = base.model_based.clik
     assert clik.joint_load_gain == clik.joint_load_threshold == clik.posture_deadband_rad == 0.0
@@ -142,6 +146,8 @@ def test_payload_estimate_and_joint_load_settings_are_read_and_validated():
         ("pid.clik", "attitude_feedthrough", 0),
         ("pid", "anti_windup", "yes"),
         ("adaptive", "include_bias", 1),
+        ("model_based", "disturbance_feedforward_tau_s", -0.25),
+        ("model_based", "joint_feedback_in_vehicle_rows", "rates"),
     ):
         bad = tomllib.load(open(DEFAULT_PATH, "rb"))
         section = bad
@@ -195,11 +201,13 @@ def test_law_and_model_agree_eq41(robot, desc, config):
     eq. (41) with d = r = 0, ddxi = alpha - M^-1 Delta_M alpha, once the one term
     an underactuated vehicle cannot realise is accounted for: the law asks for
     the force u_f (eq. 26) but the rotors give R_b e_z ||u_f|| along the current
-    body axis; that difference enters the position rows only.
+    body axis; that difference enters the position rows only. Eq. (26) and (33) as
+    printed: the vehicle rows with the whole alpha (departure 15 off, its own test below).
     """
     mb = dataclasses.replace(
         config.model_based,
         compensate_coriolis=True,
+        joint_feedback_in_vehicle_rows="full",
         clik=dataclasses.replace(config.model_based.clik, attitude_feedthrough=False),
     )
     cfg = dataclasses.replace(config, model_based=mb)
@@ -615,3 +623,97 @@ def test_the_other_laws_gains_are_stored_only(robot, desc, config, name, path, v
         law.update(0.005)
     np.testing.assert_array_equal(b.output.rotor_forces_n, a.output.rotor_forces_n)
     np.testing.assert_array_equal(b.output.joint_torques_nm, a.output.joint_torques_nm)
+
+
+def _with_vehicle_rows(config, feedback: str):
+    return dataclasses.replace(
+        config,
+        model_based=dataclasses.replace(
+            config.model_based, joint_feedback_in_vehicle_rows=feedback
+        ),
+    )
+
+
+def _one_step(robot, desc, config, xi, xi_dot):
+    law, _ = _running_law(robot, desc, config, "model_based")
+    law.set_state(xi, xi_dot)
+    assert law.update(0.005) == Status.OK
+    o = law.output
+    return o.u_f_W_n.copy(), o.mu_B_nm.copy(), o.joint_torques_nm.copy(), o.xi_r.copy()
+
+
+def test_the_vehicle_rows_without_the_joint_loops_rate_feedback_ignore_a_joint_rate_error(
+    robot, desc, config
+):
+    """Departure 15: with ``joint_feedback_in_vehicle_rows`` "position" or "none", a
+    joint-rate error leaves u_f (eq. 26) and the body torques (eq. 33) exactly as they were
+    and still reaches the joint torques; with "full" (the paper) u_f moves by exactly
+    -M_pq K_q,V d(dq)."""
+    d_q_dot = np.array([0.02, -0.01, 0.03, 0.01, -0.02, 0.015])
+    xi0 = desc.initial_xi()
+    M = robot.terms(xi0, np.zeros(12), with_coriolis=False).M
+    for feedback in ("full", "position", "none"):
+        cfg = _with_vehicle_rows(config, feedback)
+        moved = np.zeros(12)
+        moved[6:12] = d_q_dot
+        f0, mu0, tau0, _ = _one_step(robot, desc, cfg, xi0, np.zeros(12))
+        f1, mu1, tau1, _ = _one_step(robot, desc, cfg, xi0, moved)
+        if feedback == "full":
+            K_qV = cfg.model_based.K_qV
+            np.testing.assert_allclose(f1 - f0, -M[0:3, 6:12] @ (K_qV * d_q_dot), atol=1e-12)
+            assert np.linalg.norm(mu1 - mu0) > 1e-4
+        else:
+            np.testing.assert_allclose(f1 - f0, np.zeros(3), atol=1e-12)
+            np.testing.assert_allclose(mu1 - mu0, np.zeros(3), atol=1e-12)
+        assert np.linalg.norm(tau1 - tau0) > 1e-4  # the joint loop itself still acts
+
+
+def test_the_position_setting_keeps_the_joint_position_feedback_in_the_vehicle_rows(
+    robot, desc, config
+):
+    """ "position" and "none" differ by the joint loop's position feedback alone: at a joint
+    position error e_q = q_r - q, u_f differs by exactly M_pq K_q,P e_q."""
+    xi = desc.initial_xi()
+    xi[6:12] += np.array([0.01, -0.02, 0.015, 0.01, -0.01, 0.02])
+    f_pos, _, _, xi_r = _one_step(
+        robot, desc, _with_vehicle_rows(config, "position"), xi, np.zeros(12)
+    )
+    f_none, _, _, _ = _one_step(robot, desc, _with_vehicle_rows(config, "none"), xi, np.zeros(12))
+    M = robot.terms(xi, np.zeros(12), with_coriolis=False).M
+    e_q = xi_r[6:12] - xi[6:12]
+    assert np.linalg.norm(e_q) > 1e-3
+    np.testing.assert_allclose(
+        f_pos - f_none, M[0:3, 6:12] @ (config.model_based.K_qP * e_q), atol=1e-12
+    )
+
+
+def test_disturbance_feedforward_is_the_low_passed_unmodelled_acceleration(robot, desc, config):
+    """``disturbance_feedforward_tau_s`` > 0 adds -M_pp w_f to eq. (26)'s u_f, w_f the
+    observer's unmodelled vehicle acceleration w through 1 / (tau s + 1): after k steps of a
+    constant w, exactly -M_pp w (1 - a^k), a = exp(-dt / tau). (No tilt compensation, so the
+    two laws' other terms cannot differ through the commanded tilt.)"""
+    tau_s, dt_s = 0.25, 0.005
+    w = np.zeros(12)
+    w[0:3] = (0.4, -0.3, 0.2)  # [m/s^2]
+    xi0 = desc.initial_xi()
+    ref = make_trajectory(robot, xi0)
+    forces = []
+    for tau in (0.0, tau_s):
+        cfg = _with_clik(config, "model_based", tilt_compensation_damping=0.0)
+        cfg = dataclasses.replace(
+            cfg,
+            model_based=dataclasses.replace(cfg.model_based, disturbance_feedforward_tau_s=tau),
+        )
+        law = make_law("model_based", robot=robot, config=cfg)
+        law.reset(xi0)
+        u_f = []
+        for k in range(5):
+            law.set_state(xi0, np.zeros(12), unmodelled_acc=w)
+            law.set_reference(ref.at(k * dt_s))
+            assert law.update(dt_s) == Status.OK
+            u_f.append(law.output.u_f_W_n.copy())
+        forces.append(np.array(u_f))
+    M_pp = robot.terms(xi0, np.zeros(12), with_coriolis=False).M[0:3, 0:3]
+    a = math.exp(-dt_s / tau_s)
+    expected = np.array([-(M_pp @ w[0:3]) * (1.0 - a ** (k + 1)) for k in range(5)])
+    np.testing.assert_allclose(forces[1] - forces[0], expected, atol=1e-12)
