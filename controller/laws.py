@@ -114,7 +114,8 @@ class ModelBasedLaw(HierarchicalLaw):
         shrank. A Q that the new gains make indefinite (a K_V lowered below
         Q_cross / Q_velocity) is not taken: the previous Q stays. The ``pid``
         section is stored only. Fixed at construction: the reference filter, the
-        Coriolis compensation, the allocation mode and the regressor (its grid).
+        Coriolis compensation, the allocation mode, the vehicle rows' joint feedback,
+        the disturbance feedforward and the regressor (its grid).
         """
         super().set_gains(config)
         g = config.model_based
